@@ -1,0 +1,176 @@
+"""ActivityNet (DESIGN §4): per-person actions over time and a "real person" confidence.
+
+For every box: crop F_t to M x M around the expanded square box, concatenate the attention
+channel, encode with two small convolutions, add the box's motion since the previous frame
+(optional, see ``ActivityConfig.motion``), step the track's BNLSTM, and read three heads:
+primary action (5 classes), secondary action (7 + none) and a confidence logit.
+
+``ActivityRuntime`` is the inference side for one video: tracker -> crops -> one batched BNLSTM
+step for all live tracks -> heads -> confidence NMS.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from common.actions import PRIMARY, SECONDARY_WITH_NONE
+from common.errors import ConfigError, WeightsError
+from drone_agent.perception.attention import attention_map
+from drone_agent.perception.bnlstm import BNLSTMCell, TrackStates
+from drone_agent.perception.crops import crop_features, expand_square
+from drone_agent.perception.nms import nms
+from drone_agent.perception.tracking import Tracker, TrackerConfig
+
+MOTION_DIMS = 4  # dx / s, dy / s, log(w / h), log(s / s_prev) with s = max(w, h) of the previous box
+
+
+@dataclass(frozen=True, slots=True)
+class ActivityConfig:
+    feat_channels: int                              # channels of F_t (POINetConfig.feat_channels)
+    stride: int = 4                                 # input pixels per cell of F_t
+    crop_size: int = 8                              # M
+    alpha_e: float = 1.5                            # expansion of the square crop box (>= 1)
+    attention: bool = True                          # False: the ablation without the attention map
+    sigma_scale: tuple[float, float] = (0.5, 0.5)  # attention Gaussian sigma / (box w, box h)
+    enc_channels: int = 32
+    hidden: int = 64
+    max_steps: int = 8                              # per-step BN statistics (clamped past it)
+    motion: bool = True                             # feed the box displacement to the BNLSTM
+    n_primary: int = len(PRIMARY)
+    n_secondary: int = len(SECONDARY_WITH_NONE)
+
+    def __post_init__(self) -> None:
+        if self.feat_channels < 1 or self.crop_size < 2 or self.crop_size % 2:
+            raise ConfigError(f"expected feat_channels >= 1 and an even crop_size >= 2, got {self.feat_channels}, {self.crop_size}")
+        if self.alpha_e < 1.0:
+            raise ConfigError(f"expected alpha_e >= 1, got {self.alpha_e}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ActivityConfig":
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise WeightsError(f"expected ActivityConfig keys {sorted(names)}, got unknown {sorted(unknown)}")
+        d = dict(d)
+        if "sigma_scale" in d:
+            d["sigma_scale"] = tuple(float(v) for v in d["sigma_scale"])
+        return cls(**d)
+
+
+def motion_features(xyxy: Tensor, prev_xyxy: Tensor) -> Tensor:
+    """(N, MOTION_DIMS) box motion relative to the previous box's size (zeros for a new track)."""
+    s_prev = torch.maximum(prev_xyxy[:, 2] - prev_xyxy[:, 0], prev_xyxy[:, 3] - prev_xyxy[:, 1]).clamp(min=1.0)
+    w = (xyxy[:, 2] - xyxy[:, 0]).clamp(min=1.0)
+    h = (xyxy[:, 3] - xyxy[:, 1]).clamp(min=1.0)
+    dx = ((xyxy[:, 0] + xyxy[:, 2]) - (prev_xyxy[:, 0] + prev_xyxy[:, 2])) * 0.5 / s_prev
+    dy = ((xyxy[:, 1] + xyxy[:, 3]) - (prev_xyxy[:, 1] + prev_xyxy[:, 3])) * 0.5 / s_prev
+    return torch.stack([dx, dy, torch.log(w / h), torch.log(torch.maximum(w, h) / s_prev)], dim=1)
+
+
+def _conv_bn(c_in: int, c_out: int, stride: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False), nn.BatchNorm2d(c_out), nn.ReLU(inplace=True))
+
+
+class ActivityNet(nn.Module):
+    def __init__(self, config: ActivityConfig):
+        super().__init__()
+        self.config = config
+        c_in = config.feat_channels + (1 if config.attention else 0)
+        e = config.enc_channels
+        self.encoder = nn.Sequential(_conv_bn(c_in, e, 1), _conv_bn(e, e, 2), nn.Flatten())
+        enc_dims = e * (config.crop_size // 2) ** 2
+        self.lstm = BNLSTMCell(enc_dims + (MOTION_DIMS if config.motion else 0), config.hidden, config.max_steps)
+        self.primary_head = nn.Linear(config.hidden, config.n_primary)
+        self.secondary_head = nn.Linear(config.hidden, config.n_secondary)
+        self.conf_head = nn.Linear(config.hidden, 1)
+
+    def encode(self, features: Tensor, xyxy: Tensor, batch_idx: Tensor, prev_xyxy: Tensor | None = None) -> Tensor:
+        """Per-box inputs (N, D) of the BNLSTM from F_t (B, C, h, w) and boxes in input pixels."""
+        cfg = self.config
+        square = expand_square(xyxy, cfg.alpha_e)
+        x = crop_features(features, square, batch_idx, cfg.stride, cfg.crop_size)
+        if cfg.attention:
+            x = torch.cat([x, attention_map(xyxy.to(x.dtype), square.to(x.dtype), cfg.crop_size, cfg.sigma_scale)], dim=1)
+        z = self.encoder(x) if len(x) else x.new_zeros((0, self.lstm.input_size - (MOTION_DIMS if cfg.motion else 0)))
+        if cfg.motion:
+            prev = xyxy if prev_xyxy is None else prev_xyxy
+            z = torch.cat([z, motion_features(xyxy.to(z.dtype), prev.to(z.dtype))], dim=1)
+        return z
+
+    def step(self, z: Tensor, h: Tensor, c: Tensor, step: Tensor) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
+        """One BNLSTM step for N tracks -> (h', c', {"primary", "secondary", "conf"} logits)."""
+        h, c = self.lstm(z, h, c, step)
+        out = {"primary": self.primary_head(h), "secondary": self.secondary_head(h), "conf": self.conf_head(h)[:, 0]}
+        return h, c, out
+
+
+@dataclass(frozen=True, slots=True)
+class RuntimeConfig:
+    tracker: TrackerConfig = TrackerConfig()
+    nms_iou: float = 0.5        # confidence NMS after the heads
+    min_conf: float = 0.05      # boxes below this confidence are dropped
+    max_boxes: int = 64         # candidate boxes fed to the tracker per frame (by detector score)
+
+
+@dataclass(frozen=True)
+class FrameActions:
+    """ActivityRuntime output for one frame, rows = kept boxes (input pixels)."""
+
+    xyxy: np.ndarray          # (K, 4) float32
+    conf: np.ndarray          # (K,) float32 sigmoid of the confidence head
+    track: np.ndarray         # (K,) int64, -1 while tentative
+    primary_p: np.ndarray     # (K, n_primary) float32
+    secondary_p: np.ndarray   # (K, n_secondary) float32
+
+
+class ActivityRuntime:
+    """Per-video inference state: one tracker and one recurrent state per track."""
+
+    def __init__(self, net: ActivityNet, config: RuntimeConfig = RuntimeConfig()):
+        self.net = net.eval()
+        self.config = config
+        self.tracker = Tracker(config.tracker)
+        self.states = TrackStates(net.config.hidden)
+
+    def reset(self) -> None:
+        self.tracker.reset()
+        self.states.clear()
+
+    @torch.inference_mode()
+    def __call__(self, features: Tensor, xyxy: np.ndarray, det_scores: np.ndarray) -> FrameActions:
+        """features (1, C, h, w) of this frame; candidate boxes (N, 4) in input pixels with scores (N,)."""
+        boxes = np.asarray(xyxy, dtype=np.float32).reshape(-1, 4)
+        scores = np.asarray(det_scores, dtype=np.float32).reshape(-1)
+        if len(boxes) != len(scores):
+            raise ConfigError(f"expected one score per box, got {len(scores)} for {len(boxes)}")
+        if len(boxes) > self.config.max_boxes:
+            top = np.argsort(-scores, kind="stable")[: self.config.max_boxes]
+            boxes, scores = boxes[top], scores[top]
+        upd = self.tracker.update(boxes)
+        self.states.drop(upd.died)
+        n_cls = (self.net.config.n_primary, self.net.config.n_secondary)
+        if len(boxes) == 0:
+            z = np.zeros((0,), np.float32)
+            return FrameActions(boxes, z, np.zeros(0, np.int64), np.zeros((0, n_cls[0]), np.float32), np.zeros((0, n_cls[1]), np.float32))
+        box_t = torch.from_numpy(boxes)
+        zin = self.net.encode(features, box_t, torch.zeros(len(boxes), dtype=torch.long), torch.from_numpy(upd.prev_xyxy.astype(np.float32)))
+        keys = upd.key.tolist()
+        h, c, step = self.states.gather(keys, zin)
+        h, c, out = self.net.step(zin, h, c, step)
+        self.states.scatter(keys, h, c, step)
+        conf = torch.sigmoid(out["conf"]).numpy()
+        keep = nms(boxes, conf, self.config.nms_iou, self.config.min_conf)
+        return FrameActions(
+            xyxy=boxes[keep],
+            conf=conf[keep].astype(np.float32),
+            track=upd.track[keep],
+            primary_p=torch.softmax(out["primary"], 1).numpy()[keep].astype(np.float32),
+            secondary_p=torch.softmax(out["secondary"], 1).numpy()[keep].astype(np.float32),
+        )

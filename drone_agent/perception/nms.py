@@ -1,0 +1,49 @@
+"""Greedy IoU non-maximum suppression, vectorised numpy (boxes xyxy in any pixel frame)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.errors import ConfigError
+
+
+def iou_matrix(a_xyxy: np.ndarray, b_xyxy: np.ndarray) -> np.ndarray:
+    """IoU (N, M) of boxes a (N, 4) against boxes b (M, 4); 0 where a box has no area."""
+    a = np.asarray(a_xyxy, dtype=np.float64).reshape(-1, 4)
+    b = np.asarray(b_xyxy, dtype=np.float64).reshape(-1, 4)
+    ix0 = np.maximum(a[:, None, 0], b[None, :, 0])
+    iy0 = np.maximum(a[:, None, 1], b[None, :, 1])
+    ix1 = np.minimum(a[:, None, 2], b[None, :, 2])
+    iy1 = np.minimum(a[:, None, 3], b[None, :, 3])
+    inter = np.clip(ix1 - ix0, 0, None) * np.clip(iy1 - iy0, 0, None)
+    area_a = np.clip(a[:, 2] - a[:, 0], 0, None) * np.clip(a[:, 3] - a[:, 1], 0, None)
+    area_b = np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None)
+    union = area_a[:, None] + area_b[None, :] - inter
+    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
+
+
+def nms(xyxy: np.ndarray, scores: np.ndarray, iou_thr: float = 0.5, score_thr: float = 0.0) -> np.ndarray:
+    """Indices (K,) int64 of the boxes kept, by decreasing score.
+
+    A box is dropped when its score is below score_thr or it overlaps a kept, higher-scored box
+    with IoU > iou_thr. Ties keep the lower index first (stable sort).
+    """
+    xyxy = np.asarray(xyxy, dtype=np.float64).reshape(-1, 4)
+    scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+    if len(xyxy) != len(scores):
+        raise ConfigError(f"expected one score per box, got {len(scores)} scores for {len(xyxy)} boxes")
+    if not 0.0 <= iou_thr <= 1.0:
+        raise ConfigError(f"expected iou_thr in [0, 1], got {iou_thr}")
+    order = np.argsort(-scores, kind="stable")
+    order = order[scores[order] >= score_thr]
+    if len(order) == 0:
+        return np.zeros((0,), dtype=np.int64)
+    iou = iou_matrix(xyxy[order], xyxy[order])
+    suppressed = np.zeros(len(order), dtype=bool)
+    keep = []
+    for i in range(len(order)):
+        if suppressed[i]:
+            continue
+        keep.append(order[i])
+        suppressed |= iou[i] > iou_thr
+    return np.asarray(keep, dtype=np.int64)

@@ -1,0 +1,131 @@
+"""Frame-to-frame association of boxes (DESIGN §4): constant velocity, IoU cost, Hungarian.
+
+Each ``Tracker`` owns its id counter (no global state). Every track gets a key when it is
+created; the key is reported as the track id once the track is confirmed (``min_hits``
+consecutive-frame matches, tentative until then: id -1). A tentative track dies on its first
+miss, a confirmed one after ``max_misses`` consecutive misses. ``update`` returns, per
+detection, its track id and key, and the keys of the tracks that died this frame, so their
+recurrent state can be dropped.
+
+Prediction: the centre moves by the track's velocity (pixels per frame, an exponential average
+of the observed centre displacement); width and height stay at the last observed values.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from common.errors import ConfigError
+from drone_agent.perception.nms import iou_matrix
+
+
+@dataclass(frozen=True, slots=True)
+class TrackerConfig:
+    iou_gate: float = 0.2       # a match needs IoU >= iou_gate with the predicted box
+    min_hits: int = 2           # k: matches (creation included) before a track is confirmed
+    max_misses: int = 3         # m: consecutive misses that end a confirmed track
+    velocity_gain: float = 0.6  # weight of the newest displacement in the velocity average
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.iou_gate <= 1.0:
+            raise ConfigError(f"expected iou_gate in (0, 1], got {self.iou_gate}")
+        if self.min_hits < 1 or self.max_misses < 1:
+            raise ConfigError(f"expected min_hits >= 1 and max_misses >= 1, got {self.min_hits}, {self.max_misses}")
+        if not 0.0 < self.velocity_gain <= 1.0:
+            raise ConfigError(f"expected velocity_gain in (0, 1], got {self.velocity_gain}")
+
+
+@dataclass(slots=True)
+class _Track:
+    key: int
+    xyxy: np.ndarray                  # last observed box
+    velocity_xy: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    hits: int = 1
+    misses: int = 0                   # consecutive frames without a match
+    confirmed: bool = False
+
+    def predicted(self) -> np.ndarray:
+        shift = self.velocity_xy * (self.misses + 1)
+        return self.xyxy + np.concatenate([shift, shift])
+
+
+@dataclass(frozen=True)
+class TrackUpdate:
+    track: np.ndarray        # (N,) int64 per detection: track id, -1 while tentative
+    key: np.ndarray          # (N,) int64 per detection: the track's key (always >= 0)
+    died: tuple[int, ...]    # keys of the tracks that ended this frame
+    prev_xyxy: np.ndarray    # (N, 4) the track's previous observed box (the detection's own box for a new track)
+
+
+class Tracker:
+    def __init__(self, config: TrackerConfig = TrackerConfig()) -> None:
+        self.config = config
+        self._tracks: list[_Track] = []
+        self._next_key = 0
+
+    def reset(self) -> tuple[int, ...]:
+        """Forget every track; returns the keys that died."""
+        died = tuple(t.key for t in self._tracks)
+        self._tracks = []
+        return died
+
+    @property
+    def live_keys(self) -> tuple[int, ...]:
+        return tuple(t.key for t in self._tracks)
+
+    def update(self, xyxy: np.ndarray) -> TrackUpdate:
+        """Associate this frame's boxes (N, 4) with the live tracks."""
+        boxes = np.asarray(xyxy, dtype=np.float64).reshape(-1, 4)
+        n = len(boxes)
+        det_track = np.zeros(n, dtype=np.int64)
+        prev = boxes.copy()
+        matched_det = np.zeros(n, dtype=bool)
+        matched_trk = np.zeros(len(self._tracks), dtype=bool)
+        if n and self._tracks:
+            predicted = np.stack([t.predicted() for t in self._tracks])
+            iou = iou_matrix(predicted, boxes)
+            rows, cols = linear_sum_assignment(-iou)
+            for r, c in zip(rows, cols):
+                if iou[r, c] < self.config.iou_gate:
+                    continue
+                trk = self._tracks[r]
+                prev[c] = trk.xyxy
+                self._observe(trk, boxes[c])
+                det_track[c] = trk.key
+                matched_det[c] = matched_trk[r] = True
+        died = []
+        survivors = []
+        for trk, hit in zip(self._tracks, matched_trk):
+            if not hit:
+                trk.misses += 1
+                if not trk.confirmed or trk.misses >= self.config.max_misses:
+                    died.append(trk.key)
+                    continue
+            survivors.append(trk)
+        for c in np.flatnonzero(~matched_det):
+            trk = _Track(key=self._next_key, xyxy=boxes[c].copy())
+            trk.confirmed = self.config.min_hits <= 1
+            self._next_key += 1
+            survivors.append(trk)
+            det_track[c] = trk.key
+        self._tracks = survivors
+        confirmed = {t.key for t in self._tracks if t.confirmed}
+        public = np.array([k if k in confirmed else -1 for k in det_track], dtype=np.int64)
+        return TrackUpdate(track=public, key=det_track, died=tuple(died), prev_xyxy=prev)
+
+    def _observe(self, trk: _Track, box: np.ndarray) -> None:
+        dt = trk.misses + 1
+        shift = (_centre(box) - _centre(trk.xyxy)) / dt
+        gain = 1.0 if trk.hits == 1 else self.config.velocity_gain
+        trk.velocity_xy = gain * shift + (1.0 - gain) * trk.velocity_xy
+        trk.xyxy = box.copy()
+        trk.hits += 1
+        trk.misses = 0
+        trk.confirmed = trk.confirmed or trk.hits >= self.config.min_hits
+
+
+def _centre(xyxy: np.ndarray) -> np.ndarray:
+    return np.array([(xyxy[0] + xyxy[2]) * 0.5, (xyxy[1] + xyxy[3]) * 0.5])

@@ -1,0 +1,80 @@
+import numpy as np
+import pytest
+import torch
+
+from common.errors import ConfigError, WeightsError
+from drone_agent.perception.activity import MOTION_DIMS, ActivityConfig, ActivityNet, ActivityRuntime, RuntimeConfig, motion_features
+from drone_agent.perception.tracking import TrackerConfig
+
+torch.set_num_threads(1)
+
+
+@pytest.mark.parametrize("attention, motion", [(True, True), (False, True), (True, False)])
+def test_encode_and_step_shapes(attention, motion):
+    torch.manual_seed(0)
+    cfg = ActivityConfig(feat_channels=6, attention=attention, motion=motion, hidden=16, enc_channels=8)
+    net = ActivityNet(cfg)
+    assert net.encoder[0][0].in_channels == 6 + int(attention)
+    feats = torch.randn(2, 6, 20, 30)
+    boxes = torch.tensor([[10.0, 10.0, 20.0, 30.0], [50.0, 20.0, 60.0, 40.0], [0.0, 0.0, 8.0, 8.0]])
+    z = net.encode(feats, boxes, torch.tensor([0, 1, 1]), boxes + 2.0)
+    assert z.shape == (3, 8 * 16 + (MOTION_DIMS if motion else 0))
+    h, c, out = net.step(z, torch.zeros(3, 16), torch.zeros(3, 16), torch.zeros(3, dtype=torch.long))
+    assert out["primary"].shape == (3, 5) and out["secondary"].shape == (3, 8) and out["conf"].shape == (3,)
+    assert net.encode(feats, torch.zeros(0, 4), torch.zeros(0, dtype=torch.long)).shape == (0, z.shape[1])
+
+
+def test_motion_features():
+    prev = torch.tensor([[0.0, 0.0, 10.0, 20.0]])
+    cur = torch.tensor([[10.0, 4.0, 20.0, 24.0]])
+    np.testing.assert_allclose(motion_features(cur, prev)[0].numpy(), [0.5, 0.2, np.log(0.5), 0.0], atol=1e-6)
+    np.testing.assert_allclose(motion_features(prev, prev)[0, [0, 1, 3]].numpy(), 0.0)
+
+
+def test_config_roundtrip_and_errors():
+    cfg = ActivityConfig(feat_channels=4, sigma_scale=(0.3, 0.7), attention=False)
+    assert ActivityConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(WeightsError):
+        ActivityConfig.from_dict({**cfg.to_dict(), "bogus": 1})
+    for bad in ({"crop_size": 7}, {"alpha_e": 0.5}, {"feat_channels": 0}):
+        with pytest.raises(ConfigError):
+            ActivityConfig(**{"feat_channels": 4, **bad})
+
+
+def _runtime(**kw):
+    torch.manual_seed(0)
+    net = ActivityNet(ActivityConfig(feat_channels=4, hidden=8, enc_channels=4))
+    return ActivityRuntime(net, RuntimeConfig(tracker=TrackerConfig(min_hits=2, max_misses=2), min_conf=0.0, **kw))
+
+
+def test_runtime_tracks_states_and_nms():
+    rt = _runtime()
+    feats = torch.randn(1, 4, 32, 32)
+    person = np.array([20.0, 20.0, 30.0, 40.0])
+    dup = person + 1.0  # IoU ~0.8 with person: NMS keeps one of the two
+    other = np.array([80.0, 80.0, 90.0, 100.0])
+    out = rt(feats, np.stack([person, dup, other]), np.array([0.9, 0.8, 0.7]))
+    assert len(out.xyxy) == 2 and out.track.tolist() == [-1, -1]
+    assert out.primary_p.shape == (2, 5) and np.allclose(out.primary_p.sum(1), 1.0, atol=1e-5)
+    assert out.secondary_p.shape == (2, 8) and np.all((out.conf >= 0) & (out.conf <= 1))
+    assert len(rt.states) == 3  # every box has a recurrent state, kept or not
+    out = rt(feats, np.stack([person, dup, other]), np.array([0.9, 0.8, 0.7]))
+    assert np.all(out.track >= 0) and len(rt.states) == 3
+    assert {s[2] for s in rt.states.states.values()} == {2}
+    rt(feats, np.stack([other]), np.array([0.9]))  # person and dup missed once: still alive
+    rt(feats, np.stack([other]), np.array([0.9]))  # second miss: their states are dropped
+    assert len(rt.states) == 1
+    empty = rt(feats, np.zeros((0, 4)), np.zeros(0))
+    assert len(empty.xyxy) == 0 and empty.primary_p.shape == (0, 5)
+    rt.reset()
+    assert len(rt.states) == 0
+
+
+def test_runtime_caps_candidates_and_checks_lengths():
+    rt = _runtime(max_boxes=2)
+    feats = torch.randn(1, 4, 32, 32)
+    boxes = np.array([[0, 0, 10, 10], [40, 40, 50, 50], [80, 80, 90, 90]], dtype=np.float32)
+    rt(feats, boxes, np.array([0.1, 0.9, 0.8]))
+    assert len(rt.states) == 2
+    with pytest.raises(ConfigError):
+        rt(feats, boxes, np.zeros(2))

@@ -1,0 +1,44 @@
+import numpy as np
+import pytest
+
+from common.errors import ConfigError
+from drone_agent.perception.nms import iou_matrix, nms
+
+A = (0, 0, 10, 10)
+A_SHIFT = (1, 0, 11, 10)      # IoU with A = 90 / 110 = 0.818
+A_HALF = (5, 0, 15, 10)       # IoU with A = 50 / 150 = 0.333
+FAR = (100, 100, 110, 120)
+
+
+@pytest.mark.parametrize(
+    "boxes, scores, iou_thr, score_thr, expected",
+    [
+        ([], [], 0.5, 0.0, []),
+        ([A], [0.3], 0.5, 0.0, [0]),
+        ([A, A_SHIFT], [0.4, 0.9], 0.5, 0.0, [1]),               # the higher score wins
+        ([A, A_HALF], [0.9, 0.8], 0.5, 0.0, [0, 1]),             # below the IoU threshold: both kept
+        ([A, A_HALF], [0.9, 0.8], 0.3, 0.0, [0]),
+        ([A, A_SHIFT, FAR], [0.9, 0.8, 0.7], 0.5, 0.0, [0, 2]),
+        ([A, FAR], [0.9, 0.05], 0.5, 0.1, [0]),                  # score threshold
+        ([A, A], [0.5, 0.5], 0.5, 0.0, [0]),                     # ties: lower index first
+        ([A_SHIFT, A, A_HALF], [0.5, 0.9, 0.6], 0.5, 0.0, [1, 2]),  # A suppresses A_SHIFT, not A_HALF
+    ],
+)
+def test_nms_cases(boxes, scores, iou_thr, score_thr, expected):
+    keep = nms(np.array(boxes, dtype=np.float32).reshape(-1, 4), np.array(scores, dtype=np.float32), iou_thr, score_thr)
+    assert keep.dtype == np.int64
+    assert keep.tolist() == expected
+
+
+def test_iou_matrix_values_and_degenerate_boxes():
+    iou = iou_matrix(np.array([A, (3, 3, 3, 9)]), np.array([A_SHIFT, A_HALF, A]))
+    np.testing.assert_allclose(iou[0], [90 / 110, 50 / 150, 1.0])
+    np.testing.assert_allclose(iou[1], 0.0)  # zero-area box
+    assert iou_matrix(np.zeros((0, 4)), np.array([A])).shape == (0, 1)
+
+
+def test_bad_input():
+    with pytest.raises(ConfigError):
+        nms(np.zeros((2, 4)), np.zeros(3))
+    with pytest.raises(ConfigError):
+        nms(np.zeros((1, 4)), np.zeros(1), iou_thr=1.5)

@@ -1,0 +1,83 @@
+import numpy as np
+import pytest
+
+from common.errors import ConfigError
+from drone_agent.perception.tracking import Tracker, TrackerConfig
+
+
+def box(x, y=0.0, w=10.0, h=20.0):
+    return (x, y, x + w, y + h)
+
+
+# (name, config, frames of boxes, expected public ids per frame, expected died keys per frame)
+CASES = [
+    ("empty frames", TrackerConfig(), [[], [], []], [[], [], []], [(), (), ()]),
+    ("birth after k=3", TrackerConfig(min_hits=3), [[box(0)], [box(1)], [box(2)], [box(3)]],
+     [[-1], [-1], [0], [0]], [(), (), (), ()]),
+    ("k=1 confirms at once", TrackerConfig(min_hits=1), [[box(0)], [box(0)]], [[0], [0]], [(), ()]),
+    ("tentative dies on its first miss", TrackerConfig(min_hits=3), [[box(0)], [], [box(0)]],
+     [[-1], [], [-1]], [(), (0,), ()]),
+    ("death after m=2 misses", TrackerConfig(min_hits=1, max_misses=2), [[box(0)], [], [], [box(0)]],
+     [[0], [], [], [1]], [(), (), (0,), ()]),
+    ("survives m-1 misses", TrackerConfig(min_hits=1, max_misses=3), [[box(0)], [], [], [box(0)]],
+     [[0], [], [], [0]], [(), (), (), ()]),
+    ("far jump is a new track", TrackerConfig(min_hits=1), [[box(0)], [box(200)]], [[0], [1]], [(), ()]),  # the old track is only missed once
+    ("two people, second arrives later", TrackerConfig(min_hits=2), [[box(0)], [box(0), box(100)], [box(100), box(0)]],
+     [[-1], [0, -1], [1, 0]], [(), (), ()]),
+]
+
+
+@pytest.mark.parametrize("name, cfg, frames, ids, died", CASES, ids=[c[0] for c in CASES])
+def test_tracker_table(name, cfg, frames, ids, died):
+    tracker = Tracker(cfg)
+    for boxes, want_ids, want_died in zip(frames, ids, died):
+        upd = tracker.update(np.array(boxes, dtype=np.float32).reshape(-1, 4))
+        assert upd.track.tolist() == want_ids
+        assert upd.died == want_died
+        assert np.all(upd.key >= 0) and upd.key.dtype == np.int64
+        confirmed = upd.track >= 0
+        assert np.array_equal(upd.track[confirmed], upd.key[confirmed])
+
+
+def test_ids_are_per_instance():
+    a, b = Tracker(TrackerConfig(min_hits=1)), Tracker(TrackerConfig(min_hits=1))
+    assert a.update(np.array([box(0), box(50)])).track.tolist() == [0, 1]
+    assert b.update(np.array([box(0)])).track.tolist() == [0]
+    assert a.reset() == (0, 1)
+    assert a.update(np.array([box(0)])).track.tolist() == [2]  # counter is not reused
+
+
+def test_crossing_paths_keep_ids_with_constant_velocity():
+    tracker = Tracker(TrackerConfig(min_hits=1, iou_gate=0.1))
+    rng = np.random.default_rng(0)
+    ids_a, ids_b = set(), set()
+    for t in range(10):
+        dets = np.array([box(7.0 * t, 2.0), box(63.0 - 7.0 * t, 0.0)])
+        order = rng.permutation(2)
+        upd = tracker.update(dets[order])
+        track = np.empty(2, dtype=np.int64)
+        track[order] = upd.track
+        ids_a.add(int(track[0]))
+        ids_b.add(int(track[1]))
+    assert ids_a == {0} and ids_b == {1}
+
+
+def test_prediction_bridges_a_missed_frame_and_reports_the_previous_box():
+    wide = lambda x: box(x, w=30.0)  # noqa: E731
+    tracker = Tracker(TrackerConfig(min_hits=1, max_misses=3, iou_gate=0.3))
+    tracker.update(np.array([wide(0)]))
+    upd = tracker.update(np.array([wide(10)]))
+    assert upd.track.tolist() == [0] and upd.prev_xyxy.tolist() == [list(wide(0))]
+    tracker.update(np.zeros((0, 4)))
+    upd = tracker.update(np.array([wide(30)]))  # IoU 0.2 with the last box: matched only through the prediction
+    assert upd.track.tolist() == [0]
+    assert upd.prev_xyxy.tolist() == [list(wide(10))]
+    new = tracker.update(np.array([wide(40), wide(500)]))
+    assert new.track.tolist() == [0, 1]
+    assert new.prev_xyxy[1].tolist() == list(wide(500))  # a new track's previous box is its own
+
+
+@pytest.mark.parametrize("kwargs", [{"iou_gate": 0.0}, {"min_hits": 0}, {"max_misses": 0}, {"velocity_gain": 1.5}])
+def test_bad_config(kwargs):
+    with pytest.raises(ConfigError):
+        TrackerConfig(**kwargs)
