@@ -1,0 +1,141 @@
+"""`field-router`: a router-mode Zenoh session (the same routing core as zenohd, no plugins).
+
+    field-router --listen tcp/127.0.0.1:7447 [--config FILE.json5] [--tls-cert C --tls-key K ...]
+
+Prints one line ``field-router listening on EP [EP ...]`` (flushed) once the session is open, so
+scripts can wait for it; SIGTERM and Ctrl-C close the session and exit 0. Multicast scouting is
+off unless ``--multicast-scouting``. ``run_router(config, stop_event)`` is the reusable part.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import selectors
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from typing import Callable, Sequence
+
+from common.errors import ConfigError
+from common.zenoh_config import add_zenoh_arguments, build_config, listen_endpoints, settings_from_args
+
+log = logging.getLogger("field-router")
+READY_PREFIX = "field-router listening on "
+
+
+def run_router(config, stop_event: threading.Event, on_ready: Callable[[], None] | None = None) -> None:
+    """Open a router session with ``config``, call ``on_ready``, hold it until ``stop_event``."""
+    import zenoh
+
+    with zenoh.open(config) as session:
+        log.info("router %s up", session.zid())
+        if on_ready is not None:
+            on_ready()
+        while not stop_event.wait(0.25):
+            pass
+    log.info("router closed")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="field-router", description=__doc__.splitlines()[0])
+    add_zenoh_arguments(parser, router=True)
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING, stream=sys.stderr,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    if not args.listen and args.config is None:
+        print("field-router: expected --listen ENDPOINT or --config FILE, got neither", file=sys.stderr)
+        return 2
+    try:
+        config = build_config(settings_from_args(args, router=True))
+    except ConfigError as exc:
+        print(f"field-router: {exc}", file=sys.stderr)
+        return 2
+    endpoints = listen_endpoints(config)
+    stop = threading.Event()
+
+    def _stop(signum, _frame):
+        log.info("signal %d: stopping", signum)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+
+    def _ready():
+        print(READY_PREFIX + " ".join(endpoints), flush=True)
+
+    import zenoh
+
+    try:
+        run_router(config, stop, on_ready=_ready)
+    except zenoh.ZError as exc:  # the port is taken, a certificate is bad, ...
+        print(f"field-router: cannot open the router session: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
+    """``tcp/HOST:PORT`` with a port that was free a moment ago (for tests and the demo)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind((host, 0))
+        return f"tcp/{host}:{sock.getsockname()[1]}"
+
+
+class RouterProcess:
+    """A ``field-router`` child process; ``endpoints`` once it printed its ready line.
+
+    Use as a context manager, or call ``stop()``: SIGTERM, then SIGKILL after ``timeout_s``.
+    """
+
+    def __init__(self, listen: Sequence[str], extra_args: Sequence[str] = (), ready_timeout_s: float = 15.0):
+        argv = [sys.executable, "-m", "common.router"]
+        for ep in listen:
+            argv += ["--listen", ep]
+        self.proc = subprocess.Popen([*argv, *extra_args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                     text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        self.endpoints = self._wait_ready(ready_timeout_s)
+
+    def _wait_ready(self, timeout_s: float) -> list[str]:
+        deadline = time.monotonic() + timeout_s
+        with selectors.DefaultSelector() as sel:
+            sel.register(self.proc.stdout, selectors.EVENT_READ)
+            while time.monotonic() < deadline:
+                if not sel.select(timeout=max(0.0, deadline - time.monotonic())):
+                    continue
+                line = self.proc.stdout.readline()
+                if line.startswith(READY_PREFIX):
+                    return line[len(READY_PREFIX):].split()
+                if not line:  # EOF: the router exited
+                    break
+        err = self.stop()
+        raise RuntimeError(f"expected field-router to print its ready line within {timeout_s} s, got rc={err[0]}: {err[1][-2000:]}")
+
+    def stop(self, timeout_s: float = 10.0) -> tuple[int | None, str]:
+        """Terminate (SIGTERM, SIGKILL after ``timeout_s``); ``(returncode, stderr)``."""
+        if self.proc.poll() is None:
+            self.proc.terminate()
+        try:
+            _out, err = self.proc.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            _out, err = self.proc.communicate()
+        return self.proc.returncode, err or ""
+
+    def __enter__(self) -> "RouterProcess":
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        self.stop()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
