@@ -1,0 +1,320 @@
+"""Pure metrics of drone_agent.training.evaluate: hand-made cases and the pycocotools cross-check."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+
+import numpy as np
+import pytest
+
+from common.actions import PRIMARY, SECONDARY
+from common.errors import ConfigError
+from drone_agent.training.evaluate import (
+    RECALL_THRESHOLDS,
+    GroundTruth,
+    Predictions,
+    action_ap,
+    average_precision,
+    detection_ap,
+    mean_ap,
+    score,
+    timing_stats,
+    track_counts,
+)
+
+BOX = [0.0, 0.0, 10.0, 10.0]
+
+
+def ap(gt, dt, scores, gt_img=None, dt_img=None, **kw):
+    gt = np.asarray(gt, float).reshape(-1, 4)
+    dt = np.asarray(dt, float).reshape(-1, 4)
+    gt_img = np.zeros(len(gt), int) if gt_img is None else gt_img
+    dt_img = np.zeros(len(dt), int) if dt_img is None else dt_img
+    return average_precision(gt_img, gt, dt_img, dt, scores, **kw).ap
+
+
+def shifted(dx: float) -> list[float]:
+    return [dx, 0.0, 10.0 + dx, 10.0]
+
+
+# --------------------------------------------------------------------------- hand-made AP
+
+# IoU of BOX and shifted(dx) = (10 - dx) / (10 + dx): 0.5 at dx = 10/3.
+# one FP above the TP: precision 0 then 1/2, envelope 1/2 everywhere -> 0.5.
+# one miss of 4: recall 3/4 at precision 1: thresholds 0, 0.01, ..., 0.75 -> 76 of 101.
+HAND_CASES = [
+    ("empty gt and predictions", [], [], [], None),
+    ("empty gt, one prediction", [], [BOX], [0.9], None),
+    ("empty predictions", [BOX], [], [], 0.0),
+    ("perfect", [BOX, [20, 20, 30, 40]], [[20, 20, 30, 40], BOX], [0.3, 0.8], 1.0),
+    ("one miss of four", [[0, 0, 10, 10], [20, 0, 30, 10], [40, 0, 50, 10], [60, 0, 70, 10]],
+     [[0, 0, 10, 10], [20, 0, 30, 10], [40, 0, 50, 10]], [0.9, 0.8, 0.7], 76 / 101),
+    ("false positive above the true one", [BOX], [[50, 50, 60, 60], BOX], [0.9, 0.8], 0.5),
+    ("false positive below the true one", [BOX], [[50, 50, 60, 60], BOX], [0.1, 0.8], 1.0),
+    ("shift just under IoU 0.5", [BOX], [shifted(3.3)], [0.9], 1.0),
+    ("shift just over IoU 0.5", [BOX], [shifted(3.4)], [0.9], 0.0),
+    ("IoU exactly 0.5 matches", [[0, 0, 10, 10]], [[0, 0, 10, 5]], [0.9], 1.0),
+    ("duplicate detection is a false positive", [BOX], [BOX, BOX], [0.9, 0.8], 1.0),
+    ("duplicate above: tp then fp", [BOX, [20, 0, 30, 10]], [BOX, BOX, [20, 0, 30, 10]], [0.9, 0.8, 0.7],
+     # tp, fp, tp: recall .5 @ 1, recall 1 @ 2/3 -> 51 points at 1, 50 at 2/3
+     (51 + 50 * 2 / 3) / 101),
+]
+
+
+@pytest.mark.parametrize("name,gt,dt,scores,expected", HAND_CASES, ids=[c[0] for c in HAND_CASES])
+def test_hand_made_ap(name, gt, dt, scores, expected):
+    got = ap(gt, dt, scores)
+    if expected is None:
+        assert got is None
+    else:
+        assert got == pytest.approx(expected, abs=1e-12)
+
+
+def test_recall_thresholds_are_cocos():
+    assert len(RECALL_THRESHOLDS) == 101 and RECALL_THRESHOLDS[75] == 0.75 and RECALL_THRESHOLDS[-1] == 1.0
+
+
+def test_matches_are_per_image():
+    # the same box in another image is not a match
+    assert ap([BOX], [BOX], [0.9], gt_img=np.array([0]), dt_img=np.array([1])) == 0.0
+    assert ap([BOX, BOX], [BOX, BOX], [0.9, 0.8], gt_img=np.array([0, 1]), dt_img=np.array([1, 0])) == pytest.approx(1.0)
+
+
+def test_max_dets_per_image():
+    # 3 detections, the true one scored lowest: dropped with max_dets=2
+    dt = [[50, 50, 60, 60], [70, 70, 80, 80], BOX]
+    assert ap([BOX], dt, [0.9, 0.8, 0.7], max_dets=2) == 0.0
+    assert ap([BOX], dt, [0.9, 0.8, 0.7], max_dets=3) == pytest.approx(1 / 3)
+
+
+def test_crowd_region_absorbs_detections():
+    # two small detections inside a crowd region: ignored, not false positives
+    region = [0, 0, 100, 100]
+    assert ap([BOX, region], [BOX, [40, 40, 50, 50], [60, 60, 70, 70]], [0.5, 0.9, 0.8], gt_crowd=[False, True]) == pytest.approx(1.0)
+    assert ap([BOX], [BOX, [40, 40, 50, 50]], [0.5, 0.9]) == 0.5
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        dict(dt=[[0, 0, np.nan, 1]], scores=[0.5]),
+        dict(dt=[[5, 0, 1, 1]], scores=[0.5]),
+        dict(dt=[BOX], scores=[np.inf]),
+        dict(dt=[BOX], scores=[0.5, 0.4]),
+    ],
+)
+def test_bad_input_is_a_named_error(bad):
+    with pytest.raises(ConfigError):
+        ap([BOX], bad["dt"], bad["scores"])
+
+
+# --------------------------------------------------------------------------- height bands
+
+
+def test_height_bands():
+    # heights 10 (small), 20 (medium), 40 (large); detections: a small FP (.95), the small TP (.9),
+    # an unmatched FP of height 20 (.8), the large TP (.7).
+    gt = GroundTruth.build([0], [0, 0, 0], [[0, 0, 5, 10], [20, 0, 30, 20], [40, 0, 60, 40]])
+    xyxy = np.array([[100, 100, 105, 110], [0, 0, 5, 10], [100, 0, 110, 20], [40, 0, 60, 40]], float)
+    pred = Predictions(np.zeros(4, int), xyxy, np.array([0.95, 0.9, 0.8, 0.7]), np.full(4, -1), None, None)
+    res = detection_ap(gt, pred)
+    # all: fp tp fp tp over 3 gt -> envelope 1/2 up to recall 2/3 (67 thresholds)
+    assert res["all"].ap == pytest.approx(0.5 * 67 / 101, abs=1e-12)
+    # small: the medium-height FP and the large TP are ignored -> fp, tp
+    assert res["small"].ap == pytest.approx(0.5, abs=1e-12)
+    # medium: the height-20 FP counts, both TPs match ignored gt, the small FP is outside
+    assert res["medium"].ap == 0.0 and res["medium"].fp == 1 and res["medium"].tp == 0
+    # large: only the large TP counts
+    assert res["large"].ap == pytest.approx(1.0) and (res["large"].tp, res["large"].fp) == (1, 0)
+    assert [res[b].n_gt for b in ("all", "small", "medium", "large")] == [3, 1, 1, 1]
+
+
+def test_band_edges_are_half_open():
+    # a person exactly 16 px tall is "medium", not "small"
+    gt = GroundTruth.build([0], [0], [[0, 0, 8, 16]])
+    pred = Predictions(np.zeros(1, int), np.array([[0, 0, 8, 16.0]]), np.array([0.9]), np.full(1, -1), None, None)
+    res = detection_ap(gt, pred)
+    assert res["small"].ap is None and res["medium"].ap == pytest.approx(1.0) and res["large"].ap is None
+
+
+# --------------------------------------------------------------------------- action AP
+
+
+def _probs(k: int, **by_index: float) -> np.ndarray:
+    p = np.zeros(k)
+    for i, v in by_index.items():
+        p[int(i[1:])] = v
+    return p
+
+
+def test_action_ap_hand_made():
+    walking, sitting = PRIMARY.index("Walking"), PRIMARY.index("Sitting")
+    carrying = SECONDARY.index("Carrying")
+    none = len(SECONDARY)
+    # A walks and carries in image 0, B sits (no secondary) in image 1; boxes found perfectly.
+    gt = GroundTruth.build([0, 1], [0, 1], [BOX, BOX], primary=[walking, sitting], secondary=[carrying, none])
+    primary_p = np.array([_probs(5, **{f"c{walking}": 0.8, f"c{sitting}": 0.2}),
+                          _probs(5, **{f"c{walking}": 0.9, f"c{sitting}": 0.1})])
+    secondary_p = np.array([_probs(8, **{f"c{carrying}": 0.7, f"c{none}": 0.3}),
+                            _probs(8, **{f"c{carrying}": 0.3, f"c{none}": 0.7})])
+    pred = Predictions(np.array([0, 1]), np.array([BOX, BOX], float), np.array([1.0, 1.0]), np.full(2, -1), primary_p, secondary_p)
+    primary, secondary = action_ap(gt, pred)
+    # walking: B (.9, not walking) above A (.8) -> fp, tp -> 0.5; sitting: A (.2) fp above B (.1) -> 0.5
+    assert primary["Walking"].ap == pytest.approx(0.5) and primary["Sitting"].ap == pytest.approx(0.5)
+    assert primary["Standing"].ap is None and primary["Running"].ap is None and primary["Lying"].ap is None
+    assert secondary["Carrying"].ap == pytest.approx(1.0)
+    assert all(secondary[c].ap is None for c in SECONDARY if c != "Carrying")
+    assert mean_ap(primary) == pytest.approx(0.5) and mean_ap(secondary) == pytest.approx(1.0)
+    # the detection confidence multiplies the action probability: A at conf 1, B at conf .5 -> walking 1.0
+    pred2 = Predictions(pred.image, pred.xyxy, np.array([1.0, 0.5]), pred.track, primary_p, secondary_p)
+    assert action_ap(gt, pred2)[0]["Walking"].ap == pytest.approx(1.0)
+
+    res = score(gt, pred)
+    assert res["primary_map"] == pytest.approx(0.5) and res["secondary_map"] == pytest.approx(1.0)
+    assert res["primary_ap"]["Running"] is None and "none" not in res["secondary_ap"]
+    no_head = score(gt, Predictions(pred.image, pred.xyxy, pred.conf, pred.track, None, None))
+    assert no_head["primary_map"] is None and no_head["secondary_map"] is None and no_head["det_ap50"] == pytest.approx(1.0)
+
+
+def test_score_on_empty_everything():
+    gt = GroundTruth.build([], [], np.zeros((0, 4)))
+    res = score(gt, Predictions.from_detections([]))
+    assert res["det_ap50"] is None and res["primary_map"] is None and res["id_switches_per_100"] is None
+
+
+# --------------------------------------------------------------------------- identity switches
+
+
+def _box(x: float) -> list[float]:
+    return [x, 0.0, x + 10.0, 20.0]
+
+
+def test_identity_switches_hand_made():
+    # (video, [(gt track, x)], [(pred track, x)]) per frame; GT 1 at x=0, GT 2 at x=50
+    frames = [
+        (0, [(1, 0), (2, 50)], [(10, 0), (20, 50)]),
+        (0, [(1, 0), (2, 50)], [(10, 0), (20, 50), (-1, 100)]),   # untracked prediction ignored
+        (0, [(1, 0), (2, 50)], [(11, 0), (20, 50)]),              # GT 1 -> 11: switch
+        (0, [(1, 0), (2, 50)], [(20, 50)]),                       # GT 1 missed
+        (0, [(1, 0), (2, 50)], [(11, 0), (20, 50)]),              # back to 11 after the gap: no switch
+        (0, [(1, 0), (2, 50)], [(20, 0), (11, 50)]),              # swap: two switches
+        (0, [(1, 0)], [(20, 2), (30, 0)]),                        # 30 overlaps more, 20 still valid: kept
+        (1, [(1, 0)], [(99, 0)]),                                 # new video: no switch
+        (1, [], [(99, 0)]),                                       # a false positive
+    ]
+    image_video, g_img, g_xyxy, g_trk, p_img, p_xyxy, p_trk = [], [], [], [], [], [], []
+    for i, (v, gts, preds) in enumerate(frames):
+        image_video.append(v)
+        for t, x in gts:
+            g_img.append(i), g_xyxy.append(_box(x)), g_trk.append(t)
+        for t, x in preds:
+            p_img.append(i), p_xyxy.append(_box(x)), p_trk.append(t)
+    gt = GroundTruth.build(image_video, g_img, g_xyxy, g_trk)
+    n = len(p_img)
+    pred = Predictions(np.array(p_img), np.array(p_xyxy, float), np.ones(n), np.array(p_trk), None, None)
+    c = track_counts(gt, pred)
+    assert (c.frames, c.gt_boxes, c.id_switches) == (9, 14, 3)
+    assert c.matches == 13 and c.misses == 1 and c.false_positives == 2
+    assert c.id_switches_per_100 == pytest.approx(100 * 3 / 9)
+    untracked = Predictions(pred.image, pred.xyxy, pred.conf, np.full(n, -1), None, None)
+    assert track_counts(gt, untracked) is None
+
+
+# --------------------------------------------------------------------------- timing
+
+
+@pytest.mark.parametrize("n,ok", [(0, False), (29, False), (30, True)])
+def test_timing_needs_30_frames(n, ok):
+    ms = [10.0 + (i % 2) for i in range(n)]
+    if not ok:
+        with pytest.raises(ConfigError, match="30 timed frames"):
+            timing_stats(ms)
+        return
+    t = timing_stats(ms)
+    assert t["ms_mean"] == pytest.approx(10.5) and t["ms_median"] == pytest.approx(10.5)
+    assert t["ms_2sigma"] == pytest.approx(2 * np.std(ms, ddof=1))
+
+
+# --------------------------------------------------------------------------- pycocotools
+
+
+def _random_case(seed: int, grid: bool):
+    """Images (some empty), jittered detections of the ground truth plus false positives."""
+    rng = np.random.default_rng(seed)
+    n_img = 25
+    gt_img, gt_xywh, dt_img, dt_xywh = [], [], [], []
+    for i in range(n_img):
+        n_gt = 0 if i % 7 == 3 else int(rng.integers(0, 7))
+        for _ in range(n_gt):
+            xywh = [rng.uniform(0, 200), rng.uniform(0, 200), rng.uniform(3, 40), rng.uniform(3, 60)]
+            gt_img.append(i), gt_xywh.append(xywh)
+            for _ in range(int(rng.integers(0, 3))):  # 0, 1 or 2 detections near it
+                j = np.asarray(xywh) + rng.normal(0, 2.5, 4) * [1, 1, 0.5, 0.5]
+                dt_img.append(i), dt_xywh.append([j[0], j[1], max(j[2], 1), max(j[3], 1)])
+        if i % 7 != 5:
+            for _ in range(int(rng.integers(0, 4))):
+                dt_img.append(i), dt_xywh.append([rng.uniform(0, 200), rng.uniform(0, 200), rng.uniform(3, 40), rng.uniform(3, 60)])
+    gt_xywh = np.asarray(gt_xywh, float).reshape(-1, 4)
+    dt_xywh = np.asarray(dt_xywh, float).reshape(-1, 4)
+    scores = rng.random(len(dt_xywh))
+    if grid:  # exact arithmetic, ties in IoU and score
+        gt_xywh, dt_xywh, scores = np.round(gt_xywh * 2) / 2, np.round(dt_xywh * 2) / 2, np.round(scores * 8) / 8
+    crowd = rng.random(len(gt_xywh)) < 0.1
+    return n_img, np.asarray(gt_img, int), gt_xywh, np.asarray(dt_img, int), dt_xywh, scores, crowd
+
+
+def _coco_ap(n_img, gt_img, gt_xywh, dt_img, dt_xywh, scores, crowd, band=None, max_dets=100):
+    from pycocotools.coco import COCO
+    from pycocotools.cocoeval import COCOeval
+
+    if len(dt_xywh) == 0:
+        return None
+    anns = [
+        {"id": k + 1, "image_id": int(i) + 1, "category_id": 1, "bbox": [float(v) for v in b],
+         "area": float(b[3]), "iscrowd": int(c)}
+        for k, (i, b, c) in enumerate(zip(gt_img, gt_xywh, crowd))
+    ]
+    with contextlib.redirect_stdout(io.StringIO()):
+        coco_gt = COCO()
+        coco_gt.dataset = {"images": [{"id": i + 1} for i in range(n_img)], "annotations": anns,
+                           "categories": [{"id": 1, "name": "person"}]}
+        coco_gt.createIndex()
+        coco_dt = coco_gt.loadRes([
+            {"image_id": int(i) + 1, "category_id": 1, "bbox": [float(v) for v in b], "score": float(s)}
+            for i, b, s in zip(dt_img, dt_xywh, scores)
+        ])
+        for a in coco_dt.dataset["annotations"]:
+            a["area"] = a["bbox"][3]  # "area" = height: COCO's area ranges become height bands
+        ev = COCOeval(coco_gt, coco_dt, "bbox")
+        ev.params.maxDets = [max_dets]
+        # COCO's ranges are closed; ours are [lo, hi)
+        ev.params.areaRng = [[0, 1e10] if band is None else [band[0], np.nextafter(min(band[1], 1e10), -np.inf)]]
+        ev.params.areaRngLbl = ["x"]
+        ev.evaluate()
+        ev.accumulate()
+    p = ev.eval["precision"][0, :, 0, 0, 0]
+    return None if (p < 0).all() else float(p.mean())
+
+
+@pytest.mark.parametrize("seed", range(8))
+@pytest.mark.parametrize("grid", [False, True])
+@pytest.mark.parametrize("band", [None, (0.0, 16.0), (16.0, 32.0), (32.0, np.inf)])
+def test_matches_pycocotools(seed, grid, band):
+    n_img, gt_img, gt_xywh, dt_img, dt_xywh, scores, crowd = _random_case(seed, grid)
+    to_xyxy = lambda b: np.c_[b[:, :2], b[:, :2] + b[:, 2:]]  # noqa: E731
+    expected = _coco_ap(n_img, gt_img, gt_xywh, dt_img, dt_xywh, scores, crowd, band)
+    got = average_precision(gt_img, to_xyxy(gt_xywh), dt_img, to_xyxy(dt_xywh), scores, gt_crowd=crowd, height_band_px=band).ap
+    if expected is None:
+        assert got is None
+    else:
+        assert got == pytest.approx(expected, abs=1e-6)
+
+
+@pytest.mark.parametrize("max_dets", [1, 3])
+def test_max_dets_matches_pycocotools(max_dets):
+    n_img, gt_img, gt_xywh, dt_img, dt_xywh, scores, crowd = _random_case(11, False)
+    to_xyxy = lambda b: np.c_[b[:, :2], b[:, :2] + b[:, 2:]]  # noqa: E731
+    expected = _coco_ap(n_img, gt_img, gt_xywh, dt_img, dt_xywh, scores, crowd, max_dets=max_dets)
+    got = average_precision(gt_img, to_xyxy(gt_xywh), dt_img, to_xyxy(dt_xywh), scores, gt_crowd=crowd, max_dets=max_dets).ap
+    assert got == pytest.approx(expected, abs=1e-6)
