@@ -1,0 +1,105 @@
+"""Configuration of the on-board agent (``drone-agent run``): one frozen dataclass, validated."""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+
+from common.errors import ConfigError, KeyExprError
+from common.geo import CameraPose
+from common.keys import validate_uav_id
+from common.zenoh_config import ZenohSettings, settings_json5
+
+_FACTORY_RE = re.compile(r"[A-Za-z_][\w.]*:[A-Za-z_]\w*")
+
+
+@dataclass(frozen=True, slots=True)
+class AgentConfig:
+    uav_id: str
+    source: str  # camera index, stream URL, video file, image folder or synthetic:SEED
+    zenoh: ZenohSettings  # the session: mode, connect endpoints of the router, TLS, lease
+    weights: str | None = None  # None: the shipped default weights
+    threads: int = 2  # perception threads
+    max_rate_hz: float = 10.0  # reports per second at most (the bandwidth budget)
+    # Fallback pose (and camera mount): used when no MAVLink pose with a GPS fix exists and the
+    # source carries no pose of its own. Position all-or-none.
+    lat_deg: float | None = None
+    lon_deg: float | None = None
+    alt_agl_m: float | None = None
+    heading_deg: float = 0.0  # optical axis azimuth, clockwise from north
+    pitch_deg: float = 90.0  # camera depression below the horizon (90 = nadir)
+    hfov_deg: float = 70.0
+    mavlink: str | None = None  # pymavlink connection string, e.g. /dev/ttyACM0 or udpin:127.0.0.1:14550
+    baud: int = 57600
+    status_period_s: float = 1.0
+    duration_s: float | None = None  # None: run until stopped
+    loop: bool = False  # video files and folders start over at their end
+    source_fps: float | None = None  # pace files / folders / synthetic at this rate (None: their own)
+    scene_epoch_s: float | None = None  # synthetic: wall time of the scene's t = 0 (None: start)
+    perception_factory: str | None = None  # test hook "module:name", called like Perception.load
+
+    def __post_init__(self) -> None:
+        try:
+            validate_uav_id(self.uav_id)
+        except KeyExprError as exc:
+            raise ConfigError(f"uav id: {exc}") from None
+        if not isinstance(self.source, str) or not self.source:
+            raise ConfigError(f"expected a source, got {self.source!r}")
+        if not isinstance(self.zenoh, ZenohSettings) or self.zenoh.mode == "router":
+            raise ConfigError(f"expected client or peer ZenohSettings, got {self.zenoh!r}")
+        settings_json5(self.zenoh)  # ConfigError: no connect endpoint for a client, bad endpoint, missing file
+        _positive("threads", self.threads, integer=True)
+        _positive("max_rate_hz", self.max_rate_hz)
+        _positive("status_period_s", self.status_period_s)
+        _positive("baud", self.baud, integer=True)
+        for name in ("duration_s", "source_fps"):
+            if getattr(self, name) is not None:
+                _positive(name, getattr(self, name))
+        position = (self.lat_deg, self.lon_deg, self.alt_agl_m)
+        if any(v is None for v in position) and any(v is not None for v in position):
+            raise ConfigError(f"expected lat, lon and alt-agl all given or all omitted, got {position}")
+        if self.lat_deg is not None:
+            _in_range("lat_deg", self.lat_deg, -90.0, 90.0)
+            _in_range("lon_deg", self.lon_deg, -180.0, 180.0)
+            _positive("alt_agl_m", self.alt_agl_m)
+        _in_range("heading_deg", self.heading_deg, -360.0, 360.0)
+        if not 0.0 < _finite("pitch_deg", self.pitch_deg) <= 90.0:
+            raise ConfigError(f"expected pitch_deg in (0, 90] (below the horizon), got {self.pitch_deg}")
+        if not 0.0 < _finite("hfov_deg", self.hfov_deg) < 180.0:
+            raise ConfigError(f"expected hfov_deg in (0, 180), got {self.hfov_deg}")
+        if self.perception_factory is not None and not _FACTORY_RE.fullmatch(self.perception_factory):
+            raise ConfigError(f"expected a perception factory as module:name, got {self.perception_factory!r}")
+
+    @property
+    def connect(self) -> tuple[str, ...]:
+        return self.zenoh.connect
+
+    @property
+    def has_static_position(self) -> bool:
+        return self.lat_deg is not None
+
+    def static_camera_pose(self, frame_wh: tuple[int, int]) -> CameraPose | None:
+        """The fallback camera pose (at the local origin = the given lat/lon), None if no position."""
+        if not self.has_static_position:
+            return None
+        return CameraPose(0.0, 0.0, float(self.alt_agl_m), self.heading_deg % 360.0, self.pitch_deg, self.hfov_deg,
+                          int(frame_wh[0]), int(frame_wh[1]))
+
+
+def _finite(name: str, value: object) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ConfigError(f"expected {name} as a finite number, got {value!r}")
+    return float(value)
+
+
+def _positive(name: str, value: object, integer: bool = False) -> None:
+    if integer and (isinstance(value, bool) or not isinstance(value, int)):
+        raise ConfigError(f"expected {name} as an int, got {value!r}")
+    if _finite(name, value) <= 0:
+        raise ConfigError(f"expected {name} > 0, got {value!r}")
+
+
+def _in_range(name: str, value: object, lo: float, hi: float) -> None:
+    if not lo <= _finite(name, value) <= hi:
+        raise ConfigError(f"expected {name} in [{lo}, {hi}], got {value!r}")

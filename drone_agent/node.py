@@ -1,0 +1,233 @@
+"""The agent's Zenoh side: the only module of drone_agent that opens a Zenoh session.
+
+A client session (or a peer where no router exists; multicast scouting off, via common/zenoh_config.py) that
+- puts encoded reports on ``fleet/<uav>/report`` and statuses on ``fleet/<uav>/status``,
+- holds the liveliness token ``fleet/<uav>/alive`` (the ground station learns of a lost drone
+  from its DELETE),
+- answers queries on ``fleet/<uav>/latest`` with the latest encoded report.
+
+A Zenoh client cannot open a session without a router, so the session opens in the node's
+thread, retrying until a router answers; the agent's loop never waits for it. While no router is
+connected (not yet, or lost), puts are skipped and counted (``dropped_offline``); an open client
+retries its connect endpoints by itself (``CONNECT_RETRY_JSON5``) and, once a router is back,
+re-declares its token and queryable there. Queries are handed by Zenoh to a FIFO channel and
+answered by one small thread of this module (no work in Zenoh callbacks).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass, replace
+
+import zenoh
+
+from common import keys
+from common.errors import ConfigError
+from common.zenoh_config import ZenohSettings, build_config
+
+log = logging.getLogger(__name__)
+
+OPEN_ATTEMPT_MS = 1000  # one zenoh.open attempt; the agent retries until the router is up or it stops
+# How often a client retries its router after a failed connect or a lost link (zenoh 1.x).
+CONNECT_RETRY_JSON5 = "{period_init_ms: 100, period_max_ms: 1000, period_increase_factor: 1.5}"
+
+
+@dataclass(frozen=True, slots=True)
+class LinkCounters:
+    link_ok: bool
+    reports_sent: int
+    statuses_sent: int
+    dropped_offline: int  # puts skipped because no router was connected
+    queries_answered: int
+    reconnects: int  # times the link came back after being lost
+    open_attempts: int  # zenoh.open attempts before the session opened
+
+
+class AgentNode:
+    """One UAV's Zenoh presence. ``open()`` returns at once: the session opens in the node's
+    thread as soon as a router answers (until then every put is dropped and counted), then the
+    same thread answers latest-report queries. ``close()`` or a ``with`` block ends it."""
+
+    def __init__(self, uav_id: str, settings: ZenohSettings):
+        """``settings``: a client (or peer) session's ZenohSettings, e.g. from the zenoh flags of
+        common/zenoh_config.py; the connect timeout is set here (one open attempt)."""
+        self.uav_id = keys.validate_uav_id(uav_id)
+        if settings.mode == "router":
+            raise ConfigError(f"expected a client or peer session for an agent, got mode {settings.mode!r}")
+        self._settings = replace(settings, connect_timeout_ms=OPEN_ATTEMPT_MS)
+        self._config = None
+        self._session = None
+        self._report_pub = None
+        self._status_pub = None
+        self._token = None
+        self._queryable = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._opened = threading.Event()
+        self._lock = threading.Lock()
+        self._latest: bytes | None = None
+        self._link_ok = False
+        self._ever_linked = False
+        self._reports_sent = 0
+        self._statuses_sent = 0
+        self._dropped_offline = 0
+        self._queries_answered = 0
+        self._reconnects = 0
+        self._open_attempts = 0
+
+    def open(self) -> "AgentNode":
+        """Start connecting (ConfigError at once if the settings are invalid)."""
+        if self._thread is not None:
+            raise RuntimeError("AgentNode.open called twice")
+        config = build_config(self._settings)
+        config.insert_json5("connect/retry", CONNECT_RETRY_JSON5)
+        self._config = config
+        self._thread = threading.Thread(target=self._run, name=f"zenoh {self.uav_id}", daemon=True)
+        self._thread.start()
+        return self
+
+    def wait_open(self, timeout_s: float) -> bool:
+        """Wait until the session is open (a router answered once); False on timeout."""
+        return self._opened.wait(timeout_s)
+
+    def _open_session(self):
+        while not self._stop.is_set():
+            with self._lock:
+                self._open_attempts += 1
+                attempt = self._open_attempts
+            try:
+                return zenoh.open(self._config)
+            except zenoh.ZError as exc:
+                if attempt == 1 or attempt % 30 == 0:
+                    log.warning("no router at %s yet (attempt %d): %s", list(self._settings.connect), attempt, exc)
+                self._stop.wait(0.1)
+        return None
+
+    def _declare(self, s) -> None:
+        self._report_pub = s.declare_publisher(keys.report_key(self.uav_id), congestion_control=zenoh.CongestionControl.DROP)
+        self._status_pub = s.declare_publisher(keys.status_key(self.uav_id), congestion_control=zenoh.CongestionControl.DROP)
+        self._token = s.liveliness().declare_token(keys.alive_key(self.uav_id))
+        self._queryable = s.declare_queryable(keys.latest_key(self.uav_id))  # default handler: a FIFO channel
+
+    def _run(self) -> None:
+        session = self._open_session()
+        if session is None:
+            return
+        with self._lock:
+            if self._stop.is_set():  # closed while the session was opening
+                session.close()
+                return
+            self._session = session
+            self._declare(session)
+        self._opened.set()
+        self.link_ok()
+        log.info("zenoh client %s open, connect %s", session.zid(), list(self._settings.connect))
+        self._serve_queries()
+
+    def link_ok(self) -> bool:
+        """Whether a router is connected now (refreshes the cached state; ~50 us)."""
+        with self._lock:
+            session = self._session
+        try:
+            ok = session is not None and bool(session.info.routers_zid() or session.info.peers_zid())
+        except zenoh.ZError:  # closed meanwhile
+            ok = False
+        with self._lock:
+            if ok and not self._link_ok:
+                if self._ever_linked:
+                    self._reconnects += 1
+                    log.info("router link back (reconnect %d)", self._reconnects)
+                self._ever_linked = True
+            elif not ok and self._link_ok:
+                log.warning("router link lost; reports are dropped until it is back")
+            self._link_ok = ok
+        return ok
+
+    def _put(self, which: str, payload: bytes) -> bool:
+        if self.link_ok():
+            with self._lock:
+                pub = getattr(self, which)
+            if pub is not None:
+                try:
+                    pub.put(payload)
+                    return True
+                except zenoh.ZError as exc:
+                    log.debug("put failed: %s", exc)
+        return False
+
+    def put_report(self, payload: bytes) -> bool:
+        """Put an encoded report; False (and counted) when no router is connected."""
+        sent = self._put("_report_pub", payload)
+        with self._lock:
+            if sent:
+                self._reports_sent += 1
+            else:
+                self._dropped_offline += 1
+        return sent
+
+    def put_status(self, payload: bytes) -> bool:
+        """Put an encoded status; False when no router is connected."""
+        sent = self._put("_status_pub", payload)
+        if sent:
+            with self._lock:
+                self._statuses_sent += 1
+        return sent
+
+    def set_latest(self, payload: bytes) -> None:
+        """The encoded report the latest-report queryable answers with."""
+        with self._lock:
+            self._latest = payload
+
+    def counters(self) -> LinkCounters:
+        with self._lock:
+            return LinkCounters(self._link_ok, self._reports_sent, self._statuses_sent, self._dropped_offline,
+                                self._queries_answered, self._reconnects, self._open_attempts)
+
+    def _serve_queries(self) -> None:
+        key = keys.latest_key(self.uav_id)
+        try:
+            for query in self._queryable:  # ends when the queryable is undeclared
+                with self._lock:
+                    latest = self._latest
+                try:
+                    if latest is None:
+                        query.reply_err(f"expected a report of {self.uav_id}, got none yet")
+                    else:
+                        query.reply(key, latest)
+                        with self._lock:
+                            self._queries_answered += 1
+                except zenoh.ZError as exc:
+                    log.warning("cannot answer a latest-report query: %s", exc)
+                finally:
+                    query.drop()
+        except zenoh.ZError as exc:
+            log.debug("latest-report queryable closed: %s", exc)
+
+    def close(self) -> None:
+        """Undeclare everything and close the session (idempotent)."""
+        self._stop.set()
+        with self._lock:
+            session, self._session = self._session, None
+            handles = [self._token, self._queryable, self._report_pub, self._status_pub]
+            self._token = self._queryable = self._report_pub = self._status_pub = None
+            self._link_ok = False
+        for obj in handles:
+            if obj is not None:
+                try:
+                    obj.undeclare()
+                except zenoh.ZError as exc:
+                    log.debug("undeclare: %s", exc)
+        if self._thread is not None:
+            self._thread.join(OPEN_ATTEMPT_MS / 1000.0 + 2.0)
+            if self._thread.is_alive():
+                log.warning("zenoh thread of %s did not stop", self.uav_id)
+            self._thread = None
+        if session is not None:
+            session.close()
+
+    def __enter__(self) -> "AgentNode":
+        return self.open()
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,350 @@
+"""`drone-agent run`: the on-board agent.
+
+    drone-agent run --uav-id ID --source SRC --connect ENDPOINT [--weights W] [--max-rate HZ]
+                    [--lat DEG --lon DEG --alt-agl M] [--heading DEG --pitch DEG --hfov DEG]
+                    [--mavlink CONN --baud B] [--duration S] [--perception-factory MODULE:NAME]
+
+Perception runs on the newest frame of the source; each frame that the rate limit lets through
+becomes one Report (common/report.py) on ``fleet/<uav>/report``, with every person's ground
+position (box bottom-centre through common.geo.geolocate_pixels) when a pose is known. The pose,
+in order of preference: MAVLink (``Telemetry.pose_at`` the frame's capture stamp, with a GPS
+fix), the synthetic scene's own camera pose, the static ``--lat/--lon/--alt-agl`` pose. A Status
+goes out every ``--status-period`` seconds (and one summary line to the log). SIGTERM / Ctrl-C
+stop it cleanly (exit 0); ``--duration`` bounds the run.
+
+Exit codes: 0 done, 1 runtime failure, 2 bad configuration, 3 weights missing or invalid.
+
+``--perception-factory MODULE:NAME`` is a test hook: it imports NAME from MODULE (e.g.
+``tests.doubles:FakePerception``, importable from the repository root) and calls it like
+``Perception.load(weights, threads=...)`` instead of loading the real model.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import math
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from common.errors import ConfigError, FleetError, GeoError, SourceError, TelemetryError, WeightsError
+from common.geo import CameraMount, CameraPose, camera_pose_from_vehicle, en_to_latlon, feet_pixels, geolocate_pixels
+from common.report import MAX_TRACK, PersonReport, Report, Status, clip_xyxy, encode_report, encode_status
+from common.zenoh_config import add_zenoh_arguments, settings_from_args
+from drone_agent.config import AgentConfig
+from drone_agent.perception.types import Detections
+from drone_agent.sources import Frame, FrameSource, make_reader
+
+log = logging.getLogger("drone-agent")
+
+NO_TRACK = MAX_TRACK  # wire track id of a person the tracker has not confirmed (Detections.track -1)
+MAX_REPORT_PEOPLE = 64  # the most confident ones; ~25 bytes each on the wire
+FRAME_WAIT_S = 0.2  # the loop wakes at least this often (status, stop, duration)
+
+
+# --------------------------------------------------------------------------- pure parts
+
+
+@dataclass(frozen=True, slots=True)
+class PoseFix:
+    """Where the camera was at a frame's capture: its pose in the local ENU frame of an origin,
+    and the drone's own position for the report."""
+
+    camera: CameraPose
+    origin_lat_deg: float
+    origin_lon_deg: float
+    lat_deg: float
+    lon_deg: float
+    alt_m: float  # above the ground
+    heading_deg: float
+    source: str  # "mavlink" | "scene" | "static"
+
+
+def resolve_pose(frame: Frame, config: AgentConfig, mount: CameraMount, telemetry=None) -> PoseFix | None:
+    """The best pose of a frame: MAVLink with a GPS fix, then the scene's, then the static one."""
+    w, h = frame.frame_wh
+    if telemetry is not None:
+        vehicle = telemetry.pose_at(frame.stamp_s)
+        if vehicle is not None and vehicle.gps_fix:
+            camera = camera_pose_from_vehicle(vehicle, mount, w, h)
+            return PoseFix(camera, vehicle.lat_deg, vehicle.lon_deg, vehicle.lat_deg, vehicle.lon_deg,
+                           vehicle.alt_agl_m, vehicle.yaw_deg % 360.0, "mavlink")
+    if frame.pose is not None:
+        g = frame.pose
+        lat, lon = en_to_latlon(g.origin_lat_deg, g.origin_lon_deg, np.array([[g.camera.east_m, g.camera.north_m]]))
+        return PoseFix(g.camera, g.origin_lat_deg, g.origin_lon_deg, float(lat[0]), float(lon[0]),
+                       g.camera.alt_m, g.camera.heading_deg % 360.0, "scene")
+    camera = config.static_camera_pose((w, h))
+    if camera is not None:
+        return PoseFix(camera, config.lat_deg, config.lon_deg, config.lat_deg, config.lon_deg,
+                       camera.alt_m, camera.heading_deg, "static")
+    return None
+
+
+def _finite_or_none(value: float) -> float | None:
+    return float(value) if math.isfinite(value) else None
+
+
+def build_report(uav: str, seq: int, stamp_s: float, frame_wh: tuple[int, int], dets: Detections,
+                 fix: PoseFix | None, max_people: int = MAX_REPORT_PEOPLE) -> Report:
+    """A Report of one frame's detections (the most confident ``max_people``), each person
+    located on the ground by the bottom-centre of its box when ``fix`` is given."""
+    order = np.argsort(-dets.conf, kind="stable")[:max_people]
+    dets = dets.select(order)
+    n = len(dets)
+    lat = lon = err = np.full(n, np.nan)
+    if fix is not None and n:
+        try:
+            lat, lon, err = geolocate_pixels(fix.camera, fix.origin_lat_deg, fix.origin_lon_deg, feet_pixels(dets.xyxy))
+        except GeoError as exc:  # e.g. altitude 0 on the ground: positions stay unknown
+            log.debug("no ground positions: %s", exc)
+    people = []
+    for i in range(n):
+        track = int(dets.track[i])
+        known = math.isfinite(lat[i]) and math.isfinite(lon[i])
+        people.append(PersonReport(
+            track=track if 0 <= track < NO_TRACK else NO_TRACK,
+            xyxy=clip_xyxy(dets.xyxy[i], frame_wh),
+            primary=None if dets.primary_p is None else int(np.argmax(dets.primary_p[i])),
+            secondary=None if dets.secondary_p is None else int(np.argmax(dets.secondary_p[i])),
+            conf=min(max(float(dets.conf[i]), 0.0), 1.0),
+            lat_deg=float(lat[i]) if known else None,
+            lon_deg=float(lon[i]) if known else None,
+            pos_err_m=_finite_or_none(err[i]) if known else None,
+        ))
+    return Report(
+        uav=uav,
+        seq=seq,
+        stamp_ms=int(round(stamp_s * 1000.0)),
+        frame_wh=(int(frame_wh[0]), int(frame_wh[1])),
+        lat_deg=None if fix is None else fix.lat_deg,
+        lon_deg=None if fix is None else fix.lon_deg,
+        alt_m=None if fix is None else fix.alt_m,
+        heading_deg=None if fix is None else fix.heading_deg,
+        gps_fix=fix is not None,
+        people=tuple(people),
+    )
+
+
+class RateLimiter:
+    """Token bucket: on average at most ``rate_hz`` allowed per second, bursts of ``burst``."""
+
+    def __init__(self, rate_hz: float, burst: float = 2.0):
+        if not rate_hz > 0 or not burst >= 1:
+            raise ConfigError(f"expected rate_hz > 0 and burst >= 1, got {rate_hz} and {burst}")
+        self.rate_hz = rate_hz
+        self.burst = burst
+        self._tokens = 1.0
+        self._last_s: float | None = None
+
+    def allow(self, now_s: float) -> bool:
+        if self._last_s is not None:
+            self._tokens = min(self.burst, self._tokens + max(0.0, now_s - self._last_s) * self.rate_hz)
+        self._last_s = now_s
+        if self._tokens >= 1.0:
+            self._tokens -= 1.0
+            return True
+        return False
+
+
+def load_perception_factory(spec: str | None) -> Callable:
+    """The callable that makes the perception: ``Perception.load``, or ``module:name`` (test hook)."""
+    if spec is None:
+        from drone_agent.perception.pipeline import Perception
+
+        return Perception.load
+    module_name, _, name = spec.partition(":")
+    try:
+        factory = getattr(importlib.import_module(module_name), name)
+    except (ImportError, AttributeError) as exc:
+        raise ConfigError(f"expected an importable perception factory module:name, got {spec!r} ({exc})") from None
+    if not callable(factory):
+        raise ConfigError(f"expected a callable perception factory, got {spec!r} of type {type(factory).__name__}")
+    return factory
+
+
+# --------------------------------------------------------------------------- the agent loop
+
+
+@dataclass(slots=True)
+class _Counters:
+    frames: int = 0
+    reports: int = 0  # built and handed to the node
+    limited: int = 0  # frames processed without a report (rate limit)
+    people: int = 0  # in the last processed frame
+    infer_ms_sum: float = 0.0
+    frames_since_status: int = 0
+
+
+def run_agent(config: AgentConfig, stop: threading.Event, *, node=None, clock: Callable[[], float] = time.time) -> int:
+    """Run until ``stop`` is set, ``config.duration_s`` passes or a finite source ends.
+
+    ``node`` (tests): an object with AgentNode's put_report / put_status / set_latest / link_ok /
+    counters / close; by default an AgentNode opened here. Returns the exit code.
+    """
+    factory = load_perception_factory(config.perception_factory)
+    perception = factory(config.weights, threads=config.threads)
+    model_id = str(getattr(perception, "model_id", "unknown"))[:64]
+    mount = CameraMount(pitch_deg=config.pitch_deg, hfov_deg=config.hfov_deg, stabilised=True)
+    source = FrameSource(make_reader(config.source, fps=config.source_fps, epoch_s=config.scene_epoch_s, clock=clock),
+                         loop=config.loop)
+    telemetry = None
+    if config.mavlink is not None:
+        from drone_agent.telemetry import Telemetry
+
+        telemetry = Telemetry(config.mavlink, baud=config.baud, clock=clock)
+    if node is None:
+        from drone_agent.node import AgentNode
+
+        node = AgentNode(config.uav_id, config.zenoh)
+    limiter = RateLimiter(config.max_rate_hz)
+    c = _Counters()
+    seq = 0
+    status_seq = 0
+    last_fix: PoseFix | None = None
+    start = time.monotonic()
+    deadline = math.inf if config.duration_s is None else start + config.duration_s
+    next_status = start + config.status_period_s
+    last_status = start
+    log.info("%s: model %s, source %s, connect %s, max %.1f reports/s", config.uav_id, model_id, config.source,
+             list(config.connect), config.max_rate_hz)
+    try:
+        node.open()
+        if telemetry is not None:
+            telemetry.start()
+        source.open()
+        while not stop.is_set() and time.monotonic() < deadline:
+            frame = source.latest(FRAME_WAIT_S)
+            if frame is not None:
+                t0 = time.perf_counter()
+                dets = perception(frame.image)
+                c.infer_ms_sum += (time.perf_counter() - t0) * 1000.0
+                c.frames += 1
+                c.frames_since_status += 1
+                c.people = len(dets)
+                if limiter.allow(time.monotonic()):
+                    last_fix = resolve_pose(frame, config, mount, telemetry)
+                    payload = encode_report(build_report(config.uav_id, seq, frame.stamp_s, frame.frame_wh, dets, last_fix))
+                    seq += 1
+                    c.reports += 1
+                    node.set_latest(payload)
+                    node.put_report(payload)
+                else:
+                    c.limited += 1
+            elif source.ended:
+                log.info("%s: source ended", config.uav_id)
+                break
+            now = time.monotonic()
+            if now >= next_status:
+                _status(config, node, source, telemetry, c, last_fix, model_id, status_seq, now - last_status, clock)
+                status_seq += 1
+                last_status = now
+                next_status = max(next_status + config.status_period_s, now)
+    finally:
+        source.close()
+        if telemetry is not None:
+            telemetry.close()
+        node.close()
+    counters = node.counters()
+    log.info("%s: stopped after %d frames, %d reports (%d sent, %d dropped offline, %d rate-limited)",
+             config.uav_id, c.frames, c.reports, counters.reports_sent, counters.dropped_offline, c.limited)
+    return 0
+
+
+def _status(config, node, source: FrameSource, telemetry, c: _Counters, fix: PoseFix | None, model_id: str,
+            seq: int, period_s: float, clock) -> None:
+    src = source.status()
+    fps = c.frames_since_status / period_s if period_s > 0 else 0.0
+    infer_ms = c.infer_ms_sum / c.frames_since_status if c.frames_since_status else 0.0
+    c.frames_since_status = 0
+    c.infer_ms_sum = 0.0
+    gps_fix = fix is not None
+    mav = ""
+    if telemetry is not None:
+        t = telemetry.status()
+        mav = f", mavlink {'ok' if t.get('link_ok') else 'LOST'} fix {bool(t.get('gps_fix'))}"
+    link_ok = node.link_ok()
+    status = Status(uav=config.uav_id, seq=seq, stamp_ms=int(clock() * 1000), fps=min(fps, 10_000.0),
+                    frames_dropped=src.frames_dropped, camera_ok=src.ok, gps_fix=gps_fix, link_ok=link_ok,
+                    model_id=model_id, queue_depth=source.queue_depth)
+    node.put_status(encode_status(status))
+    k = node.counters()
+    log.info("%s: %.1f fps, %.0f ms/frame, %d people, reports %d (sent %d, offline-dropped %d, limited %d), "
+             "frames dropped %d, camera %s, pose %s, link %s%s", config.uav_id, fps, infer_ms, c.people, c.reports,
+             k.reports_sent, k.dropped_offline, c.limited, src.frames_dropped, "ok" if src.ok else "LOST",
+             fix.source if fix else "none", "ok" if link_ok else "DOWN", mav)
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--uav-id", required=True, help="this drone's id: [a-z0-9_-], 1-32 characters")
+    parser.add_argument("--source", required=True,
+                        help="camera index (0), stream URL, video file, image folder or synthetic:SEED")
+    add_zenoh_arguments(parser)
+    parser.add_argument("--weights", help="model weights (default: the shipped drone_agent/weights/default.pt)")
+    parser.add_argument("--threads", type=int, default=2, help="perception threads (default 2)")
+    parser.add_argument("--max-rate", type=float, default=10.0, metavar="HZ", help="reports per second at most (default 10)")
+    pose = parser.add_argument_group("fallback pose and camera mount",
+                                     "used when neither MAVLink nor the source give a pose")
+    pose.add_argument("--lat", type=float, help="latitude, degrees")
+    pose.add_argument("--lon", type=float, help="longitude, degrees")
+    pose.add_argument("--alt-agl", type=float, help="height above the ground, metres")
+    pose.add_argument("--heading", type=float, default=0.0, help="camera heading, degrees clockwise from north")
+    pose.add_argument("--pitch", type=float, default=90.0, help="camera depression below the horizon (90 = nadir)")
+    pose.add_argument("--hfov", type=float, default=70.0, help="horizontal field of view, degrees")
+    parser.add_argument("--mavlink", metavar="CONN", help="flight controller, e.g. /dev/ttyACM0 or udpin:127.0.0.1:14550")
+    parser.add_argument("--baud", type=int, default=57600, help="serial baud rate (default 57600)")
+    parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    parser.add_argument("--loop", action="store_true", help="start a video file / folder over at its end")
+    parser.add_argument("--source-fps", type=float, metavar="FPS",
+                        help="pace a video file, folder or synthetic scene at FPS (default: its own / 10)")
+    parser.add_argument("--scene-epoch", type=float, metavar="UNIX_S",
+                        help="synthetic: wall time of the scene's t = 0 (default: start), shared with a simulated FC")
+    parser.add_argument("--status-period", type=float, default=1.0, metavar="S", help="status period (default 1 s)")
+    parser.add_argument("--perception-factory", metavar="MODULE:NAME",
+                        help="test hook: call MODULE:NAME like Perception.load instead of the real model")
+
+
+def config_from_args(args) -> AgentConfig:
+    return AgentConfig(
+        uav_id=args.uav_id, source=args.source, zenoh=settings_from_args(args), weights=args.weights,
+        threads=args.threads, max_rate_hz=args.max_rate, lat_deg=args.lat, lon_deg=args.lon,
+        alt_agl_m=args.alt_agl, heading_deg=args.heading, pitch_deg=args.pitch, hfov_deg=args.hfov,
+        mavlink=args.mavlink, baud=args.baud, status_period_s=args.status_period, duration_s=args.duration,
+        loop=args.loop, source_fps=args.source_fps, scene_epoch_s=args.scene_epoch,
+        perception_factory=args.perception_factory,
+    )
+
+
+def main(args) -> int:
+    try:
+        config = config_from_args(args)
+    except ConfigError as exc:
+        log.error("bad configuration: %s", exc)
+        return 2
+    stop = threading.Event()
+
+    def _stop(signum, _frame):
+        log.info("signal %d: stopping", signum)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    try:
+        return run_agent(config, stop)
+    except WeightsError as exc:
+        log.error("no usable model weights: %s", exc)
+        return 3
+    except (ConfigError, SourceError, TelemetryError) as exc:
+        log.error("cannot start: %s", exc)
+        return 2
+    except FleetError as exc:
+        log.error("failed: %s", exc)
+        return 1
