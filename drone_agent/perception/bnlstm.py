@@ -79,15 +79,15 @@ class BNLSTMCell(nn.Module):
 
 @dataclass
 class TrackStates:
-    """Recurrent state per track key: key -> (h (hidden,), c (hidden,), step). Not thread-safe."""
+    """Recurrent state per track key (any hashable): key -> (h (hidden,), c (hidden,), step). Not thread-safe."""
 
     hidden_size: int
-    states: dict[int, tuple[Tensor, Tensor, int]] = field(default_factory=dict)
+    states: dict[object, tuple[Tensor, Tensor, int]] = field(default_factory=dict)
 
-    def gather(self, keys: list[int] | tuple[int, ...], like: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def gather(self, keys, like: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """h, c (N, hidden) and step (N,) for keys; zeros and step 0 for keys not seen before."""
         zero = like.new_zeros(self.hidden_size)
-        rows = [self.states.get(int(k), (zero, zero, 0)) for k in keys]
+        rows = [self.states.get(k, (zero, zero, 0)) for k in keys]
         if not rows:
             empty = like.new_zeros((0, self.hidden_size))
             return empty, empty, torch.zeros(0, dtype=torch.long, device=like.device)
@@ -99,11 +99,11 @@ class TrackStates:
     def scatter(self, keys, h: Tensor, c: Tensor, step: Tensor) -> None:
         """Store the new state of each key, at step + 1."""
         for k, hk, ck, sk in zip(keys, h, c, step.tolist()):
-            self.states[int(k)] = (hk, ck, sk + 1)
+            self.states[k] = (hk, ck, sk + 1)
 
     def drop(self, keys) -> None:
         for k in keys:
-            self.states.pop(int(k), None)
+            self.states.pop(k, None)
 
     def clear(self) -> None:
         self.states.clear()

@@ -389,8 +389,9 @@ def track_counts(gt: GroundTruth, pred: Predictions, iou_threshold: float = IOU_
             r, c = g_row.get(g_id), p_row.get(p_id)
             if r is not None and c is not None and iou[r, c] >= iou_threshold:
                 pairs[r] = c
-        free_r = np.setdiff1d(np.arange(len(gi)), list(pairs.keys()))
-        free_c = np.setdiff1d(np.arange(len(pi)), list(pairs.values()))
+        free_r = np.array([r for r in range(len(gi)) if r not in pairs], dtype=np.int64)
+        used_c = set(pairs.values())
+        free_c = np.array([c for c in range(len(pi)) if c not in used_c], dtype=np.int64)
         if len(free_r) and len(free_c):
             sub = iou[np.ix_(free_r, free_c)]
             rr, cc = linear_sum_assignment(-sub)
