@@ -25,6 +25,7 @@ class OracleConfig:
     action_accuracy: float = 1.0    # probability the top action is the true one
     actions: bool = True            # False: a detector without an action head
     tracks: bool = True             # False: track -1 everywhere
+    relabel_every: int = 0          # > 0: predicted ids change every N frames of a video (id switches)
     seed: int = 0
 
 
@@ -41,6 +42,7 @@ class OraclePerception:
         self.model_id = model_id
         self._rng = np.random.default_rng(config.seed)
         self.resets = 0
+        self._since_reset = 0
         self.calls: list[str] = []   # frame keys in call order
 
     @classmethod
@@ -53,6 +55,7 @@ class OraclePerception:
 
     def reset(self) -> None:
         self.resets += 1
+        self._since_reset = 0
 
     def _probs(self, true_index: int | None, k: int) -> np.ndarray:
         rng, cfg = self._rng, self.config
@@ -67,11 +70,13 @@ class OraclePerception:
             raise KeyError("oracle: a frame that is not in the data set")
         self.calls.append(key)
         cfg, rng = self.config, self._rng
+        epoch = self._since_reset // cfg.relabel_every if cfg.relabel_every > 0 else 0
+        self._since_reset += 1
         h, w = frame_bgr.shape[:2]
         keep = [lb for lb in self._labels[key] if rng.random() >= cfg.miss_rate]
         xyxy = [np.asarray(lb.xyxy) + rng.normal(0.0, cfg.jitter_px, 4) for lb in keep]
         conf = [0.6 + 0.4 * rng.random() for _ in keep]
-        track = [lb.track_id if cfg.tracks else -1 for lb in keep]
+        track = [lb.track_id + 1000 * epoch if cfg.tracks else -1 for lb in keep]
         pri = [self._probs(lb.primary, len(PRIMARY)) for lb in keep]
         sec = [self._probs(lb.secondary, len(SECONDARY_WITH_NONE)) for lb in keep]
         for _ in range(cfg.false_per_frame):

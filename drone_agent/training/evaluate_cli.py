@@ -1,0 +1,135 @@
+"""`drone-agent evaluate`: the paper's tables for a model on a data set split.
+
+    drone-agent evaluate --data DIR [--weights W] [--split test] --json OUT
+                         [--predictions-out P.json] [--max-frames N] [--plots DIR]
+
+Prints the detection row and the action table, writes the results JSON, the PR curves (PNG,
+next to the JSON unless --plots says where) and, with --predictions-out, COCO results whose
+image ids match `drone-agent convert` (``okutama.image_id``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from common.actions import PRIMARY, SECONDARY
+from common.errors import FleetError, WeightsError
+from drone_agent.data.okutama import LABEL_SETS, DataSet, image_id
+from drone_agent.training.evaluate import Collected, coco_results, collect, results_of
+from drone_agent.training.plots import save_pr_curves
+
+log = logging.getLogger(__name__)
+
+NO_WEIGHTS_MESSAGE = "no shipped weights yet: pass --weights"
+
+
+class _CannotLoad(Exception):
+    """The model cannot be loaded; the message is for the user."""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, type=Path, help="data set directory (Okutama-Action layout)")
+    parser.add_argument("--weights", type=Path, default=None, help="checkpoint (default: the shipped weights)")
+    parser.add_argument("--split", default="test", choices=("train", "test", "all"), help="videos to evaluate (default test)")
+    parser.add_argument("--json", required=True, type=Path, help="results JSON to write")
+    parser.add_argument("--predictions-out", type=Path, default=None, help="also write the detections as COCO results")
+    parser.add_argument("--max-frames", type=int, default=None, help="only the first N frames of each video")
+    parser.add_argument("--plots", type=Path, default=None, help="folder for the PR-curve PNGs (default: next to --json)")
+    parser.add_argument("--label-set", default=LABEL_SETS[0], choices=LABEL_SETS, help="ground-truth label set")
+    parser.add_argument("--threads", type=int, default=2, help="inference threads")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def load_perception(weights: Path | None, threads: int):
+    """Perception.load(weights); _CannotLoad with a one-line reason when it cannot."""
+    try:
+        from drone_agent.perception.pipeline import Perception
+    except ImportError as exc:
+        if weights is None:
+            raise _CannotLoad(f"{NO_WEIGHTS_MESSAGE} (perception pipeline not importable: {exc})") from None
+        raise _CannotLoad(f"perception pipeline not importable: {exc}") from None
+    try:
+        return Perception.load(weights, threads=threads)
+    except WeightsError as exc:
+        if weights is None:
+            raise _CannotLoad(f"{NO_WEIGHTS_MESSAGE} ({exc})") from None
+        raise _CannotLoad(f"cannot load weights {weights}: {exc}") from None
+
+
+def _pct(v: float | None, width: int) -> str:
+    return f"{'-' if v is None else f'{100 * v:.1f}':>{width}}"
+
+
+def format_tables(results: dict) -> str:
+    """The paper's layout: detection row (AP by height, time), then primary and secondary actions."""
+    model = results["model"]
+    w = max(len(model), 12)
+    lines = [
+        f"Detection, AP at IoU 0.5 (%) - {results['frames']} frames, {results['videos']} videos, split {results['data']['split']}",
+        f"{'model':<{w}}  {'AP50':>6} {'<16px':>6} {'16-32':>6} {'>=32':>6}   ms/frame (mean ± 2σ, median)",
+        f"{model:<{w}}  {_pct(results['det_ap50'], 6)} {_pct(results['det_ap50_small'], 6)} "
+        f"{_pct(results['det_ap50_medium'], 6)} {_pct(results['det_ap50_large'], 6)}   "
+        f"{results['ms_mean']:.1f} ± {results['ms_2sigma']:.1f}, {results['ms_median']:.1f}",
+    ]
+    for title, names, aps, m in (
+        ("Primary actions", PRIMARY, results["primary_ap"], results["primary_map"]),
+        ("Secondary actions", SECONDARY, results["secondary_ap"], results["secondary_map"]),
+    ):
+        cols = [max(len(n), 5) for n in names]
+        lines += [
+            "",
+            f"{title}, AP at IoU 0.5 (%)" + ("" if m is not None else " - no action head or no ground truth"),
+            f"{'model':<{w}}  " + " ".join(f"{n:>{c}}" for n, c in zip(names, cols)) + f" {'mAP':>6}",
+            f"{model:<{w}}  " + " ".join(_pct(aps.get(n), c) for n, c in zip(names, cols)) + f" {_pct(m, 6)}",
+        ]
+    if results.get("id_switches_per_100") is not None:
+        t = results["tracking"]
+        lines += ["", f"Tracking: {results['id_switches_per_100']:.2f} identity switches per 100 frames "
+                      f"({t['id_switches']} switches, {t['matches']} matches, {t['misses']} misses, "
+                      f"{t['false_positives']} false positives)"]
+    return "\n".join(lines)
+
+
+def _image_ids(collected: Collected, root: Path, split: str, label_set: str, dataset: DataSet) -> list[int]:
+    """COCO image ids, by each video's index in the whole data set (split "all"), as convert numbers them."""
+    listing = dataset if split == "all" else DataSet.open(root, split="all", label_set=label_set)
+    index_of = {v.name: i for i, v in enumerate(listing.videos)}
+    return [image_id(index_of[collected.video_names[v]], f) for v, f in collected.frames]
+
+
+def _write_json(path: Path, obj) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1, allow_nan=False) + "\n", encoding="utf-8")
+    tmp.replace(path)
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        perception = load_perception(args.weights, args.threads)
+    except _CannotLoad as exc:
+        print(f"drone-agent evaluate: {exc}", file=sys.stderr)
+        return 2
+    try:
+        dataset = DataSet.open(args.data, split=args.split, label_set=args.label_set)
+        collected = collect(dataset, perception, max_frames=args.max_frames, progress=not args.no_progress)
+        results = results_of(collected, str(perception.model_id), args.data, args.split)
+        results["data"]["label_set"] = args.label_set
+        results["weights"] = None if args.weights is None else str(args.weights)
+        image_ids = _image_ids(collected, args.data, args.split, args.label_set, dataset) if args.predictions_out else None
+    except FleetError as exc:
+        print(f"drone-agent evaluate: {exc}", file=sys.stderr)
+        return 2
+    print(format_tables(results))
+    _write_json(args.json, results)
+    print(f"\nresults: {args.json}")
+    if args.predictions_out is not None:
+        _write_json(args.predictions_out, coco_results(collected, image_ids))
+        print(f"COCO predictions: {args.predictions_out}")
+    plots = save_pr_curves(results, args.plots if args.plots is not None else args.json.parent, args.json.stem)
+    print("PR curves: " + (", ".join(str(p) for p in plots) if plots else "none (no curve has ground truth)"))
+    return 0
