@@ -1,0 +1,200 @@
+"""`drone-agent synth`: write a synthetic aerial data set in the Okutama-Action layout.
+
+    drone-agent synth --out DIR --videos N --frames F --seed S [--size WxH] [--split auto|train|test]
+                      [--fps 10] [--workers K]
+
+Layout (docs/CONTRACTS.md): DIR/Frames/<video>/<k>.jpg, DIR/Labels/{MultiActionLabels,
+SingleActionTrackingLabels}/<W>x<H>/<video>.txt, DIR/Poses/<video>.jsonl, DIR/manifest.json
+(written last: a set without a manifest is incomplete). Video i is rendered by
+SceneStream(video_seed(S, i)) at t = k / fps; the same seed gives identical files.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import multiprocessing
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from common.actions import SECONDARY_NONE_INDEX
+from common.errors import ConfigError
+from drone_agent.data.okutama import LABEL_SETS, MANIFEST_NAME, PersonLabel, write_label_file
+from drone_agent.data.synth import GENERATOR_VERSION, SceneStream
+
+log = logging.getLogger(__name__)
+
+GENERATOR_NAME = "drone-fleet-synth"
+DEFAULT_SIZE = (960, 544)
+DEFAULT_FPS = 10.0
+
+
+@dataclass(frozen=True, slots=True)
+class SynthJob:
+    out: Path
+    name: str
+    seed: int
+    frames: int
+    size: tuple[int, int]
+    fps: float
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ConfigError(f"expected a size WxH like 960x544, got {text!r}") from None
+    if w < 64 or h < 64 or w > 8192 or h > 8192:
+        raise ConfigError(f"expected a size between 64x64 and 8192x8192, got {text!r}")
+    return w, h
+
+
+def video_seed(seed: int, index: int) -> int:
+    """The SceneStream seed of video `index` of a data set generated with `seed`."""
+    return int(np.random.SeedSequence([int(seed), int(index), 0x51D]).generate_state(1)[0])
+
+
+def video_name(index: int) -> str:
+    return f"synth.{index:04d}"
+
+
+def video_split(index: int, mode: str) -> str:
+    if mode == "auto":
+        return "test" if index % 5 == 4 else "train"
+    return mode
+
+
+def single_action(label: PersonLabel) -> PersonLabel:
+    """The SingleActionTrackingLabels line: one action (the secondary if any, else the primary)."""
+    from dataclasses import replace
+
+    if label.secondary != SECONDARY_NONE_INDEX:
+        keep = tuple(a for a in label.actions if a.lower() not in ("standing", "walking", "running", "sitting", "lying"))
+    else:
+        keep = label.actions[:1]
+    return replace(label, actions=keep[:1])
+
+
+def pose_record(k: int, frame) -> dict:
+    p = frame.pose
+    return {
+        "frame": k,
+        "east_m": p.east_m,
+        "north_m": p.north_m,
+        "alt_m": p.alt_m,
+        "heading_deg": p.heading_deg,
+        "pitch_deg": p.pitch_deg,
+        "roll_deg": p.roll_deg,
+        "hfov_deg": p.hfov_deg,
+        "width": p.width,
+        "height": p.height,
+        "origin_lat_deg": frame.origin_lat_deg,
+        "origin_lon_deg": frame.origin_lon_deg,
+        "stamp_s": frame.stamp_s,
+        "people": [{"track": t, "east_m": en[0], "north_m": en[1]} for t, en in sorted(frame.ground_en.items())],
+    }
+
+
+def render_video(job: SynthJob, progress=None) -> dict:
+    """Render and write one video; returns its manifest entry."""
+    cv2.setNumThreads(1)
+    stream = SceneStream(job.seed, job.size, jpeg_roundtrip=False)
+    quality = stream.look.jpeg_quality
+    frame_dir = job.out / "Frames" / job.name
+    frame_dir.mkdir(parents=True, exist_ok=True)
+    labels: list[PersonLabel] = []
+    poses: list[str] = []
+    for k in range(job.frames):
+        frame = stream.advance_to(k / job.fps)
+        ok, buf = cv2.imencode(".jpg", frame.image, [cv2.IMWRITE_JPEG_QUALITY, quality])
+        if not ok:
+            raise ConfigError(f"expected JPEG encoding of frame {k} to succeed, got failure")
+        (frame_dir / f"{k}.jpg").write_bytes(buf.tobytes())
+        labels.extend(frame.labels)
+        poses.append(json.dumps(pose_record(k, frame), separators=(",", ":")))
+        if progress is not None:
+            progress(1)
+    res = f"{job.size[0]}x{job.size[1]}"
+    write_label_file(job.out / "Labels" / "MultiActionLabels" / res / f"{job.name}.txt", labels)
+    write_label_file(job.out / "Labels" / "SingleActionTrackingLabels" / res / f"{job.name}.txt", [single_action(lb) for lb in labels])
+    poses_path = job.out / "Poses" / f"{job.name}.jsonl"
+    poses_path.parent.mkdir(parents=True, exist_ok=True)
+    poses_path.write_text("\n".join(poses) + ("\n" if poses else ""), encoding="utf-8")
+    visible = [lb for lb in labels if not lb.lost]
+    return {"name": job.name, "seed": job.seed, "frames": job.frames, "jpeg_quality": quality,
+            "boxes": len(visible), "tracks": len({lb.track_id for lb in labels})}
+
+
+def _render_job(job: SynthJob) -> dict:
+    return render_video(job)
+
+
+def generate(out, videos: int, frames: int, seed: int, size=DEFAULT_SIZE, split: str = "auto",
+             fps: float = DEFAULT_FPS, workers: int = 1, show_progress: bool = True) -> dict:
+    """Write the data set; returns the manifest."""
+    if videos < 0 or frames < 0:
+        raise ConfigError(f"expected videos >= 0 and frames >= 0, got {videos} and {frames}")
+    if split not in ("auto", "train", "test"):
+        raise ConfigError(f"expected split auto, train or test, got {split!r}")
+    if fps <= 0:
+        raise ConfigError(f"expected fps > 0, got {fps}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / MANIFEST_NAME).unlink(missing_ok=True)
+    for sub in ("Frames", "Poses", "Labels"):
+        if (out / sub).exists():
+            shutil.rmtree(out / sub)
+    for label_set in LABEL_SETS:
+        (out / "Labels" / label_set / f"{size[0]}x{size[1]}").mkdir(parents=True, exist_ok=True)
+    jobs = [SynthJob(out, video_name(i), video_seed(seed, i), frames, tuple(size), fps) for i in range(videos)]
+    bar = tqdm(total=videos * frames, unit="frame", desc="synth", disable=not show_progress)
+    entries: list[dict] = []
+    if workers <= 1:
+        for job in jobs:
+            entries.append(render_video(job, bar.update))
+    else:
+        with multiprocessing.get_context("spawn").Pool(workers) as pool:
+            for entry in pool.imap(_render_job, jobs):
+                entries.append(entry)
+                bar.update(frames)
+    bar.close()
+    manifest = {
+        "generator": GENERATOR_NAME,
+        "version": GENERATOR_VERSION,
+        "seed": int(seed),
+        "parameters": {"videos": videos, "frames": frames, "size": list(size), "fps": fps, "split": split},
+        "videos": entries,
+        "split": {job.name: video_split(i, split) for i, job in enumerate(jobs)},
+    }
+    (out / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1), encoding="utf-8")
+    return manifest
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, help="output directory")
+    parser.add_argument("--videos", type=int, required=True, help="number of videos")
+    parser.add_argument("--frames", type=int, required=True, help="frames per video")
+    parser.add_argument("--seed", type=int, required=True, help="random seed (same seed = same data set)")
+    parser.add_argument("--size", default="960x544", help="frame size WxH (default 960x544)")
+    parser.add_argument("--split", default="auto", choices=("auto", "train", "test"),
+                        help="split of every video; auto = every 5th video is test")
+    parser.add_argument("--fps", type=float, default=DEFAULT_FPS, help="frame rate of the simulated camera (default 10)")
+    parser.add_argument("--workers", type=int, default=1, help="processes (default 1)")
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        size = parse_size(args.size)
+        manifest = generate(args.out, args.videos, args.frames, args.seed, size, args.split, args.fps, args.workers)
+    except ConfigError as exc:
+        log.error("%s", exc)
+        return 2
+    boxes = sum(v["boxes"] for v in manifest["videos"])
+    print(f"wrote {args.videos} videos x {args.frames} frames ({boxes} visible person boxes) to {args.out}")
+    return 0
