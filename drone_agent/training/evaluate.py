@@ -19,7 +19,6 @@ Conventions (those of COCO's ``cocoeval`` for boxes, checked against pycocotools
 
 from __future__ import annotations
 
-import logging
 import math
 import time
 from dataclasses import dataclass
@@ -32,8 +31,6 @@ from scipy.optimize import linear_sum_assignment
 from common.actions import PRIMARY, SECONDARY, SECONDARY_WITH_NONE
 from common.errors import ConfigError
 from drone_agent.perception.nms import iou_matrix
-
-log = logging.getLogger(__name__)
 
 IOU_THRESHOLD = 0.5
 MAX_DETS = 100
@@ -136,7 +133,8 @@ class Predictions:
     @classmethod
     def from_detections(cls, per_image: Sequence) -> "Predictions":
         """Concatenate one ``Detections`` per image (index = image). The action columns are
-        present only when every image carries them."""
+        present when any image carries them; then every image with boxes must (an empty one may
+        leave them None)."""
         n = [len(d) for d in per_image]
         image = np.repeat(np.arange(len(per_image), dtype=np.int64), n)
         cat = lambda arrs, shape: np.concatenate(arrs) if arrs else np.zeros(shape)  # noqa: E731
@@ -148,9 +146,11 @@ class Predictions:
 
         def probs(name: str, k: int) -> np.ndarray | None:
             cols = [getattr(d, name) for d in per_image]
-            if not cols or any(c is None for c in cols):
+            if all(c is None for c in cols):
                 return None
-            p = np.concatenate([np.asarray(c, np.float64).reshape(-1, k) for c in cols])
+            if any(c is None and len(d) for c, d in zip(cols, per_image)):
+                raise ConfigError(f"expected {name} in every frame with detections, got frames without")
+            p = np.concatenate([np.zeros((0, k)) if c is None else np.asarray(c, np.float64).reshape(-1, k) for c in cols])
             if not np.isfinite(p).all():
                 raise ConfigError(f"expected finite {name}, got NaN or inf")
             return p
@@ -523,12 +523,12 @@ def collect(
     return Collected(gt, Predictions.from_detections(dets), frames, tuple(v.name for v in videos), tuple(ms))
 
 
-def results_of(collected: Collected, model_id: str, data_path, split: str) -> dict:
+def results_of(collected: Collected, model_id: str, data_path, split: str, label_set: str | None = None) -> dict:
     """The results dict of a collected run (contract keys first)."""
     metrics = score(collected.gt, collected.pred)
     return {
         "model": model_id,
-        "data": {"path": str(data_path), "split": split},
+        "data": {"path": str(data_path), "split": split, "label_set": label_set},
         "frames": len(collected.frames),
         "videos": len(collected.video_names),
         **{k: metrics.pop(k) for k in (
@@ -544,19 +544,20 @@ def results_of(collected: Collected, model_id: str, data_path, split: str) -> di
 
 def evaluate_model(
     dataset, perception, split: str = "test", max_frames: int | None = None, progress: bool = True,
-    clock: Callable[[], float] = time.perf_counter,
+    clock: Callable[[], float] = time.perf_counter, label_set: str = "MultiActionLabels",
 ) -> dict:
     """Evaluate ``perception`` on the ``split`` videos of ``dataset`` (a DataSet or its root).
 
-    A DataSet instance is taken as already holding that split's videos. Ground truth: the
-    visible (lost == 0) boxes. Returns the results dict (det_ap50, ..., ms_mean, ms_2sigma).
+    A DataSet instance is taken as already holding that split's videos (``split`` and
+    ``label_set`` are then only recorded); a path is opened with them. Ground truth: the visible
+    (lost == 0) boxes. Returns the results dict (det_ap50, ..., ms_mean, ms_2sigma).
     """
     from drone_agent.data.okutama import DataSet
 
     if isinstance(dataset, (str, Path)):
-        dataset = DataSet.open(dataset, split=split)
+        dataset = DataSet.open(dataset, split=split, label_set=label_set)
     collected = collect(dataset, perception, max_frames=max_frames, progress=progress, clock=clock)
-    return results_of(collected, str(getattr(perception, "model_id", type(perception).__name__)), dataset.root, split)
+    return results_of(collected, str(perception.model_id), dataset.root, split, label_set)
 
 
 def coco_results(collected: Collected, image_ids: Iterable[int]) -> list[dict]:

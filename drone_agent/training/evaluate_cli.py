@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
 from pathlib import Path
 
@@ -21,8 +20,6 @@ from common.errors import FleetError, WeightsError
 from drone_agent.data.okutama import LABEL_SETS, DataSet, image_id
 from drone_agent.training.evaluate import Collected, coco_results, collect, results_of
 from drone_agent.training.plots import save_pr_curves
-
-log = logging.getLogger(__name__)
 
 NO_WEIGHTS_MESSAGE = "no shipped weights yet: pass --weights"
 
@@ -117,8 +114,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         dataset = DataSet.open(args.data, split=args.split, label_set=args.label_set)
         collected = collect(dataset, perception, max_frames=args.max_frames, progress=not args.no_progress)
-        results = results_of(collected, str(perception.model_id), args.data, args.split)
-        results["data"]["label_set"] = args.label_set
+        results = results_of(collected, str(perception.model_id), args.data, args.split, args.label_set)
         results["weights"] = None if args.weights is None else str(args.weights)
         image_ids = _image_ids(collected, args.data, args.split, args.label_set, dataset) if args.predictions_out else None
     except FleetError as exc:

@@ -318,3 +318,19 @@ def test_max_dets_matches_pycocotools(max_dets):
     expected = _coco_ap(n_img, gt_img, gt_xywh, dt_img, dt_xywh, scores, crowd, max_dets=max_dets)
     got = average_precision(gt_img, to_xyxy(gt_xywh), dt_img, to_xyxy(dt_xywh), scores, gt_crowd=crowd, max_dets=max_dets).ap
     assert got == pytest.approx(expected, abs=1e-6)
+
+
+def test_predictions_from_detections():
+    from drone_agent.perception.types import Detections
+
+    p5, p8 = np.full((1, 5), 0.2, np.float32), np.full((1, 8), 0.125, np.float32)
+    one = Detections(np.array([BOX], np.float32), np.array([0.9], np.float32), np.array([7]), p5, p8)
+    # an empty frame may leave the action columns None (the container's default)
+    pred = Predictions.from_detections([Detections(), one, Detections()])
+    assert pred.image.tolist() == [1] and pred.track.tolist() == [7] and pred.primary_p.shape == (1, 5)
+    assert Predictions.from_detections([]).primary_p is None
+    assert Predictions.from_detections([Detections(), Detections()]).secondary_p is None
+    no_head = Detections(np.array([BOX], np.float32), np.array([0.9], np.float32))
+    assert Predictions.from_detections([no_head, Detections()]).primary_p is None
+    with pytest.raises(ConfigError, match="every frame with detections"):
+        Predictions.from_detections([one, no_head])
