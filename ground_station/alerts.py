@@ -1,0 +1,262 @@
+"""Alert rules: objects with ``trigger(state, now_ms) -> list[Alert]``, de-duplicated by onset.
+
+A rule names the conditions that hold in a ``FleetSnapshot`` (``conditions``: condition key ->
+the Alert to raise). ``trigger`` raises an alert only for a condition that was not already
+active (one alert per onset); a condition that stops holding is forgotten, so its next onset
+raises again. ``seed`` restores the active conditions after a restart (from the store), so a
+condition that still holds is not raised twice (a seeded condition gets a grace period to be
+seen again before it counts as ended).
+
+Rules: ``LyingRule`` (a person lying for N s: possible casualty), ``ZoneRule`` (a located person
+inside a polygon zone), ``UavLostRule`` (the UAV's liveliness token was deleted),
+``UavStaleRule`` (a UAV not lost but with no report for N s).
+
+Alert ids are key chunks (``fleet/alerts/<id>``): a type prefix and a hash of condition and
+onset time, e.g. ``cas-3f2a9c01be77``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Sequence
+
+from common.actions import PRIMARY
+from common.errors import ConfigError
+from common.report import Alert
+from ground_station.fleet import LYING, FleetSnapshot, PersonView
+
+CASUALTY = "possible_casualty"
+ZONE = "zone_entry"
+UAV_LOST = "uav_lost"
+UAV_STALE = "uav_stale"
+
+
+def alert_id(prefix: str, condition: str, onset_ms: int) -> str:
+    digest = hashlib.blake2b(f"{condition}@{onset_ms}".encode(), digest_size=6).hexdigest()
+    return f"{prefix}-{digest}"
+
+
+class Rule:
+    """Base of the rules: subclasses implement ``conditions``; ``trigger`` de-duplicates."""
+
+    type: str = ""
+    prefix: str = ""
+    seed_grace_ms: int = 5000  # a seeded condition is kept this long before it may end
+
+    def __init__(self) -> None:
+        self._active: dict[str, str] = {}  # condition key -> id of the alert raised at its onset
+        self._grace_until: dict[str, int] = {}  # seeded keys -> time before which they cannot end
+        self._ended: list[str] = []
+
+    def conditions(self, state: FleetSnapshot, now_ms: int) -> dict[str, dict]:
+        """Condition key -> Alert fields (uav, message, lat_deg, lon_deg, track, extra)."""
+        raise NotImplementedError
+
+    def trigger(self, state: FleetSnapshot, now_ms: int) -> list[Alert]:
+        current = self.conditions(state, now_ms)
+        ended = [k for k in self._active if k not in current and self._grace_until.get(k, 0) <= now_ms]
+        for k in ended:
+            del self._active[k]
+            self._grace_until.pop(k, None)
+        self._ended += ended
+        alerts = []
+        for key, fields in current.items():
+            if key in self._active:
+                continue
+            alert = Alert(id=alert_id(self.prefix, key, now_ms), type=self.type, stamp_ms=now_ms,
+                          extra={"condition": key, **fields.pop("extra", {})}, **fields)
+            self._active[key] = alert.id
+            alerts.append(alert)
+        return alerts
+
+    def seed(self, active: dict[str, str], now_ms: int) -> None:
+        """Conditions already raised (condition key -> alert id), e.g. reloaded from the store
+        after a restart. They are kept ``seed_grace_ms`` even if they do not hold yet (the state
+        is rebuilt from scratch: a person must lie ``lying_s`` again before the rule sees it)."""
+        self._active.update(active)
+        for k in active:
+            self._grace_until[k] = now_ms + self.seed_grace_ms
+
+    def pop_ended(self) -> list[str]:
+        """Condition keys that stopped holding since the last call."""
+        ended, self._ended = self._ended, []
+        return ended
+
+    @property
+    def active(self) -> dict[str, str]:
+        return dict(self._active)
+
+
+def _person_fields(p: PersonView, message: str, **extra) -> dict:
+    return dict(uav=p.uav, message=message, lat_deg=p.lat_deg, lon_deg=p.lon_deg, track=p.track,
+                extra={"person": p.key, "n_uavs": len({u for u, _ in p.sources}) or 1, **extra})
+
+
+class LyingRule(Rule):
+    """A person whose primary action has been Lying for at least ``lying_s`` (capture time)."""
+
+    type, prefix = CASUALTY, "cas"
+
+    def __init__(self, lying_s: float = 30.0):
+        super().__init__()
+        if not lying_s >= 0:
+            raise ConfigError(f"expected lying_s >= 0, got {lying_s}")
+        self.lying_ms = round(lying_s * 1000)
+        self.seed_grace_ms = self.lying_ms + 10_000
+
+    def conditions(self, state: FleetSnapshot, now_ms: int) -> dict[str, dict]:
+        out = {}
+        for p in state.people:
+            if p.primary == LYING and p.primary_for_ms >= self.lying_ms:
+                s = p.primary_for_ms / 1000
+                out[f"lying:{p.key}"] = _person_fields(
+                    p, f"possible casualty: person {p.key} {PRIMARY[LYING].lower()} for {s:.0f} s", lying_s=round(s, 1))
+        return out
+
+
+@dataclass(frozen=True, slots=True)
+class Zone:
+    name: str
+    polygon: tuple[tuple[float, float], ...]  # (lat_deg, lon_deg) vertices, not closed
+
+    def contains(self, lat_deg: float, lon_deg: float) -> bool:
+        """Even-odd ray casting in (lon, lat): fine for zones a few km across, away from the poles."""
+        inside = False
+        pts = self.polygon
+        for (lat0, lon0), (lat1, lon1) in zip(pts, pts[1:] + pts[:1]):
+            if (lat0 > lat_deg) != (lat1 > lat_deg):
+                cross_lon = lon0 + (lat_deg - lat0) * (lon1 - lon0) / (lat1 - lat0)
+                if lon_deg < cross_lon:
+                    inside = not inside
+        return inside
+
+
+def _check_zone(obj: object, where: str) -> Zone:
+    if not isinstance(obj, dict) or not isinstance(obj.get("name"), str) or not 1 <= len(obj["name"]) <= 32:
+        raise ConfigError(f"expected {where} as {{'name': str (1-32 chars), 'polygon': [[lat, lon], ...]}}, got {obj!r:.80}")
+    pts = obj.get("polygon")
+    if not isinstance(pts, list) or len(pts) < 3:
+        raise ConfigError(f"expected {where}.polygon of at least 3 [lat, lon] points, got {pts!r:.80}")
+    out = []
+    for i, pt in enumerate(pts):
+        ok = isinstance(pt, (list, tuple)) and len(pt) == 2 and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in pt)
+        if not ok or not (-90 <= pt[0] <= 90 and -180 <= pt[1] <= 180):
+            raise ConfigError(f"expected {where}.polygon[{i}] as [lat_deg, lon_deg] in range, got {pt!r}")
+        out.append((float(pt[0]), float(pt[1])))
+    return Zone(obj["name"], tuple(out))
+
+
+def load_zones(path: str | Path) -> tuple[Zone, ...]:
+    """Zones from JSON: ``{"zones": [{"name": "river", "polygon": [[lat, lon], ...]}, ...]}``
+    (or the bare list). ConfigError if the file is missing or malformed."""
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"expected a readable JSON zone file, got {str(path)!r}: {exc}") from None
+    zones = data.get("zones") if isinstance(data, dict) else data
+    if not isinstance(zones, list):
+        raise ConfigError(f"expected a list of zones in {str(path)!r}, got {type(zones).__name__}")
+    out = tuple(_check_zone(z, f"zones[{i}]") for i, z in enumerate(zones))
+    if len({z.name for z in out}) != len(out):
+        raise ConfigError(f"expected distinct zone names in {str(path)!r}, got {[z.name for z in out]}")
+    return out
+
+
+class ZoneRule(Rule):
+    """A located person inside one of ``zones``."""
+
+    type, prefix = ZONE, "zon"
+
+    def __init__(self, zones: Sequence[Zone]):
+        super().__init__()
+        self.zones = tuple(zones)
+
+    def conditions(self, state: FleetSnapshot, now_ms: int) -> dict[str, dict]:
+        out = {}
+        for p in state.people:
+            if p.lat_deg is None or p.lon_deg is None:
+                continue
+            for z in self.zones:
+                if z.contains(p.lat_deg, p.lon_deg):
+                    out[f"zone:{z.name}:{p.key}"] = _person_fields(p, f"person {p.key} inside zone {z.name}", zone=z.name)
+        return out
+
+
+class UavLostRule(Rule):
+    """A UAV whose liveliness token was deleted (agent gone or link lost)."""
+
+    type, prefix = UAV_LOST, "lost"
+
+    def conditions(self, state: FleetSnapshot, now_ms: int) -> dict[str, dict]:
+        return {
+            f"lost:{u.uav}": dict(uav=u.uav, message=f"UAV {u.uav} lost (liveliness gone)",
+                                  lat_deg=u.lat_deg, lon_deg=u.lon_deg,
+                                  extra={"last_seq": u.seq, "last_report_rx_ms": u.last_report_rx_ms})
+            for u in state.uavs if u.alive is False
+        }
+
+
+class UavStaleRule(Rule):
+    """A UAV not known lost that sent no report for ``stale_s`` (since its last report, its
+    first message, or its liveliness coming back, whichever is latest)."""
+
+    type, prefix = UAV_STALE, "stale"
+
+    def __init__(self, stale_s: float = 10.0):
+        super().__init__()
+        if not stale_s > 0:
+            raise ConfigError(f"expected stale_s > 0, got {stale_s}")
+        self.stale_ms = round(stale_s * 1000)
+        self.seed_grace_ms = self.stale_ms + 5000
+
+    def conditions(self, state: FleetSnapshot, now_ms: int) -> dict[str, dict]:
+        out = {}
+        for u in state.uavs:
+            if u.alive is False:
+                continue
+            marks = (u.first_seen_ms, u.last_report_rx_ms, u.alive_changed_ms if u.alive else None)
+            since = max(m for m in marks if m is not None)  # a UAV that came back gets a fresh start
+            silent_ms = now_ms - since
+            if silent_ms >= self.stale_ms:
+                out[f"stale:{u.uav}"] = dict(uav=u.uav, message=f"UAV {u.uav}: no report for {silent_ms / 1000:.0f} s",
+                                             lat_deg=u.lat_deg, lon_deg=u.lon_deg,
+                                             extra={"silent_s": round(silent_ms / 1000, 1)})
+        return out
+
+
+@dataclass
+class AlertEngine:
+    """Runs the rules over a snapshot; remembers which rule owns each active condition."""
+
+    rules: list[Rule] = field(default_factory=list)
+
+    def run(self, state: FleetSnapshot, now_ms: int) -> list[Alert]:
+        return [a for rule in self.rules for a in rule.trigger(state, now_ms)]
+
+    def seed(self, alerts: Iterable[Alert], now_ms: int) -> int:
+        """Restore the conditions of still-active alerts (e.g. from the store) to the rules of
+        their type; how many were restored."""
+        by_type = {rule.type: rule for rule in self.rules}
+        n = 0
+        for a in alerts:
+            rule, condition = by_type.get(a.type), a.extra.get("condition")
+            if rule is not None and isinstance(condition, str):
+                rule.seed({condition: a.id}, now_ms)
+                n += 1
+        return n
+
+    def pop_ended(self) -> list[str]:
+        return [k for rule in self.rules for k in rule.pop_ended()]
+
+
+def default_rules(lying_s: float = 30.0, stale_s: float = 10.0, zones: Iterable[Zone] = ()) -> list[Rule]:
+    rules: list[Rule] = [LyingRule(lying_s), UavLostRule(), UavStaleRule(stale_s)]
+    zones = tuple(zones)
+    if zones:
+        rules.append(ZoneRule(zones))
+    return rules

@@ -1,0 +1,323 @@
+"""The ground station's Zenoh side (the only Zenoh code of the ground station) and its loop.
+
+``FleetLink`` owns the session: subscribers on ``fleet/*/report``, ``fleet/*/status``, the
+liveliness of ``fleet/*/alive`` (with history, so UAVs already up are seen) and optionally
+``fleet/alerts/*``. Callbacks only copy the sample into a bounded inbox (drops are counted);
+``publish_alert`` puts an Alert on ``fleet/alerts/<id>``.
+
+``GroundStation`` is the one owned loop: it takes messages from the inbox, decodes them
+(malformed payloads are logged rate-limited, counted per key, dropped), updates the fleet
+state, stores every report/status, and every ``tick_ms`` runs fusion (optional) and the alert
+rules, stores then publishes new alerts. It works on anything with ``get(timeout_s)`` and
+``publish_alert(alert)`` (tests use a plain queue).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import queue
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Protocol, Sequence
+
+from common import keys
+from common.errors import KeyExprError, ReportDecodeError
+from common.report import Alert, decode_report, decode_status, encode_alert
+from ground_station.alerts import AlertEngine
+from ground_station.fleet import FleetSnapshot, FleetState, PersonView
+from ground_station.store import Store
+
+log = logging.getLogger("ground_station")
+
+MAX_MALFORMED_KEYS = 256  # distinct keys counted; the rest are counted under "other"
+
+
+def wall_ms() -> int:
+    return time.time_ns() // 1_000_000
+
+
+@dataclass(frozen=True, slots=True)
+class Inbound:
+    kind: str  # "report", "status", "alive", "alert"
+    key: str
+    payload: bytes
+    rx_ms: int
+    alive: bool | None = None  # liveliness: True on PUT (token appeared), False on DELETE
+
+
+class FleetLink:
+    """One Zenoh session; subscriber callbacks only enqueue into a bounded inbox."""
+
+    def __init__(self, config, *, reports: bool = True, statuses: bool = True, alive: bool = True,
+                 alerts: bool = False, inbox_size: int = 8192, clock_ms: Callable[[], int] = wall_ms):
+        import zenoh
+
+        self._zenoh = zenoh
+        self._clock_ms = clock_ms
+        self.inbox: queue.Queue[Inbound] = queue.Queue(maxsize=inbox_size)
+        self._lock = threading.Lock()
+        self.drops = 0
+        self.session = zenoh.open(config)
+        self._subs = []
+        try:
+            if reports:
+                self._subs.append(self.session.declare_subscriber(keys.ALL_REPORTS, self._callback("report")))
+            if statuses:
+                self._subs.append(self.session.declare_subscriber(keys.ALL_STATUS, self._callback("status")))
+            if alerts:
+                self._subs.append(self.session.declare_subscriber(keys.ALL_ALERTS, self._callback("alert")))
+            if alive:
+                self._subs.append(self.session.liveliness().declare_subscriber(
+                    keys.ALL_ALIVE, self._alive_callback, history=True))
+        except zenoh.ZError:
+            self.close()
+            raise
+
+    def _enqueue(self, msg: Inbound) -> None:
+        try:
+            self.inbox.put_nowait(msg)
+        except queue.Full:
+            with self._lock:
+                self.drops += 1
+
+    def _callback(self, kind: str):
+        def on_sample(sample) -> None:
+            self._enqueue(Inbound(kind, str(sample.key_expr), sample.payload.to_bytes(), self._clock_ms()))
+        return on_sample
+
+    def _alive_callback(self, sample) -> None:
+        alive = sample.kind == self._zenoh.SampleKind.PUT
+        self._enqueue(Inbound("alive", str(sample.key_expr), b"", self._clock_ms(), alive))
+
+    def get(self, timeout_s: float) -> Inbound | None:
+        try:
+            return self.inbox.get(timeout=timeout_s) if timeout_s > 0 else self.inbox.get_nowait()
+        except queue.Empty:
+            return None
+
+    def publish_alert(self, alert: Alert) -> bool:
+        """Put ``alert`` on ``fleet/alerts/<id>``; False (logged) if the session refused it."""
+        try:
+            self.session.put(keys.alert_key(alert.id), encode_alert(alert))
+        except self._zenoh.ZError as exc:
+            log.warning("cannot publish alert %s: %s", alert.id, exc)
+            return False
+        return True
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+        self._subs.clear()
+        if not self.session.is_closed():
+            self.session.close()
+
+    def __enter__(self) -> "FleetLink":
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        self.close()
+
+
+class Link(Protocol):
+    drops: int
+
+    def get(self, timeout_s: float) -> Inbound | None: ...
+
+    def publish_alert(self, alert: Alert) -> bool: ...
+
+
+# A fusion step: people of several UAVs -> fused people (same type), given the time.
+Fusion = Callable[[Sequence[PersonView], int], Sequence[PersonView]]
+
+
+@dataclass(frozen=True, slots=True)
+class NodeConfig:
+    tick_ms: int = 200  # rules, commit, view refresh
+    stats_path: Path | None = None  # JSON counters written every stats_every_ms (atomically)
+    stats_every_ms: int = 1000
+    malformed_log_every_ms: int = 10_000  # per key
+    latency_samples: int = 50_000
+
+
+@dataclass
+class Counters:
+    reports: int = 0  # decoded reports (any sequence outcome)
+    statuses: int = 0
+    alive_events: int = 0
+    malformed: dict[str, int] = field(default_factory=dict)  # key -> count
+    alerts: int = 0  # raised (stored) alerts
+    publish_errors: int = 0
+    ticks: int = 0
+
+
+class GroundStation:
+    """The owned loop: decode, update state, store, run rules, publish alerts."""
+
+    def __init__(self, link: Link, store: Store, fleet: FleetState, engine: AlertEngine, *,
+                 clock_ms: Callable[[], int] = wall_ms, fusion: Fusion | None = None,
+                 config: NodeConfig = NodeConfig(), on_alert: Callable[[Alert], None] | None = None):
+        self.link, self.store, self.fleet, self.engine = link, store, fleet, engine
+        self.clock_ms = clock_ms
+        self.fusion = fusion
+        self.config = config
+        self.on_alert = on_alert
+        self.counters = Counters()
+        self.latencies_ms: deque[int] = deque(maxlen=config.latency_samples)
+        self.recent_alerts: deque[Alert] = deque(store.alerts(limit=50)[::-1], maxlen=50)
+        self.snapshot: FleetSnapshot = fleet.snapshot(clock_ms())
+        self._last_malformed_log: dict[str, int] = {}
+        seeded = engine.seed(store.active_alerts(), clock_ms())
+        if seeded:
+            log.info("restored %d active alert condition(s) from %s", seeded, store.path)
+
+    # -- one message ----------------------------------------------------------------------
+
+    def handle(self, msg: Inbound) -> None:
+        try:
+            if msg.kind == "report":
+                self._handle_report(msg)
+            elif msg.kind == "status":
+                status = decode_status(msg.payload)
+                self._check_key_uav(msg.key, status.uav)
+                self.fleet.apply_status(status, msg.rx_ms)
+                self.store.add_status(status, msg.payload, msg.rx_ms)
+                self.counters.statuses += 1
+            elif msg.kind == "alive":
+                uav = keys.parse_uav(msg.key)
+                self.counters.alive_events += 1
+                if self.fleet.set_alive(uav, bool(msg.alive), msg.rx_ms):
+                    log.info("uav %s %s", uav, "alive" if msg.alive else "lost")
+            else:
+                raise ReportDecodeError(f"expected a report, status or alive message, got {msg.kind!r}")
+        except (ReportDecodeError, KeyExprError) as exc:
+            self._malformed(msg, exc)
+
+    def _handle_report(self, msg: Inbound) -> None:
+        report = decode_report(msg.payload)
+        self.latencies_ms.append(self.clock_ms() - report.stamp_ms)  # capture -> decoded here
+        self._check_key_uav(msg.key, report.uav)
+        outcome = self.fleet.apply_report(report, msg.rx_ms)
+        self.store.add_report(report, msg.payload, msg.rx_ms, outcome.kind)
+        self.counters.reports += 1
+
+    @staticmethod
+    def _check_key_uav(key: str, uav: str) -> None:
+        key_uav = keys.parse_uav(key)
+        if key_uav != uav:
+            raise ReportDecodeError(f"expected uav {key_uav!r} as in key {key!r}, got {uav!r} in the payload")
+
+    def _malformed(self, msg: Inbound, exc: Exception) -> None:
+        counts = self.counters.malformed
+        key = msg.key if msg.key in counts or len(counts) < MAX_MALFORMED_KEYS else "other"
+        counts[key] = counts.get(key, 0) + 1
+        last = self._last_malformed_log.get(key)
+        if last is None or msg.rx_ms - last >= self.config.malformed_log_every_ms:
+            self._last_malformed_log[key] = msg.rx_ms
+            log.warning("dropped malformed %s on %s (%d so far): %s", msg.kind, key, counts[key], exc)
+
+    # -- periodic -------------------------------------------------------------------------
+
+    def tick(self, now_ms: int | None = None) -> list[Alert]:
+        """Rules over the current state; stores, publishes and returns the new alerts."""
+        now_ms = self.clock_ms() if now_ms is None else now_ms
+        snap = self.fleet.snapshot(now_ms)
+        if self.fusion is not None:
+            snap = snap.with_people(self.fusion(snap.people, now_ms))
+        self.snapshot = snap
+        raised = []
+        for alert in self.engine.run(snap, now_ms):
+            if not self.store.add_alert(alert):
+                continue
+            raised.append(alert)
+            self.counters.alerts += 1
+            self.recent_alerts.append(alert)
+            log.info("alert %s %s: %s", alert.id, alert.type, alert.message)
+            if not self.link.publish_alert(alert):  # it is stored all the same
+                self.counters.publish_errors += 1
+            if self.on_alert is not None:
+                self.on_alert(alert)
+        self.store.end_conditions(self.engine.pop_ended(), now_ms)
+        self.store.commit()
+        self.counters.ticks += 1
+        return raised
+
+    def stats(self) -> dict:
+        c = self.counters
+        lat = sorted(self.latencies_ms)
+        totals = self.fleet.totals()
+        return {
+            "reports": c.reports,
+            "reports_new": totals["reports"],
+            "lost": totals["lost"],
+            "duplicates": totals["duplicates"],
+            "reordered": totals["reordered"],
+            "restarts": totals["restarts"],
+            "statuses": c.statuses,
+            "alive_events": c.alive_events,
+            "malformed": dict(c.malformed),
+            "malformed_total": sum(c.malformed.values()),
+            "inbox_drops": self.link.drops,
+            "alerts": c.alerts,
+            "publish_errors": c.publish_errors,
+            "latency_ms": {
+                "n": len(lat),
+                "median": lat[len(lat) // 2] if lat else None,
+                "p99": lat[min(len(lat) - 1, (99 * len(lat)) // 100)] if lat else None,
+                "max": lat[-1] if lat else None,
+            },
+            "uavs": {
+                u.uav: {"alive": u.alive, "reports": u.reports, "lost": u.lost, "duplicates": u.duplicates,
+                        "restarts": u.restarts, "seq": u.seq, "n_people": u.n_people}
+                for u in self.snapshot.uavs
+            },
+            "people": len(self.snapshot.people),
+        }
+
+    def write_stats(self) -> None:
+        path = self.config.stats_path
+        if path is None:
+            return
+        tmp = Path(f"{path}.tmp")
+        tmp.write_text(json.dumps(self.stats(), sort_keys=True) + "\n")
+        os.replace(tmp, path)
+
+    # -- the loop -------------------------------------------------------------------------
+
+    def run(self, stop: threading.Event, duration_s: float | None = None,
+            on_tick: Callable[["GroundStation"], None] | None = None, max_batch: int = 512) -> None:
+        """Process until ``stop`` is set or ``duration_s`` has passed; final tick and stats."""
+        t0 = time.monotonic()
+        end = None if duration_s is None else t0 + duration_s
+        tick_s = self.config.tick_ms / 1000
+        next_tick = t0 + tick_s
+        next_stats = t0
+        while not stop.is_set():
+            now = time.monotonic()
+            if end is not None and now >= end:
+                break
+            msg = self.link.get(max(0.0, min(next_tick, end or next_tick) - now))
+            n = 0
+            while msg is not None:
+                self.handle(msg)
+                n += 1
+                msg = self.link.get(0) if n < max_batch else None
+            now = time.monotonic()
+            if now >= next_tick:
+                self.tick()
+                next_tick = now + tick_s
+                if on_tick is not None:
+                    on_tick(self)
+                if now >= next_stats:
+                    self.write_stats()
+                    next_stats = now + self.config.stats_every_ms / 1000
+        for _ in range(100_000):  # what already arrived is still stored (bounded under a flood)
+            if (msg := self.link.get(0)) is None:
+                break
+            self.handle(msg)
+        self.tick()
+        self.write_stats()

@@ -1,0 +1,186 @@
+"""Alert rules with injected now_ms: onset, de-duplication, re-onset, seeding, zones."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from common.errors import ConfigError
+from common.report import decode_alert, encode_alert
+from ground_station.alerts import (
+    CASUALTY,
+    UAV_LOST,
+    UAV_STALE,
+    ZONE,
+    AlertEngine,
+    LyingRule,
+    UavLostRule,
+    UavStaleRule,
+    Zone,
+    ZoneRule,
+    default_rules,
+    load_zones,
+)
+from ground_station.fleet import LYING, FleetState
+from tests.ground_station.doubles_link import T0_MS, person, report
+
+SQUARE = Zone("field", ((35.0, 139.0), (35.0, 139.01), (35.01, 139.01), (35.01, 139.0)))
+
+
+def lying_fleet(durations_s: list[float], primary: int = LYING) -> FleetState:
+    fleet = FleetState(person_timeout_ms=60_000)
+    for i, t in enumerate(durations_s):
+        fleet.apply_report(report(seq=i, stamp_ms=T0_MS + int(t * 1000), people=[person(4, primary=primary)]),
+                           T0_MS + int(t * 1000))
+    return fleet
+
+
+@pytest.mark.parametrize(
+    "times_s, primary, expected",
+    [([], LYING, 0), ([0, 10, 29.9], LYING, 0), ([0, 10, 30], LYING, 1), ([0, 40], 0, 0)],
+)
+def test_lying_rule_threshold(times_s, primary, expected) -> None:
+    rule = LyingRule(lying_s=30)
+    now = T0_MS + 40_000
+    alerts = rule.trigger(lying_fleet(times_s, primary).snapshot(now), now)
+    assert len(alerts) == expected
+    for a in alerts:
+        assert (a.type, a.uav, a.track, a.lat_deg) == (CASUALTY, "u1", 4, 35.0)
+        assert a.extra["lying_s"] >= 30 and a.extra["condition"] == "lying:u1/4"
+        assert decode_alert(encode_alert(a)) == a  # every alert a rule makes is encodable
+
+
+def test_lying_once_per_onset() -> None:
+    rule = LyingRule(lying_s=5)
+    fleet = FleetState(person_timeout_ms=60_000)
+    raised = []
+    # lying 0-10 s, standing at 11 s, lying again from 12 s
+    for i, t in enumerate(range(0, 25)):
+        primary = 0 if t == 11 else LYING
+        now = T0_MS + t * 1000
+        fleet.apply_report(report(seq=i, stamp_ms=now, people=[person(4, primary=primary)]), now)
+        raised += [(t, a.id) for a in rule.trigger(fleet.snapshot(now), now)]
+    assert [t for t, _ in raised] == [5, 17]
+    assert raised[0][1] != raised[1][1]
+    assert rule.pop_ended() == ["lying:u1/4"] and rule.pop_ended() == []
+
+
+def test_lost_and_stale_rules() -> None:
+    fleet = FleetState()
+    engine = AlertEngine([UavLostRule(), UavStaleRule(stale_s=10)])
+    fleet.apply_report(report("a", seq=0), T0_MS)
+    fleet.apply_report(report("b", seq=0), T0_MS)
+    fleet.set_alive("a", True, T0_MS)
+    fleet.set_alive("b", True, T0_MS)
+
+    def run(t_s: float) -> list[tuple[str, str]]:
+        now = T0_MS + int(t_s * 1000)
+        return [(a.type, a.uav) for a in engine.run(fleet.snapshot(now), now)]
+
+    assert run(5) == []
+    fleet.set_alive("a", False, T0_MS + 6000)
+    assert run(6) == [(UAV_LOST, "a")]
+    assert run(7) == []
+    fleet.apply_report(report("b", seq=1, stamp_ms=T0_MS + 9000), T0_MS + 9000)
+    assert run(18.9) == []
+    assert run(19) == [(UAV_STALE, "b")]  # a lost UAV is not also stale
+    assert run(30) == []
+    fleet.set_alive("a", True, T0_MS + 31_000)  # back: the lost condition ends, stale counts from now
+    assert run(31) == [] and engine.pop_ended() == ["lost:a"]
+    assert run(41) == [(UAV_STALE, "a")]
+
+
+def test_stale_uav_that_never_reported() -> None:
+    fleet = FleetState()
+    fleet.set_alive("c", True, T0_MS)
+    rule = UavStaleRule(stale_s=2)
+    assert rule.trigger(fleet.snapshot(T0_MS + 1999), T0_MS + 1999) == []
+    assert [a.uav for a in rule.trigger(fleet.snapshot(T0_MS + 2000), T0_MS + 2000)] == ["c"]
+
+
+@pytest.mark.parametrize(
+    "lat, lon, inside",
+    [(35.005, 139.005, True), (35.02, 139.005, False), (34.99, 139.005, False), (35.005, 139.02, False), (35.0099, 139.0001, True)],
+)
+def test_zone_contains(lat, lon, inside) -> None:
+    assert SQUARE.contains(lat, lon) is inside
+
+
+def test_concave_zone() -> None:
+    # an L shape: the notch (upper right) is outside
+    ell = Zone("ell", ((0, 0), (0, 2), (1, 2), (1, 1), (2, 1), (2, 0)))
+    assert ell.contains(0.5, 1.5) and ell.contains(1.5, 0.5) and not ell.contains(1.5, 1.5)
+
+
+def test_zone_rule() -> None:
+    fleet = FleetState()
+    fleet.apply_report(report(seq=0, people=[person(1, lat_deg=35.005, lon_deg=139.005), person(2, lat_deg=36.0),
+                                            person(3, lat_deg=None)]), T0_MS)
+    alerts = ZoneRule([SQUARE]).trigger(fleet.snapshot(T0_MS), T0_MS)
+    assert [(a.type, a.track, a.extra["zone"]) for a in alerts] == [(ZONE, 1, "field")]
+
+
+def test_seed_prevents_duplicate_after_restart() -> None:
+    now = T0_MS + 40_000
+    first = AlertEngine(default_rules(lying_s=30))
+    [alert] = first.run(lying_fleet([0, 40]).snapshot(now), now)
+    # a new ground station: fresh state, rules seeded with the stored active alert
+    engine = AlertEngine(default_rules(lying_s=30))
+    assert engine.seed([alert], now) == 1
+    fleet = FleetState(person_timeout_ms=60_000)
+    raised = []
+    for i, t in enumerate(range(41, 80)):
+        t_ms = T0_MS + t * 1000
+        fleet.apply_report(report(seq=i, stamp_ms=t_ms, people=[person(4, primary=LYING)]), t_ms)
+        raised += engine.run(fleet.snapshot(t_ms), t_ms)
+    assert raised == []
+
+
+def test_seeded_condition_ends_after_grace() -> None:
+    now = T0_MS
+    engine = AlertEngine([UavLostRule()])
+    [alert] = UavLostRule().trigger(_lost_snapshot(now), now)
+    engine.seed([alert], now)
+    empty = FleetState().snapshot(now)
+    engine.run(empty, now + 4999)
+    assert engine.pop_ended() == []
+    engine.run(empty, now + 5000)
+    assert engine.pop_ended() == ["lost:u1"]
+
+
+def _lost_snapshot(now: int):
+    fleet = FleetState()
+    fleet.set_alive("u1", False, now)
+    return fleet.snapshot(now)
+
+
+@pytest.mark.parametrize(
+    "content, expected",
+    [
+        ("", "readable JSON"),
+        ("{}", "list of zones"),
+        ('{"zones": []}', None),
+        ('[{"name": "a", "polygon": [[0, 0], [0, 1]]}]', "at least 3"),
+        ('[{"name": "a", "polygon": [[0, 0], [0, 1], [91, 0]]}]', "in range"),
+        ('[{"name": "a", "polygon": [[0, 0], [0, 1], [1, "x"]]}]', "in range"),
+        ('[{"polygon": [[0, 0], [0, 1], [1, 1]]}]', "name"),
+        ('[{"name": "a", "polygon": [[0, 0], [0, 1], [1, 1]]}, {"name": "a", "polygon": [[0, 0], [0, 1], [1, 1]]}]', "distinct"),
+        ('{"zones": [{"name": "river", "polygon": [[35, 139], [35, 139.01], [35.01, 139.01]]}]}', None),
+    ],
+)
+def test_load_zones(tmp_path, content: str, expected) -> None:
+    path = tmp_path / "zones.json"
+    path.write_text(content)
+    if expected is None:
+        zones = load_zones(path)
+        assert len(zones) == len(json.loads(content)["zones"])
+    else:
+        with pytest.raises(ConfigError, match=expected):
+            load_zones(path)
+
+
+@pytest.mark.parametrize("make", [lambda: LyingRule(-1), lambda: UavStaleRule(0)])
+def test_bad_rule_parameters(make) -> None:
+    with pytest.raises(ConfigError):
+        make()
