@@ -7,7 +7,7 @@ import re
 from dataclasses import dataclass
 
 from common.errors import ConfigError, KeyExprError
-from common.geo import CameraPose
+from common.geo import CameraMount, CameraPose
 from common.keys import validate_uav_id
 from common.zenoh_config import ZenohSettings, settings_json5
 
@@ -30,6 +30,7 @@ class AgentConfig:
     heading_deg: float = 0.0  # optical axis azimuth, clockwise from north
     pitch_deg: float = 90.0  # camera depression below the horizon (90 = nadir)
     hfov_deg: float = 70.0
+    fixed_mount: bool = False  # camera fixed to the airframe (vehicle roll/pitch turn it); else a gimbal
     mavlink: str | None = None  # pymavlink connection string, e.g. /dev/ttyACM0 or udpin:127.0.0.1:14550
     baud: int = 57600
     status_period_s: float = 1.0
@@ -70,6 +71,10 @@ class AgentConfig:
             raise ConfigError(f"expected hfov_deg in (0, 180), got {self.hfov_deg}")
         if self.perception_factory is not None and not _FACTORY_RE.fullmatch(self.perception_factory):
             raise ConfigError(f"expected a perception factory as module:name, got {self.perception_factory!r}")
+
+    def camera_mount(self) -> CameraMount:
+        """The mount for MAVLink poses: pitch_deg below the nose, hfov_deg."""
+        return CameraMount(pitch_deg=self.pitch_deg, hfov_deg=self.hfov_deg, stabilised=not self.fixed_mount)
 
     @property
     def connect(self) -> tuple[str, ...]:

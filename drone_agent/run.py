@@ -190,7 +190,7 @@ def run_agent(config: AgentConfig, stop: threading.Event, *, node=None, clock: C
     factory = load_perception_factory(config.perception_factory)
     perception = factory(config.weights, threads=config.threads)
     model_id = str(getattr(perception, "model_id", "unknown"))[:64]
-    mount = CameraMount(pitch_deg=config.pitch_deg, hfov_deg=config.hfov_deg, stabilised=True)
+    mount = config.camera_mount()
     source = FrameSource(make_reader(config.source, fps=config.source_fps, epoch_s=config.scene_epoch_s, clock=clock),
                          loop=config.loop)
     telemetry = None
@@ -299,6 +299,8 @@ def add_arguments(parser) -> None:
     pose.add_argument("--heading", type=float, default=0.0, help="camera heading, degrees clockwise from north")
     pose.add_argument("--pitch", type=float, default=90.0, help="camera depression below the horizon (90 = nadir)")
     pose.add_argument("--hfov", type=float, default=70.0, help="horizontal field of view, degrees")
+    pose.add_argument("--fixed-mount", action="store_true",
+                      help="with --mavlink: the camera is fixed to the airframe (default: a gimbal that cancels roll/pitch)")
     parser.add_argument("--mavlink", metavar="CONN", help="flight controller, e.g. /dev/ttyACM0 or udpin:127.0.0.1:14550")
     parser.add_argument("--baud", type=int, default=57600, help="serial baud rate (default 57600)")
     parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
@@ -317,6 +319,7 @@ def config_from_args(args) -> AgentConfig:
         uav_id=args.uav_id, source=args.source, zenoh=settings_from_args(args), weights=args.weights,
         threads=args.threads, max_rate_hz=args.max_rate, lat_deg=args.lat, lon_deg=args.lon,
         alt_agl_m=args.alt_agl, heading_deg=args.heading, pitch_deg=args.pitch, hfov_deg=args.hfov,
+        fixed_mount=args.fixed_mount,
         mavlink=args.mavlink, baud=args.baud, status_period_s=args.status_period, duration_s=args.duration,
         loop=args.loop, source_fps=args.source_fps, scene_epoch_s=args.scene_epoch,
         perception_factory=args.perception_factory,

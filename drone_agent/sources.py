@@ -2,10 +2,10 @@
 
 One small interface for all of them, :class:`FrameSource`: ``open()``, ``latest(timeout_s)``
 (the newest frame with its capture stamp), ``close()`` and an ``ok`` flag. A grabber thread reads
-the device as fast as the device delivers (files and the synthetic scene are paced to their
-frame rate) and keeps only the newest frame in a :class:`LatestSlot`, so processing always works
-on the newest frame, nothing queues without bound, and every frame overwritten unprocessed is
-counted as dropped.
+the device as fast as the device delivers (files are paced to their frame rate) and keeps only
+the newest frame in a :class:`LatestSlot`, so processing always works on the newest frame,
+nothing queues without bound, and every frame overwritten unprocessed is counted as dropped.
+The synthetic scene renders on demand instead (see :class:`SyntheticReader`).
 
 A device that fails (a lost camera, an unreadable file) sets ``ok`` False, counts the failure
 and is reopened with exponential backoff. A video file or folder that ends either loops or
@@ -71,6 +71,7 @@ class Reader(Protocol):
     name: str
     period_s: float | None
     rejected: int  # unreadable items skipped (logged)
+    on_demand: bool  # simulated: make the next frame only once the last one was taken (no waste)
 
     def open(self) -> None: ...
     def read(self) -> Frame | None: ...
@@ -90,6 +91,7 @@ class CaptureReader:
     def __init__(self, target: int | str, *, live: bool, fps: float | None = None, clock: Clock = time.time):
         self.name = f"camera {target}" if isinstance(target, int) else str(target)
         self.rejected = 0
+        self.on_demand = False
         self._target = target
         self._live = live
         self._fps = fps
@@ -138,6 +140,7 @@ class FolderReader:
     def __init__(self, folder: str | Path, *, fps: float | None = None, clock: Clock = time.time):
         self.name = str(folder)
         self.rejected = 0
+        self.on_demand = False
         self.period_s = 1.0 / (fps or DEFAULT_PACED_FPS)
         self._folder = Path(folder)
         self._clock = clock
@@ -178,12 +181,15 @@ class FolderReader:
 class SyntheticReader:
     """The live synthetic scene of a seed: each read renders the scene at the wall time since
     ``epoch_s`` (default: when the source is opened). Endless; every frame carries the scene's
-    camera pose and origin."""
+    camera pose and origin. Rendering costs tens of ms, so it is on demand: the next frame is
+    rendered (at most ``fps`` per second) once the last one was taken, in parallel with the
+    processing of that one, and no rendered frame is wasted."""
 
     def __init__(self, seed: int, *, fps: float | None = None, epoch_s: float | None = None,
                  size: tuple[int, int] | None = None, clock: Clock = time.time):
         self.name = f"{SYNTHETIC_PREFIX}{seed}"
         self.rejected = 0
+        self.on_demand = True
         self.period_s = 1.0 / (fps or DEFAULT_PACED_FPS)
         self.seed = seed
         self._epoch_s = epoch_s
@@ -280,7 +286,13 @@ class LatestSlot:
             if not self._cond.wait_for(lambda: self._item is not None or self._closed, timeout_s):
                 return None
             item, self._item = self._item, None
+            self._cond.notify_all()
             return item
+
+    def wait_taken(self, timeout_s: float | None = None) -> bool:
+        """Wait until the slot is empty (its item was read) or closed; False on timeout."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self._item is None or self._closed, timeout_s)
 
     def close(self) -> None:
         with self._cond:
@@ -404,6 +416,8 @@ class FrameSource:
         next_s = time.monotonic()
         try:
             while not self._stop.is_set():
+                if getattr(reader, "on_demand", False) and not self._slot.wait_taken(0.1):
+                    continue
                 if not opened:
                     try:
                         reader.open()

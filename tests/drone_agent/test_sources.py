@@ -219,6 +219,7 @@ class FlakyReader:
     name = "flaky"
     period_s = 0.002
     rejected = 0
+    on_demand = False
 
     def __init__(self, good: int, fail_reads: int):
         self.good, self.fail_reads = good, fail_reads
@@ -277,3 +278,23 @@ def test_synthetic_reader_renders_scene_at_wall_time():
 
     expect = SceneStream(3).camera_pose(2.5)  # scene time = stamp - epoch
     assert b.pose.camera == expect
+
+
+def test_synthetic_source_renders_on_demand_without_drops():
+    pytest.importorskip("drone_agent.data.synth", reason="SceneStream (drone_agent/data/synth.py) not landed yet")
+    src = FrameSource(SyntheticReader(5, fps=100.0)).open()
+    try:
+        frames = []
+        deadline = time.monotonic() + 20.0
+        while len(frames) < 3 and time.monotonic() < deadline:
+            frame = src.latest(0.5)
+            if frame is not None:
+                frames.append(frame)
+                time.sleep(0.15)  # slow processing: a camera would drop frames meanwhile
+        assert len(frames) == 3
+        assert [f.index for f in frames] == [0, 1, 2]  # nothing rendered in vain
+        assert src.status().frames_dropped == 0 and src.ok
+        assert all(f.pose is not None for f in frames)
+        assert frames[0].stamp_s < frames[1].stamp_s < frames[2].stamp_s
+    finally:
+        src.close()

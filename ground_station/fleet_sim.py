@@ -1,0 +1,457 @@
+"""`fleet-sim`: the demo. A router, N simulated drones and the ground station on this machine.
+
+    fleet-sim --drones N --duration S [--seed S] [--weights W] [--no-mavlink] [--perception-factory M:N]
+
+It starts ``field-router`` on a free 127.0.0.1 port (and waits for its endpoint line), the
+ground station (``ground-station --connect EP --db runs/fleet-sim.db``) and N agents
+(``drone-agent run --source synthetic:<seed+i>``: a different scene and flight path each, the
+shipped weights unless ``--weights``). Each agent gets a simulated MAVLink flight controller
+(drone_agent/sim_fc.py, a thread of this process) flying its scene's camera path, so the MAVLink
+pose and the pixels agree; it sends to the agent's own UDP loopback port (the agent listens with
+``--mavlink udpin:127.0.0.1:PORT``). ``--no-mavlink``: the agents use the scene's own pose.
+
+While it runs it prints a live summary (per UAV: reports, fps, people, GPS) and every alert as
+it arrives, subscribing to the fleet's keys itself. After ``--duration`` it stops by itself.
+Every child is stopped by PID (SIGTERM, then SIGKILL after a grace period) on the way out,
+whether the run ended, was interrupted (Ctrl-C, SIGTERM) or one child died (reported, with the
+end of its log; the rest are then shut down and the exit code is 1). Child logs go to
+``runs/fleet-sim/<name>.log``.
+
+Exit codes: 0 done, 1 a child failed, 2 bad arguments, 3 no usable model weights (the real
+model is checked first; ``--perception-factory`` is the test hook that replaces it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import math
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Sequence
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+STOP_GRACE_S = 5.0  # SIGTERM -> SIGKILL
+ROUTER_READY_S = 20.0
+SUMMARY_PERIOD_S = 2.0
+CHILD_SELF_STOP_MARGIN_S = 30.0  # agents bound their own run, in case fleet-sim is killed outright
+WEIGHTS_EXIT = 3
+
+
+# ----------------------------------------------------------------------------- child processes
+
+
+def module_cmd(module: str, *args: str, func: str = "main") -> list[str]:
+    """Command that runs ``module.func()`` (an entry point) with this interpreter and ``args``."""
+    return [sys.executable, "-c", f"import sys; from {module} import {func}; sys.exit({func}())", *args]
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    """A port on 127.0.0.1 that was free a moment ago (TCP by default, SOCK_DGRAM for UDP)."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
+    """Linux: the child gets SIGTERM when fleet-sim dies, even by SIGKILL."""
+    import ctypes
+
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+@dataclass
+class Child:
+    """One child process with its log file; stopped by PID."""
+
+    name: str
+    proc: subprocess.Popen
+    log_path: Path | None
+    expected_exit: bool = False  # set once we asked it to stop (or it was meant to end)
+
+    @classmethod
+    def start(cls, name: str, cmd: Sequence[str], log_dir: Path | None, *, stdout_pipe: bool = False,
+              die_with_parent: bool = False, cwd: Path = REPO_ROOT) -> "Child":
+        """Start ``cmd``; stderr (and stdout unless piped) go to ``log_dir/<name>.log``.
+
+        ``die_with_parent`` uses a pre-exec hook: only safe while this process has one thread.
+        """
+        log_path = None if log_dir is None else log_dir / f"{name}.log"
+        log_file: IO | int = subprocess.DEVNULL if log_path is None else open(log_path, "wb")
+        try:
+            proc = subprocess.Popen(
+                list(cmd), cwd=cwd, stdin=subprocess.DEVNULL,
+                stdout=subprocess.PIPE if stdout_pipe else log_file, stderr=log_file,
+                start_new_session=True,  # Ctrl-C reaches fleet-sim only; it stops the children in order
+                preexec_fn=_die_with_parent if die_with_parent and sys.platform.startswith("linux") else None,
+                env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            )
+        finally:
+            if log_file is not subprocess.DEVNULL:
+                log_file.close()  # the child holds its own descriptor
+        return cls(name, proc, log_path)
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def read_line(self, timeout_s: float) -> str | None:
+        """One line of the piped stdout within timeout_s (None on timeout or EOF)."""
+        if self.proc.stdout is None:
+            raise RuntimeError(f"{self.name}: stdout is not piped")
+        ready, _, _ = select.select([self.proc.stdout], [], [], max(0.0, timeout_s))
+        if not ready:
+            return None
+        line = self.proc.stdout.readline()
+        return line.decode("utf-8", "replace").rstrip("\n") if line else None
+
+    def wait_for_line(self, prefix: str, timeout_s: float) -> str:
+        """The first stdout line starting with ``prefix``; RuntimeError if the child exits or time runs out."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            line = self.read_line(min(0.25, deadline - time.monotonic()))
+            if line is not None and line.startswith(prefix):
+                return line
+            if line is None and not self.alive():
+                raise RuntimeError(f"{self.name} exited with {self.proc.returncode} before printing {prefix!r}"
+                                   f"{self.log_tail()}")
+        raise RuntimeError(f"{self.name} printed no {prefix!r} line within {timeout_s:.0f} s{self.log_tail()}")
+
+    def stop(self, grace_s: float = STOP_GRACE_S) -> int | None:
+        """SIGTERM, wait up to grace_s, then SIGKILL; the exit code (negative: killed by a signal)."""
+        self.expected_exit = True
+        if self.alive():
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.pid, signal.SIGTERM)
+            try:
+                self.proc.wait(grace_s)
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(self.pid, signal.SIGKILL)
+                self.proc.wait(5.0)
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+        return self.proc.returncode
+
+    def log_tail(self, lines: int = 8) -> str:
+        if self.log_path is None or not self.log_path.exists():
+            return ""
+        tail = self.log_path.read_text("utf-8", "replace").splitlines()[-lines:]
+        return "".join(f"\n    | {t}" for t in tail)
+
+
+def start_router(log_dir: Path | None, port: int | None = None, *, die_with_parent: bool = False) -> tuple[Child, str]:
+    """``field-router`` on 127.0.0.1 (a free port unless given); returns (child, endpoint) once it listens."""
+    endpoint = f"tcp/127.0.0.1:{port or free_port()}"
+    child = Child.start("router", module_cmd("common.router", "--listen", endpoint), log_dir, stdout_pipe=True,
+                        die_with_parent=die_with_parent)
+    try:
+        child.wait_for_line("field-router listening on", ROUTER_READY_S)
+    except RuntimeError:
+        child.stop()
+        raise
+    return child, endpoint
+
+
+# ----------------------------------------------------------------------------- the fleet
+
+
+@dataclass(frozen=True, slots=True)
+class DronePlan:
+    uav: str
+    seed: int
+    mavlink_port: int | None
+
+
+def agent_command(plan: DronePlan, endpoint: str, args, *, scene_epoch_s: float | None = None,
+                  mount_pitch_deg: float | None = None, mount_hfov_deg: float | None = None) -> list[str]:
+    cmd = module_cmd("drone_agent.cli", "run", "--uav-id", plan.uav, "--source", f"synthetic:{plan.seed}",
+                     "--connect", endpoint, "--threads", str(args.threads), "--max-rate", str(args.max_rate),
+                     "--duration", str(args.duration + CHILD_SELF_STOP_MARGIN_S))
+    if args.weights:
+        cmd += ["--weights", args.weights]
+    if args.perception_factory:
+        cmd += ["--perception-factory", args.perception_factory]
+    if plan.mavlink_port is not None:
+        cmd += ["--mavlink", f"udpin:127.0.0.1:{plan.mavlink_port}", "--fixed-mount",
+                "--pitch", f"{mount_pitch_deg:.6f}", "--hfov", f"{mount_hfov_deg:.6f}"]
+    if scene_epoch_s is not None:
+        cmd += ["--scene-epoch", f"{scene_epoch_s:.6f}"]
+    return cmd
+
+
+def start_flight_controller(plan: DronePlan):
+    """A SimFlightController flying the scene's camera path to the agent's UDP port; returns
+    (controller, scene epoch, mount). The epoch is taken just before the controller starts, so the
+    agent's scene time and the controller's flight time agree to about a millisecond."""
+    from drone_agent.data.synth import SceneStream
+    from drone_agent.sim_fc import SimFlightController, scene_flight
+
+    scene = SceneStream(plan.seed)
+    path, mount = scene_flight(scene.camera_pose, scene.origin_lat_deg, scene.origin_lon_deg)
+    fc = SimFlightController(f"udpout:127.0.0.1:{plan.mavlink_port}", path)
+    epoch_s = time.time()
+    fc.start()
+    return fc, epoch_s, mount
+
+
+def check_weights(weights: str | None) -> str | None:
+    """None if the real model loads, else why not (run in a child: torch stays out of fleet-sim)."""
+    code = ("import sys\n"
+            "from common.errors import WeightsError\n"
+            "from drone_agent.perception.pipeline import Perception\n"
+            "try:\n"
+            "    Perception.load(sys.argv[1] or None, threads=1)\n"
+            "except WeightsError as exc:\n"
+            "    print(exc); sys.exit(3)\n")
+    proc = subprocess.run([sys.executable, "-c", code, weights or ""], cwd=REPO_ROOT, capture_output=True,
+                          text=True, timeout=300)
+    if proc.returncode == 0:
+        return None
+    why = (proc.stdout.strip() or proc.stderr.strip().splitlines()[-1:] or ["unknown error"])
+    return why if isinstance(why, str) else why[0]
+
+
+# ----------------------------------------------------------------------------- live summary
+
+
+@dataclass(slots=True)
+class UavView:
+    reports: int = 0
+    people: int = 0
+    located: int = 0
+    fps: float = 0.0
+    lat_deg: float | None = None
+    lon_deg: float | None = None
+    gps_fix: bool = False
+    camera_ok: bool = False
+    link_ok: bool = False
+    alive: bool = False
+    model_id: str = ""
+    last_stamp_ms: int = 0
+
+
+@dataclass(slots=True)
+class Summary:
+    uavs: dict[str, UavView] = field(default_factory=dict)
+    alerts: list = field(default_factory=list)
+    rejected: int = 0  # payloads that did not decode
+
+    def view(self, uav: str) -> UavView:
+        return self.uavs.setdefault(uav, UavView())
+
+
+class FleetWatcher:
+    """A Zenoh client subscribed to reports, statuses, liveliness and alerts (FIFO channels,
+    drained by ``poll`` in the caller's loop)."""
+
+    def __init__(self, endpoint: str):
+        import zenoh
+
+        from common import keys
+        from common.zenoh_config import client_config
+
+        self._zenoh = zenoh
+        self._keys = keys
+        self.session = zenoh.open(client_config(endpoint))
+        self._subs = {
+            "report": self.session.declare_subscriber(keys.ALL_REPORTS),
+            "status": self.session.declare_subscriber(keys.ALL_STATUS),
+            "alert": self.session.declare_subscriber(keys.ALL_ALERTS),
+            "alive": self.session.liveliness().declare_subscriber(keys.ALL_ALIVE, history=True),
+        }
+        self.summary = Summary()
+
+    def poll(self, on_alert) -> None:
+        from common.errors import FleetError
+        from common.report import decode_alert, decode_report, decode_status
+
+        s = self.summary
+        for kind, sub in self._subs.items():
+            for _ in range(10_000):  # bounded drain
+                sample = sub.try_recv()
+                if sample is None:
+                    break
+                try:
+                    if kind == "alive":
+                        v = s.view(self._keys.parse_uav(sample.key_expr))
+                        v.alive = sample.kind == self._zenoh.SampleKind.PUT
+                    elif kind == "report":
+                        r = decode_report(sample.payload.to_bytes())
+                        v = s.view(r.uav)
+                        v.reports += 1
+                        v.people = len(r.people)
+                        v.located = sum(p.lat_deg is not None for p in r.people)
+                        v.lat_deg, v.lon_deg, v.gps_fix, v.last_stamp_ms = r.lat_deg, r.lon_deg, r.gps_fix, r.stamp_ms
+                    elif kind == "status":
+                        st = decode_status(sample.payload.to_bytes())
+                        v = s.view(st.uav)
+                        v.fps, v.camera_ok, v.link_ok, v.model_id = st.fps, st.camera_ok, st.link_ok, st.model_id
+                    else:
+                        alert = decode_alert(sample.payload.to_bytes())
+                        s.alerts.append(alert)
+                        on_alert(alert)
+                except FleetError:
+                    s.rejected += 1
+
+    def close(self) -> None:
+        for sub in self._subs.values():
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+        self.session.close()
+
+
+def format_summary(summary: Summary, elapsed_s: float, now_ms: int) -> str:
+    lines = [f"--- t={elapsed_s:5.1f} s: {len(summary.uavs)} UAVs, {len(summary.alerts)} alerts"
+             + (f", {summary.rejected} bad payloads" if summary.rejected else "")]
+    for uav in sorted(summary.uavs):
+        v = summary.uavs[uav]
+        gps = f"{v.lat_deg:.6f},{v.lon_deg:.6f}" if v.lat_deg is not None else "no position"
+        age = f"{(now_ms - v.last_stamp_ms) / 1000:.1f} s ago" if v.last_stamp_ms else "never"
+        lines.append(f"  {uav:10s} {'alive' if v.alive else 'GONE ':5s} {v.reports:5d} reports (last {age}), "
+                     f"{v.fps:4.1f} fps, {v.people:2d} people ({v.located} located), GPS {gps}"
+                     f"{'' if v.camera_ok or not v.reports else ', camera LOST'}")
+    return "\n".join(lines)
+
+
+def format_alert(alert) -> str:
+    where = f" at {alert.lat_deg:.6f},{alert.lon_deg:.6f}" if alert.lat_deg is not None else ""
+    return f"[ALERT {alert.type}] {alert.uav or '-'}: {alert.message}{where}"
+
+
+# ----------------------------------------------------------------------------- main
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="fleet-sim", description=__doc__.splitlines()[0])
+    p.add_argument("--drones", type=int, default=3, help="number of simulated drones (1-16, default 3)")
+    p.add_argument("--duration", type=float, default=60.0, help="seconds to run (default 60)")
+    p.add_argument("--seed", type=int, default=0, help="scene seed of the first drone; drone i flies seed + i")
+    p.add_argument("--weights", help="model weights for every agent (default: the shipped ones)")
+    p.add_argument("--no-mavlink", action="store_true", help="no simulated flight controllers: agents use the scene pose")
+    p.add_argument("--perception-factory", metavar="MODULE:NAME",
+                   help="test hook passed to every agent (e.g. tests.doubles:FakePerception): no real model")
+    p.add_argument("--threads", type=int, help="perception threads per agent (default: cores / drones, at least 1)")
+    p.add_argument("--max-rate", type=float, default=10.0, help="reports per second per agent at most (default 10)")
+    p.add_argument("--out", type=Path, default=Path("runs"), help="folder for fleet-sim.db and logs (default runs)")
+    return p
+
+
+class _Stop(Exception):
+    pass
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if not 1 <= args.drones <= 16 or not (args.duration > 0 and math.isfinite(args.duration)) or args.max_rate <= 0:
+        print("fleet-sim: expected 1 <= --drones <= 16, --duration > 0 and --max-rate > 0, got "
+              f"{args.drones}, {args.duration}, {args.max_rate}", file=sys.stderr)
+        return 2
+    if args.threads is None:
+        args.threads = max(1, (os.cpu_count() or 1) // args.drones)
+    if args.perception_factory is None:
+        print("fleet-sim: checking the model weights ...", flush=True)
+        why = check_weights(args.weights)
+        if why is not None:
+            print(f"fleet-sim: the real model cannot be loaded: {why}\n"
+                  "  Train or fetch weights (see README), pass --weights W, or run with "
+                  "--perception-factory tests.doubles:FakePerception for a model-free demo.", file=sys.stderr)
+            return WEIGHTS_EXIT
+    out = args.out if args.out.is_absolute() else Path.cwd() / args.out
+    log_dir = out / "fleet-sim"
+    log_dir.mkdir(parents=True, exist_ok=True)
+    db_path = out / "fleet-sim.db"
+
+    def _on_signal(signum, _frame):
+        raise _Stop(f"signal {signum}")
+
+    old_handlers = {s: signal.signal(s, _on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    children: list[Child] = []
+    controllers = []
+    watcher = None
+    failed: list[str] = []
+    exit_code = 0
+    try:
+        router, endpoint = start_router(log_dir, die_with_parent=True)
+        children.append(router)
+        print(f"fleet-sim: router {endpoint} (pid {router.pid}); logs in {log_dir}", flush=True)
+        gs = Child.start("ground-station", module_cmd("ground_station.cli", "--connect", endpoint, "--db", str(db_path)),
+                         log_dir, die_with_parent=True)
+        children.append(gs)
+        print(f"fleet-sim: ground station (pid {gs.pid}), db {db_path}", flush=True)
+        for i in range(args.drones):
+            plan = DronePlan(f"uav-{i + 1}", args.seed + i, None if args.no_mavlink else free_port(socket.SOCK_DGRAM))
+            extra = {}
+            if plan.mavlink_port is not None:
+                fc, epoch_s, mount = start_flight_controller(plan)
+                controllers.append(fc)
+                extra = dict(scene_epoch_s=epoch_s, mount_pitch_deg=mount.pitch_deg, mount_hfov_deg=mount.hfov_deg)
+            agent = Child.start(plan.uav, agent_command(plan, endpoint, args, **extra), log_dir)
+            children.append(agent)
+            print(f"fleet-sim: {plan.uav} (pid {agent.pid}) on synthetic:{plan.seed}"
+                  + (f", MAVLink on udp {plan.mavlink_port}" if plan.mavlink_port else ", scene pose"), flush=True)
+        watcher = FleetWatcher(endpoint)
+        start = time.monotonic()
+        next_summary = start + SUMMARY_PERIOD_S
+        while time.monotonic() - start < args.duration:
+            watcher.poll(lambda a: print(format_alert(a), flush=True))
+            dead = [c for c in children if not c.alive()]
+            if dead:
+                for c in dead:
+                    failed.append(c.name)
+                    print(f"fleet-sim: {c.name} (pid {c.pid}) exited with {c.proc.returncode}{c.log_tail()}",
+                          file=sys.stderr, flush=True)
+                exit_code = 1
+                break
+            if time.monotonic() >= next_summary:
+                print(format_summary(watcher.summary, time.monotonic() - start, int(time.time() * 1000)), flush=True)
+                next_summary += SUMMARY_PERIOD_S
+            time.sleep(0.1)  # the loop's tick: poll channels and children ~10 times a second
+        else:
+            print(f"fleet-sim: {args.duration:g} s done", flush=True)
+    except _Stop as exc:
+        print(f"fleet-sim: stopping ({exc})", flush=True)
+    except RuntimeError as exc:  # a child that did not come up
+        print(f"fleet-sim: {exc}", file=sys.stderr, flush=True)
+        exit_code = 1
+    finally:
+        for s in old_handlers:
+            signal.signal(s, signal.SIG_IGN)  # a second Ctrl-C must not cut the clean-up short
+        if watcher is not None:
+            watcher.poll(lambda a: print(format_alert(a), flush=True))
+            print(format_summary(watcher.summary, time.monotonic() - start, int(time.time() * 1000)), flush=True)
+            watcher.close()
+        # the ground station first (so it records no "lost" alerts for the drones we stop), then
+        # the agents, then the router
+        order = [c for c in children if c.name == "ground-station"] + \
+                [c for c in children if c.name not in ("ground-station", "router")] + \
+                [c for c in children if c.name == "router"]
+        for c in order:
+            was_alive = c.alive()
+            code = c.stop()
+            if was_alive and code not in (0, None) and c.name not in failed:
+                print(f"fleet-sim: {c.name} (pid {c.pid}) stopped with exit code {code}{c.log_tail(4)}",
+                      file=sys.stderr, flush=True)
+                exit_code = exit_code or 1
+        for fc in controllers:
+            fc.stop()
+        for s, h in old_handlers.items():
+            signal.signal(s, h)
+    print(f"fleet-sim: stopped {len(children)} processes; exit {exit_code}", flush=True)
+    return exit_code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
