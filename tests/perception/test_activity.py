@@ -78,3 +78,64 @@ def test_runtime_caps_candidates_and_checks_lengths():
     assert len(rt.states) == 2
     with pytest.raises(ConfigError):
         rt(feats, boxes, np.zeros(2))
+
+
+# --------------------------------------------------------------------------- the joint pipeline
+
+
+def _joint_checkpoint(path, **activity_kw):
+    from drone_agent.perception.pipeline import checkpoint_dict
+    from drone_agent.perception.poinet import POINet, POINetConfig
+
+    torch.manual_seed(0)
+    pcfg = POINetConfig(width=0.25, lateral_channels=4, head_channels=8)
+    poinet = POINet(pcfg)
+    act = ActivityNet(ActivityConfig(feat_channels=pcfg.feat_channels, hidden=8, enc_channels=4, **activity_kw))
+    state = {**{f"poinet.{k}": v for k, v in poinet.state_dict().items()}, **{f"activity.{k}": v for k, v in act.state_dict().items()}}
+    config = {**pcfg.to_dict(), "input_wh": [96, 64], "activity": act.config.to_dict(),
+              "runtime": {"tracker": {"min_hits": 2}, "min_conf": 0.0}}
+    torch.save(checkpoint_dict("joint", config, state, {}), path)
+    return config, state
+
+
+def test_joint_perception_tracks_and_actions_in_frame_pixels(tmp_path, monkeypatch):
+    from drone_agent.perception.joint_pipeline import JointPerception
+    from drone_agent.perception.pipeline import Perception, RawDetections
+
+    _joint_checkpoint(tmp_path / "joint.pt")
+    perception = Perception.load(tmp_path / "joint.pt", threads=1)
+    assert isinstance(perception, JointPerception) and perception.model_id.startswith("joint-w0.25-")
+    real = perception.detect_raw
+    boxes_map = np.array([[2, 2, 4, 6], [14, 8, 17, 14]], np.float32)  # map cells (stride 4)
+
+    def fixed_boxes(frame):
+        raw = real(frame)
+        return RawDetections(boxes_map, np.array([0.9, 0.8], np.float32), raw.features, raw.stride, raw.scale_xy, raw.frame_wh)
+
+    monkeypatch.setattr(perception, "detect_raw", fixed_boxes)
+    frame = np.random.default_rng(0).integers(0, 255, (128, 192, 3), dtype=np.uint8)  # 2x the network input
+    first = perception(frame)
+    order = np.argsort(first.xyxy[:, 0])
+    np.testing.assert_allclose(first.xyxy[order], boxes_map * 4 * 2, atol=1e-4)
+    assert first.track.tolist() == [-1, -1]
+    assert first.primary_p.shape == (2, 5) and first.secondary_p.shape == (2, 8)
+    assert np.all((first.conf >= 0) & (first.conf <= 1))
+    second = perception(frame)
+    assert sorted(second.track.tolist()) == [0, 1]
+    perception.reset()
+    assert perception(frame).track.tolist() == [-1, -1]
+
+
+def test_joint_checkpoint_errors(tmp_path):
+    from drone_agent.perception.pipeline import Perception, checkpoint_dict
+
+    config, state = _joint_checkpoint(tmp_path / "ok.pt")
+    bad_cases = {
+        "no_activity.pt": ({k: v for k, v in config.items() if k != "activity"}, state),
+        "bad_key.pt": (config, {**state, "extra": torch.zeros(1)}),
+        "wrong_shapes.pt": ({**config, "activity": {**config["activity"], "hidden": 9}}, state),
+    }
+    for name, (cfg, sd) in bad_cases.items():
+        torch.save(checkpoint_dict("joint", cfg, sd, {}), tmp_path / name)
+        with pytest.raises(WeightsError):
+            Perception.load(tmp_path / name, threads=1)

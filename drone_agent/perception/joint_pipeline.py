@@ -1,0 +1,90 @@
+"""Perception for a "joint" checkpoint (POINet + ActivityNet): tracks, actions, confidence.
+
+detector (``Perception.detect_raw``) -> candidate boxes -> tracker -> crops + attention ->
+one batched BNLSTM step for all tracks -> heads -> confidence -> NMS -> Detections with track
+ids, primary_p, secondary_p and conf = the ActivityNet confidence.
+
+Checkpoint: ``config`` is the detector's (POINetConfig keys, "box", "input_wh") plus
+"activity" (ActivityConfig) and optionally "runtime" (tracker / NMS settings); ``state_dict``
+keys are "poinet.*" and "activity.*".
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from torch import nn
+
+from common.errors import WeightsError
+from drone_agent.perception.activity import ActivityConfig, ActivityNet, ActivityRuntime, RuntimeConfig
+from drone_agent.perception.boxes import BoxConfig, map_boxes_to_frame
+from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, Perception, file_sha256, fuse_conv_bn, load_state
+from drone_agent.perception.poinet import POINet, POINetConfig
+from drone_agent.perception.tracking import TrackerConfig
+from drone_agent.perception.types import Detections
+
+
+def runtime_config_from_dict(d: dict | None) -> RuntimeConfig:
+    d = dict(d or {})
+    try:
+        tracker = TrackerConfig(**d.pop("tracker", {}))
+        return RuntimeConfig(tracker=tracker, **d)
+    except TypeError as exc:
+        raise WeightsError(f"expected runtime config keys of RuntimeConfig, got {sorted(d)} ({exc})") from exc
+
+
+def runtime_config_to_dict(cfg: RuntimeConfig) -> dict:
+    t = cfg.tracker
+    return {
+        "tracker": {"iou_gate": t.iou_gate, "min_hits": t.min_hits, "max_misses": t.max_misses, "velocity_gain": t.velocity_gain},
+        "nms_iou": cfg.nms_iou, "min_conf": cfg.min_conf, "max_boxes": cfg.max_boxes,
+    }
+
+
+def split_state_dict(state_dict: dict, prefixes: tuple[str, ...], where: str) -> dict[str, dict]:
+    """{"poinet": {...}, "activity": {...}} from keys "poinet.*", "activity.*"; WeightsError otherwise."""
+    parts: dict[str, dict] = {p: {} for p in prefixes}
+    for key, value in state_dict.items():
+        head, _, rest = key.partition(".")
+        if head not in parts or not rest:
+            raise WeightsError(f"expected state_dict keys starting with {prefixes} in {where}, got {key!r}")
+        parts[head][rest] = value
+    return parts
+
+
+class JointPerception(Perception):
+    def __init__(self, model: nn.Module, activity: ActivityNet, model_id: str, box_cfg: BoxConfig = BoxConfig(),
+                 input_wh: tuple[int, int] = DEFAULT_INPUT_WH, threads: int = 2, runtime: RuntimeConfig = RuntimeConfig(),
+                 optimise: bool = True):
+        super().__init__(model, "joint", model_id, box_cfg, input_wh, threads, optimise)
+        activity.eval()
+        if optimise:
+            fuse_conv_bn(activity)
+        self.activity = activity
+        self.runtime = ActivityRuntime(activity, runtime)
+
+    @classmethod
+    def from_checkpoint(cls, ckpt: dict, path: Path, threads: int = 2) -> "JointPerception":
+        cfg = ckpt["config"]
+        if not isinstance(cfg.get("activity"), dict):
+            raise WeightsError(f"expected config['activity'] (ActivityConfig) in the joint checkpoint {path}, got none")
+        poinet = POINet(POINetConfig.from_dict(cfg))
+        activity = ActivityNet(ActivityConfig.from_dict(cfg["activity"]))
+        parts = split_state_dict(ckpt["state_dict"], ("poinet", "activity"), str(path))
+        load_state(poinet, parts["poinet"], f"{path} (poinet)")
+        load_state(activity, parts["activity"], f"{path} (activity)")
+        model_id = f"joint-w{cfg.get('width', '?')}-{file_sha256(path)[:8]}"
+        return cls(poinet, activity, model_id, BoxConfig(**cfg.get("box", {})), tuple(cfg.get("input_wh", DEFAULT_INPUT_WH)),
+                   threads, runtime_config_from_dict(cfg.get("runtime")))
+
+    def reset(self) -> None:
+        """New video: drop the tracks and their recurrent state."""
+        self.runtime.reset()
+
+    def __call__(self, frame_bgr: np.ndarray) -> Detections:
+        raw = self.detect_raw(frame_bgr)
+        boxes_in = np.asarray(raw.boxes_map, np.float32).reshape(-1, 4) * raw.stride
+        act = self.runtime(raw.features, boxes_in, raw.scores)
+        xyxy = map_boxes_to_frame(act.xyxy / raw.stride, raw.stride, raw.scale_xy, raw.frame_wh)
+        return Detections(xyxy, act.conf, act.track, act.primary_p, act.secondary_p)
