@@ -19,6 +19,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import deque
 from typing import Callable, Sequence
 
 from common.errors import ConfigError
@@ -102,7 +103,14 @@ class RouterProcess:
             argv += ["--listen", ep]
         self.proc = subprocess.Popen([*argv, *extra_args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                      text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        self._stderr: deque[str] = deque(maxlen=200)  # drained by a thread: a full pipe would block the router
+        self._drain = threading.Thread(target=self._drain_stderr, name="router-stderr", daemon=True)
+        self._drain.start()
         self.endpoints = self._wait_ready(ready_timeout_s)
+
+    def _drain_stderr(self) -> None:
+        for line in self.proc.stderr:
+            self._stderr.append(line)
 
     def _wait_ready(self, timeout_s: float) -> list[str]:
         deadline = time.monotonic() + timeout_s
@@ -124,11 +132,13 @@ class RouterProcess:
         if self.proc.poll() is None:
             self.proc.terminate()
         try:
-            _out, err = self.proc.communicate(timeout=timeout_s)
+            self.proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             self.proc.kill()
-            _out, err = self.proc.communicate()
-        return self.proc.returncode, err or ""
+            self.proc.wait()
+        self._drain.join(timeout=timeout_s)
+        self.proc.stdout.close()
+        return self.proc.returncode, "".join(self._stderr)
 
     def __enter__(self) -> "RouterProcess":
         return self

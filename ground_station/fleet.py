@@ -261,3 +261,41 @@ class FleetState:
         """Fleet-wide counters: reports, lost, duplicates, reordered, restarts."""
         names = ("reports", "lost", "duplicates", "reordered", "restarts")
         return {n: sum(getattr(u, n) for u in self._uavs.values()) for n in names}
+
+
+class FusionHook:
+    """Adapts a person fusion step (``ground_station.fusion.Fusion``: ``update(observations,
+    now_ms) -> fused people``) to the hook between fleet state and the rules: located people go
+    through the fusion and come back as one ``PersonView`` per fused person (key ``fused-<id>``,
+    ``sources`` = its (uav, track) members, the running action's start = the earliest among the
+    members that agree with the fused action); people without a position pass through as they are.
+    """
+
+    def __init__(self, fusion, default_err_m: float = 10.0):
+        from ground_station.fusion import PersonObservation  # the fusion step, pure
+
+        self._observation = PersonObservation
+        self.fusion = fusion
+        self.default_err_m = default_err_m
+
+    def __call__(self, people: Sequence[PersonView], now_ms: int) -> list[PersonView]:
+        located = [p for p in people if p.lat_deg is not None and p.lon_deg is not None]
+        by_source = {(p.uav, p.track): p for p in located}
+        obs = [self._observation(p.uav, p.track, p.lat_deg, p.lon_deg,
+                                 p.pos_err_m if p.pos_err_m is not None else self.default_err_m,
+                                 p.last_seen_ms, p.primary, p.secondary) for p in located]
+        out = [p for p in people if p.lat_deg is None or p.lon_deg is None]
+        for f in self.fusion.update(obs, now_ms):
+            members = [by_source[m] for m in sorted(f.members) if m in by_source]
+            if not members:
+                continue
+            latest = max(members, key=lambda p: p.last_seen_ms)
+            agree = [p.primary_since_ms for p in members if p.primary == f.primary and p.primary_since_ms is not None]
+            out.append(PersonView(
+                key=f"fused-{f.id}", uav=latest.uav, track=latest.track, xyxy=latest.xyxy, primary=f.primary,
+                secondary=f.secondary, conf=max(p.conf for p in members), lat_deg=f.lat_deg, lon_deg=f.lon_deg,
+                pos_err_m=f.err_m, first_seen_ms=min(p.first_seen_ms for p in members),
+                last_seen_ms=max(p.last_seen_ms for p in members), primary_since_ms=min(agree) if agree else None,
+                rx_ms=max(p.rx_ms for p in members), sources=tuple((p.uav, p.track) for p in members),
+            ))
+        return out

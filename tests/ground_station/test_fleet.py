@@ -108,3 +108,23 @@ def test_snapshot_sorted_and_with_people() -> None:
     assert [u.uav for u in snap.uavs] == ["a", "b", "c"]
     assert snap.with_people(snap.people[:1]).people == snap.people[:1]
     assert snap.uav("zz") is None
+
+
+def test_fusion_hook_merges_two_uavs_and_passes_unlocated() -> None:
+    from ground_station.fleet import FusionHook
+    from ground_station.fusion import Fusion
+
+    fleet = FleetState()
+    for i, t in enumerate((0, 1000, 2000)):
+        now = T0_MS + t
+        fleet.apply_report(report("a", seq=i, stamp_ms=now, people=[person(1, primary=LYING, lat_deg=35.0, lon_deg=139.0)]), now)
+        fleet.apply_report(report("b", seq=i, stamp_ms=now, people=[person(5, primary=LYING, lat_deg=35.00001, lon_deg=139.0),
+                                                                    person(6, lat_deg=None)]), now)
+    hook = FusionHook(Fusion(gate_m=3.0, window_ms=5000))
+    people = hook(fleet.snapshot(T0_MS + 2000).people, T0_MS + 2000)
+    fused = [p for p in people if p.key.startswith("fused-")]
+    assert len(people) == 2 and len(fused) == 1
+    [f] = fused
+    assert set(f.sources) == {("a", 1), ("b", 5)} and f.primary == LYING and f.primary_for_ms == 2000
+    assert [p.key for p in people if not p.key.startswith("fused-")] == ["b/6"]
+    assert hook(fleet.snapshot(T0_MS + 2200).people, T0_MS + 2200)[-1].key == f.key  # stable id
