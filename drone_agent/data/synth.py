@@ -28,9 +28,12 @@ from drone_agent.data.okutama import PersonLabel, make_label
 
 GENERATOR_VERSION = "1.0"
 SIM_DT_S = 0.05
-TEX_PX = 2048
-TEX_RES_M = 0.05  # metres per texture pixel at mip level 0
-PERIOD_M = TEX_PX * TEX_RES_M  # the terrain repeats every 102.4 m
+TEX_PX = 1024
+TEX_RES_M = 0.1  # metres per texture pixel at mip level 0
+PERIOD_M = TEX_PX * TEX_RES_M  # the terrain and its objects repeat every 102.4 m
+DETAIL_PX = 512
+DETAIL_RES_M = 0.025  # fine detail texture for low flights (12.8 m period)
+HAZE_BAND_PX = 16
 MIP_LEVELS = 5
 ALT_RANGE_M = (10.0, 45.0)
 PITCH_RANGE_DEG = (45.0, 90.0)
@@ -91,8 +94,8 @@ def _col(c) -> tuple[int, int, int]:
     return (int(c[0]), int(c[1]), int(c[2]))
 
 
-def _jitter(rng: np.random.Generator, bgr: np.ndarray, amount: float) -> np.ndarray:
-    return np.clip(bgr * rng.uniform(1 - amount, 1 + amount, 3) * _u(rng, 1 - amount, 1 + amount), 0, 255)
+def _jitter(rng: np.random.Generator, bgr: np.ndarray, per_channel: float, overall: float) -> np.ndarray:
+    return np.clip(bgr * rng.uniform(1 - per_channel, 1 + per_channel, 3) * _u(rng, 1 - overall, 1 + overall), 0, 255)
 
 
 # --------------------------------------------------------------------------- scene parameters
@@ -156,18 +159,20 @@ class _Look:
     noise_sigma: float
     vignette: float
     jpeg_quality: int
+    saturation: float
+    white_balance: tuple[float, float, float]  # B, G, R gains
 
 
 def _sample_look(rng: np.random.Generator) -> _Look:
     overcast = rng.uniform() < 0.35
     el = math.radians(_u(rng, 25, 70))
-    haze = _bgr(_jitter(rng, np.array([200.0, 205.0, 210.0]), 0.08))
+    haze = _jitter(rng, _bgr((205.0, 205.0, 200.0)), 0.05, 0.1)
     return _Look(
         sun_az_rad=_u(rng, 0, 2 * math.pi),
         shadow_len_per_m=1.0 / math.tan(el),
         shadow_strength=_u(rng, 0.1, 0.25) if overcast else _u(rng, 0.35, 0.6),
         gain=_u(rng, 0.75, 1.15),
-        haze_bgr=tuple(float(v) for v in haze[::-1]),
+        haze_bgr=tuple(float(v) for v in haze),
         haze_per_m=_u(rng, 0.001, 0.008),
         haze_floor=_u(rng, 0.03, 0.25),
         softness_px=_u(rng, 0.3, 1.1),
@@ -176,6 +181,8 @@ def _sample_look(rng: np.random.Generator) -> _Look:
         noise_sigma=_u(rng, 1.5, 6.0),
         vignette=_u(rng, 0.0, 0.25),
         jpeg_quality=int(rng.integers(45, 92)),
+        saturation=_u(rng, 0.45, 1.0),
+        white_balance=tuple(float(v) for v in rng.uniform(0.92, 1.08, 3)),
     )
 
 
@@ -183,13 +190,13 @@ def _sample_look(rng: np.random.Generator) -> _Look:
 
 
 _GROUND_RGB = {
-    "grass": (96, 112, 70),
-    "dry_grass": (140, 132, 96),
-    "dirt": (128, 108, 84),
-    "gravel": (140, 136, 128),
-    "asphalt": (88, 88, 92),
-    "crop_a": (80, 106, 56),
-    "crop_b": (118, 100, 76),
+    "grass": (96, 110, 72),
+    "dry_grass": (138, 130, 100),
+    "dirt": (126, 110, 90),
+    "gravel": (138, 134, 126),
+    "asphalt": (86, 87, 90),
+    "crop_a": (82, 104, 60),
+    "crop_b": (116, 102, 82),
 }
 
 
@@ -199,6 +206,7 @@ class _Objects:
 
     trees: np.ndarray  # (N, 6): east, north, canopy radius, canopy centre height, trunk radius, kind (0 tree, 1 bush)
     tree_bgr: np.ndarray  # (N, 3)
+    tree_lumps: np.ndarray  # (N, LUMPS, 4): offset u, v (x radius), radius (x radius), brightness
     blobs: np.ndarray  # (N, 6): east, north, radius, height, yaw, kind (0 rock, 1 dark debris, 2 post, 3 tarp)
     blob_bgr: np.ndarray  # (N, 3)
     blob_shape: np.ndarray  # (N, 8) relative radii of the outline
@@ -206,68 +214,68 @@ class _Objects:
     car_bgr: np.ndarray  # (N, 3)
 
 
+LUMPS = 6
+
+
 class _Terrain:
-    """Procedural periodic ground texture (with mip levels) and static objects."""
+    """Procedural periodic ground texture (with mip levels), a fine detail texture, static objects."""
 
     def __init__(self, rng: np.random.Generator):
         n = TEX_PX
-        base = _fbm(rng, n // 4, (2, 4, 8, 16))  # large-scale layout
-        patches = _fbm(rng, n // 4, (4, 8, 16, 32))
-        base = cv2.resize(base, (n, n), interpolation=cv2.INTER_LINEAR)
-        patches = cv2.resize(patches, (n, n), interpolation=cv2.INTER_LINEAR)
-        grain = _fbm(rng, n, (64, 128, 256, 512), gain=0.8)
-        fine = rng.standard_normal((n, n)).astype(np.float32)
+        m = n // 4
+        base = cv2.resize(_fbm(rng, m, (2, 4, 8, 16)), (n, n), interpolation=cv2.INTER_LINEAR)  # layout
+        patches = cv2.resize(_fbm(rng, m, (4, 8, 16, 32, 64)), (n, n), interpolation=cv2.INTER_LINEAR)
+        grain = _fbm(rng, n, (128, 256, 512), gain=0.8)
+        fine = np.empty((n, n), np.float32)
+        cv2.setRNGSeed(int(rng.integers(1 << 30)))
+        cv2.randn(fine, 0.0, 1.0)
 
         dry = rng.uniform()
         grass = _bgr(_GROUND_RGB["grass"]) * (1 - dry) + _bgr(_GROUND_RGB["dry_grass"]) * dry
-        cols = {k: _jitter(rng, _bgr(v), 0.12) for k, v in _GROUND_RGB.items()}
-        cols["grass"] = _jitter(rng, grass, 0.1)
+        cols = {k: _jitter(rng, _bgr(v), 0.05, 0.15) for k, v in _GROUND_RGB.items()}
+        cols["grass"] = _jitter(rng, grass, 0.05, 0.15)
+        lum = 1 + 0.09 * base + 0.07 * patches + 0.07 * grain + 0.03 * fine  # brightness variation
         img = np.empty((n, n, 3), np.float32)
         img[:] = cols["grass"]
-        img *= (1 + 0.08 * base + 0.06 * patches)[..., None]
         kind = np.zeros((n, n), np.uint8)  # 0 grass, 1 dirt, 2 gravel, 3 road, 4 crops
 
-        # dirt patches and worn areas
-        dirt = np.clip((patches - _u(rng, 0.6, 1.6)) * 2.0, 0, 1)
-        img = img * (1 - dirt[..., None]) + cols["dirt"] * (1 + 0.1 * base[..., None]) * dirt[..., None]
-        kind[dirt > 0.5] = 1
+        def paint(alpha: np.ndarray, colour: np.ndarray, code: int) -> None:
+            nonlocal img
+            a = alpha[..., None]
+            img = img * (1 - a) + colour[None, None, :] * a
+            kind[alpha > 0.5] = code
 
+        # worn / bare patches
+        paint(np.clip((patches - _u(rng, 0.5, 1.6)) * 2.0, 0, 1), cols["dirt"], 1)
         yy, xx = np.mgrid[0:n, 0:n].astype(np.float32)
-        # crop rows in a large region
-        if rng.uniform() < 0.5:
-            region = base > _u(rng, 0.3, 1.0)
-            kx, ky = int(rng.integers(-3, 4)), int(rng.integers(20, 60))
-            if rng.uniform() < 0.5:
-                kx, ky = ky, kx
-            stripes = 0.5 + 0.5 * np.sin(2 * np.pi * (kx * xx + ky * yy) / n)
-            crop = cols["crop_a"] * stripes[..., None] + cols["crop_b"] * (1 - stripes[..., None])
-            img[region] = crop[region] * (1 + 0.05 * grain[region, None])
-            kind[region] = 4
-        # gravel area
-        if rng.uniform() < 0.4:
-            region = (base < -_u(rng, 0.5, 1.2)) & (kind != 4)
-            img[region] = cols["gravel"] * (1 + 0.12 * fine[region, None] + 0.08 * grain[region, None])
-            kind[region] = 2
-        # one road or track per period, periodic centre line
-        if rng.uniform() < 0.75:
-            width_px = _u(rng, 3.0, 7.0) / TEX_RES_M
-            y0, amp, m = _u(rng, 0, n), _u(rng, 0, n / 6), int(rng.integers(1, 3))
-            centre = y0 + amp * np.sin(2 * np.pi * m * xx / n)
+        if rng.uniform() < 0.45:  # crop rows in a large region, rows 0.6-1.5 m apart
+            region = np.clip((base - _u(rng, 0.2, 1.0)) * 3.0, 0, 1)
+            k = int(round(PERIOD_M / _u(rng, 0.6, 1.5)))
+            kx, ky = (k, int(rng.integers(-2, 3))) if rng.uniform() < 0.5 else (int(rng.integers(-2, 3)), k)
+            stripes = (0.5 + 0.5 * np.sin(2 * np.pi * (kx * xx + ky * yy) / n))[..., None]
+            crop = cols["crop_a"][None, None, :] * stripes + cols["crop_b"][None, None, :] * (1 - stripes)
+            a = region[..., None]
+            img = img * (1 - a) + crop * a
+            kind[region > 0.5] = 4
+        if rng.uniform() < 0.4:  # gravel yard
+            paint(np.clip((-base - _u(rng, 0.5, 1.2)) * 3.0, 0, 1) * (kind != 4), cols["gravel"], 2)
+            lum += 0.08 * fine * (kind == 2)
+        if rng.uniform() < 0.75:  # one road or track per period, periodic centre line
+            width_px = _u(rng, 2.5, 7.0) / TEX_RES_M
+            y0, amp, cyc = _u(rng, 0, n), _u(rng, 0, n / 6), int(rng.integers(1, 3))
+            centre = y0 + amp * np.sin(2 * np.pi * cyc * xx / n)
             d = np.abs(((yy - centre) + n / 2) % n - n / 2)
-            road = np.clip((width_px / 2 - d) / 6.0 + 0.5, 0, 1)
+            road = np.clip((width_px / 2 - d) / 3.0 + 0.5, 0, 1)
             if rng.uniform() < 0.5:
-                road = road.T.copy()
-            paved = rng.uniform() < 0.5
-            rcol = cols["asphalt"] if paved else cols["dirt"] * 1.08
-            tex = rcol * (1 + (0.04 if paved else 0.1) * grain[..., None] + 0.04 * fine[..., None])
-            img = img * (1 - road[..., None]) + tex * road[..., None]
-            kind[road > 0.5] = 3
-        img *= (1 + 0.07 * grain + 0.03 * fine)[..., None]
-        tex0 = np.clip(img, 0, 255).astype(np.uint8)
-        self.mips = [tex0]
-        for _ in range(MIP_LEVELS - 1):
-            prev = self.mips[-1]
-            self.mips.append(cv2.resize(prev, (prev.shape[1] // 2, prev.shape[0] // 2), interpolation=cv2.INTER_AREA))
+                road = np.ascontiguousarray(road.T)
+            paint(road, cols["asphalt"] if rng.uniform() < 0.5 else cols["dirt"] * 1.06, 3)
+        img *= lum[..., None]
+        self.mips = _mips(np.clip(img, 0, 255).astype(np.uint8))
+        # fine detail (grass blades, grit) for low flights: grey, 128 = neutral
+        detail = _fbm(rng, DETAIL_PX, (64, 128, 256), gain=0.9)
+        dn = np.empty((DETAIL_PX, DETAIL_PX), np.float32)
+        cv2.randn(dn, 0.0, 1.0)
+        self.detail_mips = _mips(np.clip(128 * (1 + 0.09 * detail + 0.06 * dn), 0, 255).astype(np.uint8))
         self.kind = kind
         self.objects = self._place_objects(rng, kind)
 
@@ -276,16 +284,15 @@ class _Terrain:
         def spots(count: int, allowed: tuple[int, ...]) -> np.ndarray:
             pts = rng.uniform(0, PERIOD_M, (count * 3, 2))
             px = (pts / TEX_RES_M).astype(int) % TEX_PX
-            ok = np.isin(kind[px[:, 1], px[:, 0]], allowed)
+            ok = np.isin(kind[TEX_PX - 1 - px[:, 1], px[:, 0]], allowed)
             return pts[ok][:count]
 
-        # trees in clusters (woods, hedges), bushes scattered
-        n_clusters = int(rng.integers(0, 6))
-        trees = []
-        for _ in range(n_clusters):
+        trees = []  # in clusters (woods, hedges); bushes scattered
+        for _ in range(int(rng.integers(0, 6))):
             c = rng.uniform(0, PERIOD_M, 2)
+            spread = _u(rng, 3, 10)
             for _ in range(int(rng.integers(2, 14))):
-                p = (c + rng.normal(0, _u(rng, 3, 10), 2)) % PERIOD_M
+                p = (c + rng.normal(0, spread, 2)) % PERIOD_M
                 r = _u(rng, 1.5, 4.0)
                 trees.append([p[0], p[1], r, _u(rng, 3.0, 8.0) + r * 0.5, _u(rng, 0.12, 0.3), 0])
         for p in spots(int(rng.integers(0, 40)), (0, 1, 2)):
@@ -293,37 +300,49 @@ class _Terrain:
             trees.append([p[0], p[1], r, r * _u(rng, 0.5, 0.9), 0.0, 1])
         trees_a = np.array(trees, np.float64).reshape(-1, 6)
         tree_bgr = np.array(
-            [_jitter(rng, _bgr((52, 74, 40)) if t[5] == 0 else _bgr((70, 84, 48)), 0.25) for t in trees_a], np.float32
+            [_jitter(rng, _bgr((52, 72, 42)) if t[5] == 0 else _bgr((70, 82, 52)), 0.15, 0.25) for t in trees_a], np.float32
         ).reshape(-1, 3)
+        lumps = np.concatenate(
+            [rng.uniform(-0.45, 0.45, (len(trees_a), LUMPS, 2)), rng.uniform(0.35, 0.6, (len(trees_a), LUMPS, 1)),
+             rng.uniform(0.8, 1.15, (len(trees_a), LUMPS, 1))], axis=2)
 
-        blobs = []
-        blob_bgr = []
+        blobs, blob_bgr = [], []
         for p in spots(int(rng.integers(10, 120)), (0, 1, 2, 4)):
             k = int(rng.choice(4, p=[0.45, 0.3, 0.12, 0.13]))
             if k == 0:  # rock
-                r, h, c = _u(rng, 0.15, 0.9), 0.0, _jitter(rng, _bgr((125, 120, 112)), 0.2)
+                r, h, c = _u(rng, 0.15, 0.9), 0.0, _jitter(rng, _bgr((125, 120, 112)), 0.05, 0.25)
             elif k == 1:  # dark debris: bags, tyres, logs - person-sized dark blobs
-                r, h, c = _u(rng, 0.2, 0.5), 0.0, _jitter(rng, _bgr((40, 38, 36)), 0.4)
+                r, h, c = _u(rng, 0.2, 0.5), 0.0, _jitter(rng, _bgr((42, 40, 38)), 0.1, 0.4)
             elif k == 2:  # post / stake / sign: vertical, person-like when oblique
-                r, h, c = _u(rng, 0.05, 0.15), _u(rng, 0.8, 1.9), _jitter(rng, _bgr((70, 60, 50)), 0.4)
-            else:  # tarp / sheet / litter: flat, bright or coloured
+                r, h, c = _u(rng, 0.05, 0.15), _u(rng, 0.8, 1.9), _jitter(rng, _bgr((70, 62, 54)), 0.1, 0.4)
+            else:  # tarp / sheet / litter: flat, muted colours
                 r, h = _u(rng, 0.3, 1.2), 0.0
-                c = rng.uniform(30, 230, 3).astype(np.float32)
+                c = rng.uniform(50, 210, 3).astype(np.float32)
+                c = (0.5 * c + 0.5 * c.mean()).astype(np.float32)
             blobs.append([p[0], p[1], r, h, _u(rng, 0, 2 * math.pi), k])
             blob_bgr.append(c)
         blobs_a = np.array(blobs, np.float64).reshape(-1, 6)
         blob_shape = rng.uniform(0.6, 1.0, (len(blobs_a), 8))
 
-        cars = []
-        car_bgr = []
+        cars, car_bgr = [], []
+        palette = [(200, 200, 205), (30, 30, 34), (150, 30, 30), (40, 60, 120), (120, 122, 125), (220, 220, 215)]
         for p in spots(int(rng.integers(0, 5)), (1, 2, 3)):
             cars.append([p[0], p[1], _u(rng, 0, 2 * math.pi), _u(rng, 3.8, 5.0), _u(rng, 1.6, 1.9), _u(rng, 1.4, 1.8)])
-            car_bgr.append(rng.choice([_bgr((200, 200, 205)), _bgr((30, 30, 34)), _bgr((150, 30, 30)),
-                                       _bgr((40, 60, 120)), _bgr((120, 122, 125))]) * _u(rng, 0.8, 1.1))
+            car_bgr.append(_bgr(palette[int(rng.integers(len(palette)))]) * _u(rng, 0.8, 1.05))
         return _Objects(
-            trees_a, tree_bgr, blobs_a, np.array(blob_bgr, np.float32).reshape(-1, 3), blob_shape,
+            trees_a, tree_bgr, lumps, blobs_a, np.array(blob_bgr, np.float32).reshape(-1, 3), blob_shape,
             np.array(cars, np.float64).reshape(-1, 6), np.array(car_bgr, np.float32).reshape(-1, 3),
         )
+
+
+def _mips(tex: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Mip levels of a periodic texture, each with a 3 x 3 tiled copy (warps that stay inside it are fast)."""
+    levels = [tex]
+    for _ in range(MIP_LEVELS - 1):
+        prev = levels[-1]
+        levels.append(cv2.resize(prev, (prev.shape[1] // 2, prev.shape[0] // 2), interpolation=cv2.INTER_AREA))
+    return [(m, np.tile(m, (3, 3) + (1,) * (m.ndim - 2))) for m in levels]
+
 
 
 # --------------------------------------------------------------------------- people
@@ -354,6 +373,9 @@ _LIMBS = ((LHIP, LKNEE, "legs", 0.075), (LKNEE, LFOOT, "legs", 0.06), (RHIP, RKN
           (RKNEE, RFOOT, "legs", 0.06), (LSHO, LELB, "shirt", 0.05), (LELB, LHAND, "arms", 0.042),
           (RSHO, RELB, "shirt", 0.05), (RELB, RHAND, "arms", 0.042))
 HEAD_R_M = 0.11
+_LIMB_A = np.array([a for a, _, _, _ in _LIMBS])
+_LIMB_B = np.array([b for _, b, _, _ in _LIMBS])
+_LIMB_R_M = np.array([r for _, _, _, r in _LIMBS])
 
 
 @dataclass
@@ -535,10 +557,22 @@ class SceneStream:
         self._crowd = int(self._rng.integers(0, MAX_PEOPLE + 1)) if base > 0.08 else 0
         self._crowd_amp = self._rng.uniform(0, 4)
         self._crowd_period = self._rng.uniform(20, 90)
+        self._init_optics()
+
+    def _init_optics(self) -> None:
+        """Per-stream vignette, colour grading matrix and sensor-noise bank."""
         w, h = self.size
+        look = self.look
         yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
         r2 = ((xx - w / 2) / (w / 2)) ** 2 + ((yy - h / 2) / (h / 2)) ** 2
-        self._vignette = (1.0 - self.look.vignette * 0.5 * r2).astype(np.float32)
+        self._vignette_u8 = np.clip(255.0 * (1.0 - look.vignette * 0.5 * r2), 0, 255).astype(np.uint8)
+        luma = np.array([[0.114, 0.587, 0.299]])
+        s = look.saturation
+        self._grade = np.diag(look.white_balance) @ (s * np.eye(3) + (1 - s) * np.repeat(luma, 3, axis=0))
+        noise = np.empty((h + 32, w + 32, 3), np.float32)
+        cv2.setRNGSeed(self.seed % (1 << 30))
+        cv2.randn(noise, 0.0, look.noise_sigma)
+        self._noise_bank = (np.clip(noise, 0, 255).astype(np.uint8), np.clip(-noise, 0, 255).astype(np.uint8))
 
     # ---------------------------------------------------------------- camera
 
@@ -720,7 +754,7 @@ class SceneStream:
 
 
 def _ground_homography(pose: CameraPose) -> np.ndarray:
-    """3x3 H with pixel ~ H @ (east, north, 1) for points on the ground (exact pinhole model)."""
+    """3x3 H with pixel ~ H @ (east, north, 1) for points on the ground: world_to_pixel's pinhole model, exact."""
     fwd, right, up = camera_axes(pose)
     c = np.array([pose.east_m, pose.north_m, pose.alt_m])
 
@@ -732,38 +766,66 @@ def _ground_homography(pose: CameraPose) -> np.ndarray:
     return np.stack([pose.width / 2.0 * d + f * row(right), pose.height / 2.0 * d - f * row(up), d])
 
 
-def _render_ground(terrain: _Terrain, pose: CameraPose) -> np.ndarray:
-    w, h = pose.width, pose.height
-    H = _ground_homography(pose)
-    # keep texture coordinates small: shift by whole periods around the camera
-    ke, kn = math.floor(pose.east_m / PERIOD_M), math.floor(pose.north_m / PERIOD_M)
-    tex_from_ground = np.array([[1 / TEX_RES_M, 0, -ke * PERIOD_M / TEX_RES_M], [0, -1 / TEX_RES_M, kn * PERIOD_M / TEX_RES_M + TEX_PX], [0, 0, 1]])
-    M = tex_from_ground @ np.linalg.inv(H)  # image pixel -> texture pixel (level 0)
-    # mip level per row from the area scale at the centre column
-    ys = np.arange(h, dtype=np.float64) + 0.5
-    pts = np.stack([np.full(h, w / 2.0), ys, np.ones(h)], axis=1)
-    q = pts @ M.T
-    a = q[:, :2] / q[:, 2:3]
-    dx = (pts + [1, 0, 0]) @ M.T
-    dy = (pts + [0, 1, 0]) @ M.T
-    ax = dx[:, :2] / dx[:, 2:3] - a
-    ay = dy[:, :2] / dy[:, 2:3] - a
-    sx = np.hypot(ax[:, 0], ax[:, 1])
-    sy = np.hypot(ay[:, 0], ay[:, 1])
-    scale = np.sqrt(sx * sy) * (np.maximum(sx, sy) / np.maximum(np.minimum(sx, sy), 1e-9)) ** 0.25
-    level = np.clip(np.floor(np.log2(np.maximum(scale, 1e-9)) + 0.3), 0, MIP_LEVELS - 1).astype(int)
-    out = np.empty((h, w, 3), np.uint8)
+def _tex_from_image(pose: CameraPose, res_m: float, tex_px: int) -> np.ndarray:
+    """Image pixel -> pixel of a periodic texture of tex_px pixels at res_m (coordinates kept small)."""
+    period = tex_px * res_m
+    ke, kn = math.floor(pose.east_m / period), math.floor(pose.north_m / period)
+    tex_from_ground = np.array([[1 / res_m, 0, -ke * tex_px], [0, -1 / res_m, (kn + 1) * tex_px], [0, 0, 1]])
+    return tex_from_ground @ np.linalg.inv(_ground_homography(pose))
+
+
+def _row_scale(M: np.ndarray, w: int, h: int) -> np.ndarray:
+    """Texture pixels per image pixel along each image row (centre column), anisotropy-weighted."""
+    pts = np.stack([np.full(h, w / 2.0), np.arange(h) + 0.5, np.ones(h)], axis=1)
+
+    def at(p: np.ndarray) -> np.ndarray:
+        q = p @ M.T
+        return q[:, :2] / q[:, 2:3]
+
+    a = at(pts)
+    sx = np.hypot(*(at(pts + [1, 0, 0]) - a).T)
+    sy = np.hypot(*(at(pts + [0, 1, 0]) - a).T)
+    return np.sqrt(sx * sy) * (np.maximum(sx, sy) / np.maximum(np.minimum(sx, sy), 1e-9)) ** 0.25
+
+
+def _warp_mips(mips: list[tuple[np.ndarray, np.ndarray]], M: np.ndarray, w: int, h: int, out: np.ndarray, max_level: int) -> None:
+    """Warp the mip level that suits each band of rows into out (rows whose level exceeds max_level are left)."""
+    level = np.clip(np.floor(np.log2(np.maximum(_row_scale(M, w, h), 1e-9)) + 0.3), 0, len(mips) - 1).astype(int)
     y0 = 0
     while y0 < h:
         lv = level[y0]
         y1 = y0 + 1
         while y1 < h and level[y1] == lv:
             y1 += 1
-        s = 1.0 / (1 << lv)
-        Ml = np.diag([s, s, 1.0]) @ M @ np.array([[1, 0, 0], [0, 1, y0], [0, 0, 1.0]])
-        cv2.warpPerspective(terrain.mips[lv], Ml, (w, y1 - y0), dst=out[y0:y1], flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_WRAP)
+        if lv <= max_level:
+            s = 1.0 / (1 << lv)
+            Ml = np.diag([s, s, 1.0]) @ M @ np.array([[1, 0, 0], [0, 1, y0], [0, 0, 1.0]])
+            mip, tiled = mips[lv]
+            period = mip.shape[0]
+            q = np.array([[0, 0, 1], [w, 0, 1], [0, y1 - y0, 1], [w, y1 - y0, 1]], np.float64) @ Ml.T
+            q = q[:, :2] / q[:, 2:3]
+            k = np.floor(q.mean(0) / period) - 1  # put the band into the middle tile
+            q -= k * period
+            flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+            if q.min() >= 1 and q.max() <= 3 * period - 2:
+                Ml = np.array([[1, 0, -k[0] * period], [0, 1, -k[1] * period], [0, 0, 1.0]]) @ Ml
+                cv2.warpPerspective(tiled, Ml, (w, y1 - y0), dst=out[y0:y1], flags=flags, borderMode=cv2.BORDER_REPLICATE)
+            else:  # a band wider than three periods: wrap (slower, same result)
+                cv2.warpPerspective(mip, Ml, (w, y1 - y0), dst=out[y0:y1], flags=flags, borderMode=cv2.BORDER_WRAP)
         y0 = y1
-    return out
+
+
+def _render_ground(terrain: _Terrain, pose: CameraPose) -> tuple[np.ndarray, np.ndarray | None]:
+    """The ground image and, for low views, the detail factor (128 = 1) or None."""
+    w, h = pose.width, pose.height
+    out = np.empty((h, w, 3), np.uint8)
+    _warp_mips(terrain.mips, _tex_from_image(pose, TEX_RES_M, TEX_PX), w, h, out, MIP_LEVELS)
+    Md = _tex_from_image(pose, DETAIL_RES_M, DETAIL_PX)
+    if _row_scale(Md, w, h).min() > 6.0:  # detail finer than the pixels everywhere
+        return out, None
+    detail = np.full((h, w), 128, np.uint8)
+    _warp_mips(terrain.detail_mips, Md, w, h, detail, 2)
+    return out, detail
 
 
 def _tile_copies(en: np.ndarray, pose: CameraPose, reach_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -775,42 +837,16 @@ def _tile_copies(en: np.ndarray, pose: CameraPose, reach_m: float) -> tuple[np.n
     offs = np.array([(i, j) for i in range(ke - r, ke + r + 1) for j in range(kn - r, kn + r + 1)], np.float64) * PERIOD_M
     pos = (en[None, :, :] + offs[:, None, :]).reshape(-1, 2)
     idx = np.tile(np.arange(len(en)), len(offs))
-    d = np.hypot(pos[:, 0] - pose.east_m, pos[:, 1] - pose.north_m)
-    keep = d < reach_m
+    keep = np.hypot(pos[:, 0] - pose.east_m, pos[:, 1] - pose.north_m) < reach_m
     return pos[keep], idx[keep]
 
 
-class _Canvas:
-    """The frame being drawn, a shadow mask, and canopy discs (for the occlusion flag)."""
-
-    def __init__(self, pose: CameraPose, ground: np.ndarray, look: _Look):
-        self.pose = pose
-        self.img = ground
-        self.shadow = np.zeros(ground.shape[:2], np.uint8)
-        self.look = look
-        se = -math.sin(look.sun_az_rad) * look.shadow_len_per_m
-        sn = -math.cos(look.sun_az_rad) * look.shadow_len_per_m
-        self.shadow_dir = np.array([se, sn])
-        self.canopies: list[tuple[float, float, float, float]] = []  # u, v, r_px, depth
-
-    def project(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return world_to_pixel(self.pose, pts)
-
-    def to_shadow(self, pts: np.ndarray) -> np.ndarray:
-        """Ground points where the shadows of 3D points fall."""
-        pts = np.asarray(pts, np.float64).reshape(-1, 3)
-        out = pts.copy()
-        out[:, 0] += pts[:, 2] * self.shadow_dir[0]
-        out[:, 1] += pts[:, 2] * self.shadow_dir[1]
-        out[:, 2] = 0.0
-        return out
-
-    def px_radius(self, r_m: float, depth: float) -> float:
-        return self.pose.focal_px * r_m / max(depth, 1e-3)
-
-
 def _fix(uv: np.ndarray) -> np.ndarray:
-    return np.round(uv * _S).astype(np.int32)
+    return np.round(np.asarray(uv) * _S).astype(np.int32)
+
+
+def _pt(uv: np.ndarray) -> tuple[int, int]:
+    return (int(round(uv[0] * _S)), int(round(uv[1] * _S)))
 
 
 def _thickness(r_px: float) -> int:
@@ -821,337 +857,417 @@ def _hull(uv: np.ndarray) -> np.ndarray:
     return cv2.convexHull(_fix(uv).reshape(-1, 1, 2))
 
 
-def _draw_box_prop(cv: _Canvas, img: np.ndarray, centre: np.ndarray, half: tuple, axes: np.ndarray, bgr, shadow: bool) -> None:
-    """A 3D box (centre in world, half extents along the given world axes (3, 3))."""
-    corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float64) * np.asarray(half)
-    pts = centre[None, :] + corners @ axes
-    if shadow:
-        sp, d = cv.project(cv.to_shadow(pts))
-        if np.all(d > 0):
-            cv2.fillConvexPoly(cv.shadow, _hull(sp), 255, cv2.LINE_AA, SHIFT)
-        return
-    uv, d = cv.project(pts)
-    if np.all(d > 0):
-        cv2.fillConvexPoly(img, _hull(uv), _col(bgr), cv2.LINE_AA, SHIFT)
-        tuv, _ = cv.project(pts[[1, 3, 5, 7]])  # the top face, a little brighter
-        cv2.fillConvexPoly(img, _hull(tuv), _col(np.minimum(np.asarray(bgr) * 1.15 + 8, 255)), cv2.LINE_AA, SHIFT)
+_BOX_SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float64)
+_BOX_TOP = np.array([1, 3, 5, 7])
 
 
-class _Drawable:
-    __slots__ = ("depth", "kind", "data")
+class _Scene:
+    """One frame being drawn: the pose, the image, the shadow mask and the canopy discs (for occlusion)."""
 
-    def __init__(self, depth: float, kind: str, data):
-        self.depth, self.kind, self.data = depth, kind, data
+    def __init__(self, pose: CameraPose, image: np.ndarray, look: _Look):
+        self.pose = pose
+        self.img = image
+        self.shadow = np.zeros(image.shape[:2], np.uint8)
+        self.look = look
+        self.shadow_dir = np.array([-math.sin(look.sun_az_rad), -math.cos(look.sun_az_rad)]) * look.shadow_len_per_m
+        self.canopies: list[tuple[float, float, float, float]] = []  # u, v, r_px, depth
+        self.f = pose.focal_px
+
+    def to_shadow(self, pts: np.ndarray) -> np.ndarray:
+        """Ground points where the shadows of 3D points fall (sun direction of the scene)."""
+        out = np.array(pts, np.float64).reshape(-1, 3)
+        out[:, 0] += out[:, 2] * self.shadow_dir[0]
+        out[:, 1] += out[:, 2] * self.shadow_dir[1]
+        out[:, 2] = 0.0
+        return out
+
+    def project(self, pts: np.ndarray, with_shadow: np.ndarray | None = None):
+        """world_to_pixel of pts, and of the shadows of with_shadow, in one call: (uv, depth, suv, sdepth)."""
+        pts = np.asarray(pts, np.float64).reshape(-1, 3)
+        n = len(pts)
+        if with_shadow is not None:
+            pts = np.concatenate([pts, self.to_shadow(with_shadow)])
+        uv, d = world_to_pixel(self.pose, pts)
+        return uv[:n], d[:n], uv[n:], d[n:]
+
+    def px(self, r_m, depth):
+        return self.f * np.asarray(r_m) / np.maximum(depth, 1e-3)
 
 
-def _person_world(p: _Person, t_s: float) -> tuple[np.ndarray, list, np.ndarray]:
-    joints, props = _local_joints(p, t_s)
-    f = np.array([math.sin(p.heading_rad), math.cos(p.heading_rad), 0.0])
-    r = np.array([math.cos(p.heading_rad), -math.sin(p.heading_rad), 0.0])
-    axes = np.stack([f, r, np.array([0.0, 0.0, 1.0])])  # rows: local axes in world
-    origin = np.array([p.east_m, p.north_m, 0.0])
-    world = origin[None, :] + joints @ axes
-    wprops = []
-    for kind, pts, rad, bgr in props:
-        if kind == "box":
-            wprops.append((kind, origin + pts @ axes, rad, bgr))
-        else:
-            wprops.append((kind, origin[None, :] + np.asarray(pts).reshape(-1, 3) @ axes, rad, bgr))
-    return world, wprops, axes
+# ---- people
+
+
+@dataclass(slots=True)
+class _PersonGeom:
+    person: _Person
+    depth: float
+    box: tuple[float, float, float, float]
+    uv: np.ndarray  # joints (15) + torso (8) + hair (1)
+    d: np.ndarray
+    limb_t: list[int]
+    head_r: float
+    props: list  # (kind, uv, thickness, bgr, depth)
+    shadow_uv: np.ndarray  # joints (15) + torso (8) + box prop corners
+    shadow_limb_t: list[int]
+    shadow_head_r: float
+    n_shadow_boxes: int
 
 
 def _torso_pts(j: np.ndarray, depth_m: float) -> np.ndarray:
-    spine = j[NECK] - j[PELVIS]
-    across = j[RSHO] - j[LSHO]
-    n = np.cross(across, spine)
-    n = n / (np.linalg.norm(n) + 1e-9) * depth_m / 2
+    a = j[RSHO] - j[LSHO]
+    b = j[NECK] - j[PELVIS]
+    n = np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])  # chest normal
+    n = n * (depth_m / 2 / (math.sqrt(n @ n) + 1e-9))
     base = np.stack([j[LSHO], j[RSHO], j[LHIP], j[RHIP]])
     return np.concatenate([base + n, base - n])
 
 
-def _person_parts(p: _Person, world: np.ndarray, cv: _Canvas) -> tuple[list, tuple[float, float, float, float] | None, float]:
-    """Drawing parts (depth, kind, uv, r_px, bgr) of the body, its tight box, mean depth."""
+def _person_geometry(sc: _Scene, p: _Person, t_s: float) -> _PersonGeom | None:
+    joints, props = _local_joints(p, t_s)
+    f = np.array([math.sin(p.heading_rad), math.cos(p.heading_rad), 0.0])
+    r = np.array([math.cos(p.heading_rad), -math.sin(p.heading_rad), 0.0])
+    axes = np.stack([f, r, np.array([0.0, 0.0, 1.0])])  # rows: the person's axes in world
+    origin = np.array([p.east_m, p.north_m, 0.0])
+    world = origin[None, :] + joints @ axes
     torso = _torso_pts(world, 0.24 * p.width)
-    pts = np.concatenate([world, torso])
-    uv, d = cv.project(pts)
-    if np.any(d <= 0.05):
-        return [], None, 0.0
-    parts = []
-    lo = np.full(2, np.inf)
-    hi = np.full(2, -np.inf)
-    for a, b, colour, rad in _LIMBS:
-        rp = _thickness(cv.px_radius(rad, (d[a] + d[b]) / 2)) / 2
-        parts.append(((d[a] + d[b]) / 2, "line", uv[[a, b]], rp, p.colours[colour]))
-        lo = np.minimum(lo, uv[[a, b]].min(0) - rp)
-        hi = np.maximum(hi, uv[[a, b]].max(0) + rp)
-    tuv = uv[15:]
-    parts.append((float(d[15:].mean()), "poly", tuv, 0.0, p.colours["shirt"]))
-    lo = np.minimum(lo, tuv.min(0))
-    hi = np.maximum(hi, tuv.max(0))
-    hr = max(cv.px_radius(HEAD_R_M, d[HEAD]), 0.5)
-    parts.append((d[HEAD] - 0.05, "head", uv[HEAD], hr, p.colours["skin"]))
-    lo = np.minimum(lo, uv[HEAD] - hr)
-    hi = np.maximum(hi, uv[HEAD] + hr)
-    return parts, (lo[0], lo[1], hi[0], hi[1]), float(d.mean())
-
-
-def _draw_person(cv: _Canvas, p: _Person, world: np.ndarray, parts: list, props: list, axes: np.ndarray, shadow: bool) -> None:
-    img = cv.img
-    if shadow:
-        sw = cv.to_shadow(world)
-        suv, sd = cv.project(sw)
-        if np.any(sd <= 0):
-            return
-        for a, b, _, rad in _LIMBS:
-            cv2.line(cv.shadow, tuple(_fix(suv[a])), tuple(_fix(suv[b])), 255, _thickness(cv.px_radius(rad, sd[a])), cv2.LINE_AA, SHIFT)
-        tuv, _ = cv.project(cv.to_shadow(_torso_pts(world, 0.24 * p.width)))
-        cv2.fillConvexPoly(cv.shadow, _hull(tuv), 255, cv2.LINE_AA, SHIFT)
-        cv2.circle(cv.shadow, tuple(_fix(suv[HEAD])), int(round(cv.px_radius(HEAD_R_M, sd[HEAD]) * _S)), 255, -1, cv2.LINE_AA, SHIFT)
-        for kind, pts, rad, _ in props:
-            if kind == "box":
-                _draw_box_prop(cv, img, pts, rad, axes, (0, 0, 0), True)
-        return
-    items = list(parts)
+    hair = world[HEAD] + np.array([0, 0, 0.03]) - f * 0.03
+    chunks = [world, torso, hair[None, :]]
+    shadow_chunks = [world, torso]
+    specs = []
     for kind, pts, rad, bgr in props:
         if kind == "box":
-            d = float(cv.project(pts[None, :])[1][0])
-            items.append((d, "box", pts, rad, bgr))
+            corners = origin + (pts[None, :] + _BOX_SIGNS * np.asarray(rad)) @ axes
+            chunks.append(corners)
+            shadow_chunks.append(corners)
+            specs.append((kind, 8, 0.0, bgr))
         else:
-            uv, dd = cv.project(pts)
-            if np.all(dd > 0):
-                items.append((float(dd.mean()) - (0.02 if kind == "quad" else 0.0), kind, uv, cv.px_radius(rad, float(dd.mean())), bgr))
-    items.sort(key=lambda it: -it[0])
-    for d, kind, data, rad, bgr in items:
-        c = _col(bgr)
+            wp = origin[None, :] + np.asarray(pts).reshape(-1, 3) @ axes
+            chunks.append(wp)
+            specs.append((kind, len(wp), rad, bgr))
+    uv, d, suv, sd = sc.project(np.concatenate(chunks), np.concatenate(shadow_chunks))
+    if np.any(d <= 0.05) or np.any(sd <= 0.05):
+        return None
+    # the tight box of what is drawn: limbs (with their drawn thickness), torso, head
+    limb_t = np.maximum(1, np.round(2 * sc.px(_LIMB_R_M, (d[_LIMB_A] + d[_LIMB_B]) / 2))).astype(int)
+    shadow_t = np.maximum(1, np.round(2 * sc.px(_LIMB_R_M, (sd[_LIMB_A] + sd[_LIMB_B]) / 2))).astype(int)
+    half = limb_t[:, None] / 2
+    head_r = max(float(sc.px(HEAD_R_M, d[HEAD])), 0.5)
+    lo = np.min(np.concatenate([uv[_LIMB_A] - half, uv[_LIMB_B] - half, uv[15:23], uv[HEAD:HEAD + 1] - head_r]), axis=0)
+    hi = np.max(np.concatenate([uv[_LIMB_A] + half, uv[_LIMB_B] + half, uv[15:23], uv[HEAD:HEAD + 1] + head_r]), axis=0)
+    prop_items = []
+    k = 24
+    for kind, n, rad, bgr in specs:
+        puv, pd = uv[k:k + n], d[k:k + n]
+        prop_items.append((kind, puv, _thickness(float(sc.px(rad, pd.mean()))) if kind == "line" else 0, bgr, float(pd.mean())))
+        k += n
+    return _PersonGeom(p, float(d[:23].mean()), (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])), uv, d,
+                       limb_t.tolist(), head_r, prop_items, suv, shadow_t.tolist(),
+                       max(float(sc.px(HEAD_R_M, sd[HEAD])), 0.5), len(shadow_chunks) - 2)
+
+
+def _draw_person_shadow(sc: _Scene, g: _PersonGeom) -> None:
+    m = sc.shadow
+    s = g.shadow_uv
+    si = _fix(s).tolist()
+    for (a, b, _, _), t in zip(_LIMBS, g.shadow_limb_t):
+        cv2.line(m, si[a], si[b], 255, t, cv2.LINE_AA, SHIFT)
+    cv2.fillConvexPoly(m, _hull(s[15:23]), 255, cv2.LINE_AA, SHIFT)
+    cv2.circle(m, si[HEAD], int(round(g.shadow_head_r * _S)), 255, -1, cv2.LINE_AA, SHIFT)
+    for i in range(g.n_shadow_boxes):
+        cv2.fillConvexPoly(m, _hull(s[23 + 8 * i:31 + 8 * i]), 255, cv2.LINE_AA, SHIFT)
+
+
+def _draw_person(sc: _Scene, g: _PersonGeom) -> None:
+    img = sc.img
+    p, uv, d = g.person, g.uv, g.d
+    ui = _fix(uv).tolist()
+    items = []  # (depth, order, kind, payload)
+    for i, ((a, b, colour, _), t) in enumerate(zip(_LIMBS, g.limb_t)):
+        items.append(((d[a] + d[b]) / 2, i, "line", (ui[a], ui[b], t, p.colours[colour])))
+    items.append((float(d[15:23].mean()), 20, "poly", (uv[15:23], p.colours["shirt"])))
+    items.append((float(d[HEAD]) - 0.05, 21, "head", None))
+    for j, (kind, puv, t, bgr, pd) in enumerate(g.props):
         if kind == "line":
-            cv2.line(img, tuple(_fix(data[0])), tuple(_fix(data[1])), c, _thickness(rad), cv2.LINE_AA, SHIFT)
-        elif kind == "poly":
-            cv2.fillConvexPoly(img, _hull(data), c, cv2.LINE_AA, SHIFT)
+            items.append((pd, 30 + j, "line", (_pt(puv[0]), _pt(puv[1]), t, bgr)))
         elif kind == "quad":
-            cv2.fillConvexPoly(img, _hull(data), c, cv2.LINE_AA, SHIFT)
-        elif kind == "head":
-            cv2.circle(img, tuple(_fix(data)), max(int(round(rad * _S)), 1), c, -1, cv2.LINE_AA, SHIFT)
-            # hair / hat on the top-back of the head
-            top, _ = cv.project((world[HEAD] + np.array([0, 0, 0.03]) - axes[0] * 0.03)[None, :])
-            cv2.circle(img, tuple(_fix(top[0])), max(int(round(rad * 0.85 * _S)), 1), _col(p.colours["hair"]), -1, cv2.LINE_AA, SHIFT)
+            items.append((pd - 0.02, 30 + j, "poly", (puv, bgr)))
+        else:
+            items.append((pd, 30 + j, "box", (puv, bgr)))
+    items.sort(key=lambda it: (-it[0], it[1]))
+    for _, _, kind, data in items:
+        if kind == "line":
+            a, b, t, bgr = data
+            cv2.line(img, a, b, _col(bgr), t, cv2.LINE_AA, SHIFT)
+        elif kind == "poly":
+            cv2.fillConvexPoly(img, _hull(data[0]), _col(data[1]), cv2.LINE_AA, SHIFT)
         elif kind == "box":
-            _draw_box_prop(cv, img, data, rad, axes, bgr, False)
+            puv, bgr = data
+            cv2.fillConvexPoly(img, _hull(puv), _col(bgr), cv2.LINE_AA, SHIFT)
+            cv2.fillConvexPoly(img, _hull(puv[_BOX_TOP]), _col(np.minimum(np.asarray(bgr) * 1.15 + 8, 255)), cv2.LINE_AA, SHIFT)
+        else:  # head: face/skin, then hair or hat on its top-back
+            cv2.circle(img, ui[HEAD], max(int(round(g.head_r * _S)), 1), _col(p.colours["skin"]), -1, cv2.LINE_AA, SHIFT)
+            cv2.circle(img, ui[23], max(int(round(g.head_r * 0.85 * _S)), 1), _col(p.colours["hair"]), -1, cv2.LINE_AA, SHIFT)
 
 
-def _draw_tree(cv: _Canvas, tree: np.ndarray, bgr: np.ndarray, depth: float, shadow: bool) -> None:
-    e, n, r, hc, trunk, kind = tree
-    centre = np.array([e, n, hc])
-    if shadow:
-        ang = np.linspace(0, 2 * np.pi, 14, endpoint=False)
-        ring = np.stack([e + r * np.cos(ang), n + r * np.sin(ang), np.full_like(ang, hc)], axis=1)
-        suv, sd = cv.project(cv.to_shadow(ring))
-        if np.all(sd > 0):
-            cv2.fillPoly(cv.shadow, [_fix(suv).reshape(-1, 1, 2)], 255, cv2.LINE_AA, SHIFT)
-        return
-    img = cv.img
-    if kind == 0 and trunk > 0:
-        tuv, td = cv.project(np.array([[e, n, 0.0], [e, n, hc]]))
-        if np.all(td > 0):
-            cv2.line(img, tuple(_fix(tuv[0])), tuple(_fix(tuv[1])), (40, 55, 70), _thickness(cv.px_radius(trunk, td[0])), cv2.LINE_AA, SHIFT)
-    uv, d = cv.project(centre[None, :])
-    rp = cv.px_radius(r, d[0])
-    u, v = uv[0]
-    cv2.circle(img, tuple(_fix(uv[0])), int(round(rp * _S)), _col(bgr * 0.75), -1, cv2.LINE_AA, SHIFT)
-    # lumpy canopy: sub-blobs, lit towards the sun
-    rng = np.random.default_rng(int(abs(e * 1000 + n * 7)) % (2**31))
-    sun = np.array([math.sin(cv.look.sun_az_rad), -math.cos(cv.look.sun_az_rad)])
-    for k in range(6):
-        off = rng.uniform(-0.45, 0.45, 2) * rp + sun * rp * 0.15 * (k % 3)
-        lit = 0.85 + 0.1 * (k % 3) + rng.uniform(0, 0.15)
-        cv2.circle(img, tuple(_fix(uv[0] + off)), int(round(rp * rng.uniform(0.35, 0.6) * _S)), _col(np.minimum(bgr * lit, 255)), -1, cv2.LINE_AA, SHIFT)
-    cv.canopies.append((u, v, rp, d[0]))
+# ---- static objects (batched projection per kind)
 
 
-def _draw_blob(cv: _Canvas, blob: np.ndarray, bgr: np.ndarray, shape: np.ndarray, shadow: bool) -> None:
-    e, n, r, h, yaw, kind = blob
-    img = cv.img
-    if kind == 2:  # post
-        pts = np.array([[e, n, 0.0], [e, n, h]])
-        if shadow:
-            suv, sd = cv.project(cv.to_shadow(pts))
-            if np.all(sd > 0):
-                cv2.line(cv.shadow, tuple(_fix(suv[0])), tuple(_fix(suv[1])), 255, _thickness(cv.px_radius(r, sd[0])), cv2.LINE_AA, SHIFT)
+class _Trees:
+    RING = 14
+
+    def __init__(self, sc: _Scene, trees: np.ndarray, bgr: np.ndarray, lumps: np.ndarray):
+        self.trees, self.bgr, self.lumps = trees, bgr, lumps
+        n = len(trees)
+        ang = np.linspace(0, 2 * np.pi, self.RING, endpoint=False)
+        e, nn, r, hc = trees[:, 0:1], trees[:, 1:2], trees[:, 2:3], trees[:, 3:4]
+        ring = np.stack([e + r * np.cos(ang), nn + r * np.sin(ang), np.repeat(hc, self.RING, axis=1)], axis=2).reshape(-1, 3)
+        centres = trees[:, [0, 1, 3]]
+        bases = np.concatenate([trees[:, :2], np.zeros((n, 1))], axis=1)
+        uv, d, suv, sd = sc.project(np.concatenate([centres, bases]), ring)
+        self.c_uv, self.c_d = uv[:n], d[:n]
+        self.b_uv, self.b_d = uv[n:], d[n:]
+        self.ring_uv = suv.reshape(n, self.RING, 2)
+        self.ring_ok = (sd.reshape(n, self.RING) > 0).all(axis=1)
+        self.r_px = sc.px(trees[:, 2], self.c_d)
+        self.trunk_t = [_thickness(float(v)) for v in sc.px(trees[:, 4], self.b_d)]
+
+    def __len__(self) -> int:
+        return len(self.trees)
+
+    def depth(self, i: int) -> float:
+        return float(self.c_d[i])
+
+    def shadow(self, sc: _Scene, i: int) -> None:
+        if self.ring_ok[i]:
+            cv2.fillPoly(sc.shadow, [_fix(self.ring_uv[i]).reshape(-1, 1, 2)], 255, cv2.LINE_AA, SHIFT)
+
+    def draw(self, sc: _Scene, i: int) -> None:
+        img = sc.img
+        bgr = self.bgr[i]
+        if self.trees[i, 5] == 0 and self.b_d[i] > 0:
+            cv2.line(img, _pt(self.b_uv[i]), _pt(self.c_uv[i]), (40, 55, 70), self.trunk_t[i], cv2.LINE_AA, SHIFT)
+        c, rp = self.c_uv[i], float(self.r_px[i])
+        cv2.circle(img, _pt(c), int(round(rp * _S)), _col(bgr * 0.72), -1, cv2.LINE_AA, SHIFT)
+        sun = np.array([math.sin(sc.look.sun_az_rad), -math.cos(sc.look.sun_az_rad)])  # roughly, in the image
+        for k, (ou, ov, rr, lit) in enumerate(self.lumps[i]):
+            off = np.array([ou, ov]) * rp + sun * rp * 0.12 * (k % 3)
+            cv2.circle(img, _pt(c + off), int(round(rp * rr * _S)), _col(np.minimum(bgr * lit, 255)), -1, cv2.LINE_AA, SHIFT)
+        sc.canopies.append((float(c[0]), float(c[1]), rp, float(self.c_d[i])))
+
+
+class _Blobs:
+    RING = 8
+
+    def __init__(self, sc: _Scene, blobs: np.ndarray, bgr: np.ndarray, shape: np.ndarray):
+        self.blobs, self.bgr = blobs, bgr
+        n = len(blobs)
+        e, nn, r, h, yaw, kind = (blobs[:, i:i + 1] for i in range(6))
+        ang = yaw + np.linspace(0, 2 * np.pi, self.RING, endpoint=False)[None, :]
+        rr = r * shape
+        z = np.where(kind < 2, r * 0.5, 0.02)
+        stretch = np.where(kind == 3, 1.4, 1.0)
+        ring = np.stack([e + rr * np.cos(ang) * stretch, nn + rr * np.sin(ang), np.repeat(z, self.RING, axis=1)], axis=2).reshape(-1, 3)
+        post = np.concatenate([np.concatenate([blobs[:, :2], np.zeros((n, 1))], 1), blobs[:, [0, 1, 3]]])
+        uv, d, suv, sd = sc.project(np.concatenate([ring, post]), np.concatenate([ring, post]))
+        m = n * self.RING
+        self.ring_uv, self.ring_ok = uv[:m].reshape(n, self.RING, 2), (d[:m].reshape(n, self.RING) > 0).all(1)
+        self.sring_uv, self.sring_ok = suv[:m].reshape(n, self.RING, 2), (sd[:m].reshape(n, self.RING) > 0).all(1)
+        self.post_uv, self.post_d = uv[m:].reshape(2, n, 2), d[m:].reshape(2, n)
+        self.spost_uv = suv[m:].reshape(2, n, 2)
+        self.post_t = [_thickness(float(v)) for v in sc.px(blobs[:, 2], self.post_d[0])]
+        self.depths = d[:m].reshape(n, self.RING).mean(1)
+
+    def __len__(self) -> int:
+        return len(self.blobs)
+
+    def depth(self, i: int) -> float:
+        return float(self.depths[i])
+
+    def shadow(self, sc: _Scene, i: int) -> None:
+        kind = self.blobs[i, 5]
+        if kind == 2:
+            cv2.line(sc.shadow, _pt(self.spost_uv[0, i]), _pt(self.spost_uv[1, i]), 255, self.post_t[i], cv2.LINE_AA, SHIFT)
+        elif kind < 2 and self.sring_ok[i]:
+            cv2.fillPoly(sc.shadow, [_fix(self.sring_uv[i]).reshape(-1, 1, 2)], 255, cv2.LINE_AA, SHIFT)
+
+    def draw(self, sc: _Scene, i: int) -> None:
+        kind, bgr = self.blobs[i, 5], self.bgr[i]
+        if kind == 2:
+            if (self.post_d[:, i] > 0).all():
+                cv2.line(sc.img, _pt(self.post_uv[0, i]), _pt(self.post_uv[1, i]), _col(bgr), self.post_t[i], cv2.LINE_AA, SHIFT)
             return
-        uv, d = cv.project(pts)
-        if np.all(d > 0):
-            cv2.line(img, tuple(_fix(uv[0])), tuple(_fix(uv[1])), _col(bgr), _thickness(cv.px_radius(r, d[0])), cv2.LINE_AA, SHIFT)
-        return
-    ang = yaw + np.linspace(0, 2 * np.pi, 8, endpoint=False)
-    rr = r * shape
-    z = r * 0.5 if kind in (0, 1) else 0.02
-    ring = np.stack([e + rr * np.cos(ang) * (1.0 if kind != 3 else 1.4), n + rr * np.sin(ang), np.full(8, z)], axis=1)
-    if shadow:
-        if kind in (0, 1):
-            suv, sd = cv.project(cv.to_shadow(ring))
-            if np.all(sd > 0):
-                cv2.fillPoly(cv.shadow, [_fix(suv).reshape(-1, 1, 2)], 255, cv2.LINE_AA, SHIFT)
-        return
-    uv, d = cv.project(ring)
-    if np.all(d > 0):
-        cv2.fillPoly(img, [_fix(uv).reshape(-1, 1, 2)], _col(bgr), cv2.LINE_AA, SHIFT)
+        if not self.ring_ok[i]:
+            return
+        ring = self.ring_uv[i]
+        cv2.fillPoly(sc.img, [_fix(ring).reshape(-1, 1, 2)], _col(bgr), cv2.LINE_AA, SHIFT)
         if kind == 0:  # lit top of a rock
-            c = uv.mean(0)
-            cv2.fillPoly(img, [_fix(c + (uv - c) * 0.55).reshape(-1, 1, 2)], _col(np.minimum(bgr * 1.15, 255)), cv2.LINE_AA, SHIFT)
+            c = ring.mean(0)
+            cv2.fillPoly(sc.img, [_fix(c + (ring - c) * 0.55).reshape(-1, 1, 2)], _col(np.minimum(bgr * 1.15, 255)), cv2.LINE_AA, SHIFT)
 
 
-def _draw_car(cv: _Canvas, car: np.ndarray, bgr: np.ndarray, shadow: bool) -> None:
-    e, n, yaw, length, width, height = car
-    f = np.array([math.sin(yaw), math.cos(yaw), 0.0])
-    r = np.array([math.cos(yaw), -math.sin(yaw), 0.0])
-    axes = np.stack([f, r, [0.0, 0.0, 1.0]])
-    body_h = height * 0.55
-    _draw_box_prop(cv, cv.img, np.array([e, n, body_h / 2 + 0.15]), (length / 2, width / 2, body_h / 2), axes, bgr, shadow)
-    cab = np.array([e, n, 0.15 + body_h + (height - body_h) / 2]) - f * length * 0.05
-    _draw_box_prop(cv, cv.img, cab, (length * 0.28, width * 0.45, (height - body_h) / 2), axes, bgr * 0.4 if not shadow else bgr, shadow)
+class _Cars:
+    def __init__(self, sc: _Scene, cars: np.ndarray, bgr: np.ndarray):
+        self.bgr = bgr
+        self.parts = []  # per car: [(uv8, suv8, shade)] body and cabin
+        self.depths = []
+        for e, n, yaw, length, width, height in cars:
+            f = np.array([math.sin(yaw), math.cos(yaw), 0.0])
+            r = np.array([math.cos(yaw), -math.sin(yaw), 0.0])
+            axes = np.stack([f, r, [0.0, 0.0, 1.0]])
+            body_h = height * 0.55
+            body = np.array([e, n, body_h / 2 + 0.15]) + (_BOX_SIGNS * [length / 2, width / 2, body_h / 2]) @ axes
+            cab_c = np.array([e, n, 0.15 + body_h + (height - body_h) / 2]) - f * length * 0.05
+            cab = cab_c + (_BOX_SIGNS * [length * 0.28, width * 0.45, (height - body_h) / 2]) @ axes
+            pts = np.concatenate([body, cab])
+            uv, d, suv, sd = sc.project(pts, pts)
+            ok = bool((d > 0).all() and (sd > 0).all())
+            self.parts.append((uv, suv) if ok else None)
+            self.depths.append(float(d.mean()))
+
+    def __len__(self) -> int:
+        return len(self.depths)
+
+    def depth(self, i: int) -> float:
+        return self.depths[i]
+
+    def shadow(self, sc: _Scene, i: int) -> None:
+        if self.parts[i] is not None:
+            cv2.fillConvexPoly(sc.shadow, _hull(self.parts[i][1]), 255, cv2.LINE_AA, SHIFT)
+
+    def draw(self, sc: _Scene, i: int) -> None:
+        if self.parts[i] is None:
+            return
+        uv = self.parts[i][0]
+        bgr = self.bgr[i]
+        for box, shade in ((uv[:8], 1.0), (uv[8:], 0.45)):
+            c = bgr * shade
+            cv2.fillConvexPoly(sc.img, _hull(box), _col(c), cv2.LINE_AA, SHIFT)
+            cv2.fillConvexPoly(sc.img, _hull(box[_BOX_TOP]), _col(np.minimum(c * 1.15 + 8, 255)), cv2.LINE_AA, SHIFT)
+
+
+def _cull(sc: _Scene, en: np.ndarray, z: np.ndarray, radius_m: np.ndarray, reach_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """World positions and indices of the periodic objects whose projection (with shadow) may touch the frame."""
+    pose = sc.pose
+    pos, idx = _tile_copies(en, pose, reach_m)
+    if len(idx) == 0:
+        return pos, idx
+    uv, d = world_to_pixel(pose, np.concatenate([pos, z[idx, None]], axis=1))
+    rp = sc.px(radius_m[idx] + np.abs(z[idx]) * sc.look.shadow_len_per_m + 1.0, d)
+    w, h = pose.width, pose.height
+    ok = (d > 0.5) & (uv[:, 0] > -rp) & (uv[:, 0] < w + rp) & (uv[:, 1] > -rp) & (uv[:, 1] < h + rp)
+    return pos[ok], idx[ok]
 
 
 def _render(stream: SceneStream, pose: CameraPose, t_s: float, rng: np.random.Generator, frame: int) -> tuple[np.ndarray, tuple[PersonLabel, ...]]:
     look = stream.look
     terrain = stream._terrain
-    w, h = pose.width, pose.height
-    ground = _render_ground(terrain, pose)
-    cv = _Canvas(pose, ground, look)
-    reach = min(pose.alt_m / math.tan(math.radians(max(pose.pitch_deg - pose.hfov_deg * 0.45, 8.0))) + 40.0, 600.0)
+    ground, detail = _render_ground(terrain, pose)
+    sc = _Scene(pose, ground, look)
+    top_dep = max(pose.pitch_deg - math.degrees(math.atan(math.hypot(pose.width, pose.height) / 2 / pose.focal_px)), 5.0)
+    reach = min(pose.alt_m / math.tan(math.radians(top_dep)) + 30.0, 600.0)
     obj = terrain.objects
-    drawables: list[_Drawable] = []
+    groups = []
+    pos, idx = _cull(sc, obj.trees[:, :2], obj.trees[:, 3], obj.trees[:, 2], reach)
+    if len(idx):
+        t = obj.trees[idx].copy()
+        t[:, :2] = pos
+        groups.append(_Trees(sc, t, obj.tree_bgr[idx], obj.tree_lumps[idx]))
+    pos, idx = _cull(sc, obj.blobs[:, :2], obj.blobs[:, 3], obj.blobs[:, 2], reach)
+    if len(idx):
+        b = obj.blobs[idx].copy()
+        b[:, :2] = pos
+        groups.append(_Blobs(sc, b, obj.blob_bgr[idx], obj.blob_shape[idx]))
+    pos, idx = _cull(sc, obj.cars[:, :2], obj.cars[:, 5], obj.cars[:, 3], reach)
+    if len(idx):
+        c = obj.cars[idx].copy()
+        c[:, :2] = pos
+        groups.append(_Cars(sc, c, obj.car_bgr[idx]))
+    people = [g for g in (_person_geometry(sc, p, t_s) for p in stream._people) if g is not None]
 
-    def cull(en: np.ndarray, z: np.ndarray, radius_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        pos, idx = _tile_copies(en, pose, reach)
-        if len(idx) == 0:
-            return pos, idx, np.zeros(0)
-        uv, d = world_to_pixel(pose, np.concatenate([pos, z[idx, None]], axis=1))
-        rp = pose.focal_px * (radius_m[idx] + np.abs(z[idx]) * look.shadow_len_per_m + 1.0) / np.maximum(d, 1e-3)
-        ok = (d > 0.5) & (uv[:, 0] > -rp) & (uv[:, 0] < w + rp) & (uv[:, 1] > -rp) & (uv[:, 1] < h + rp)
-        return pos[ok], idx[ok], d[ok]
-
-    pos, idx, dep = cull(obj.trees[:, :2], obj.trees[:, 3], obj.trees[:, 2])
-    for p, i, d in zip(pos, idx, dep):
-        tree = obj.trees[i].copy()
-        tree[:2] = p
-        drawables.append(_Drawable(d, "tree", (tree, obj.tree_bgr[i])))
-    pos, idx, dep = cull(obj.blobs[:, :2], obj.blobs[:, 3], obj.blobs[:, 2])
-    for p, i, d in zip(pos, idx, dep):
-        b = obj.blobs[i].copy()
-        b[:2] = p
-        drawables.append(_Drawable(d, "blob", (b, obj.blob_bgr[i], obj.blob_shape[i])))
-    pos, idx, dep = cull(obj.cars[:, :2], obj.cars[:, 5], obj.cars[:, 3])
-    for p, i, d in zip(pos, idx, dep):
-        c = obj.cars[i].copy()
-        c[:2] = p
-        drawables.append(_Drawable(d, "car", (c, obj.car_bgr[i])))
-
-    people_info = []
-    for p in stream._people:
-        world, props, axes = _person_world(p, t_s)
-        parts, box, depth = _person_parts(p, world, cv)
-        if box is None:
-            continue
-        people_info.append((p, world, box, depth))
-        drawables.append(_Drawable(depth, "person", (p, world, parts, props, axes)))
-
-    # shadows first (all on the ground), then everything far to near
-    for dr in drawables:
-        if dr.kind == "tree":
-            _draw_tree(cv, dr.data[0], dr.data[1], dr.depth, True)
-        elif dr.kind == "blob":
-            _draw_blob(cv, dr.data[0], dr.data[1], dr.data[2], True)
-        elif dr.kind == "car":
-            _draw_car(cv, dr.data[0], dr.data[1], True)
+    # shadows first (all on the ground), then everything from far to near
+    for grp in groups:
+        for i in range(len(grp)):
+            grp.shadow(sc, i)
+    for g in people:
+        _draw_person_shadow(sc, g)
+    _shade(sc, stream, detail)
+    order = [(grp.depth(i), k, i) for k, grp in enumerate(groups) for i in range(len(grp))]
+    order += [(g.depth, -1, i) for i, g in enumerate(people)]
+    order.sort(key=lambda o: (-o[0], o[1], o[2]))
+    for _, k, i in order:
+        if k < 0:
+            _draw_person(sc, people[i])
         else:
-            p, world, parts, props, axes = dr.data
-            _draw_person(cv, p, world, parts, props, axes, True)
-    if drawables:
-        sh = cv2.GaussianBlur(cv.shadow, (0, 0), 0.8)
-        fac = 255 - (sh.astype(np.uint16) * int(255 * look.shadow_strength) >> 8).astype(np.uint8)
-        cv.img = cv2.multiply(cv.img, cv2.merge([fac, fac, fac]), scale=1 / 255.0)
-    drawables.sort(key=lambda dr: -dr.depth)
-    for dr in drawables:
-        if dr.kind == "tree":
-            _draw_tree(cv, dr.data[0], dr.data[1], dr.depth, False)
-        elif dr.kind == "blob":
-            _draw_blob(cv, dr.data[0], dr.data[1], dr.data[2], False)
-        elif dr.kind == "car":
-            _draw_car(cv, dr.data[0], dr.data[1], False)
-        else:
-            p, world, parts, props, axes = dr.data
-            _draw_person(cv, p, world, parts, props, axes, False)
-
-    labels = _labels(cv, people_info, frame)
-    img = _post(stream, cv.img, pose, t_s, rng)
-    return img, labels
+            groups[k].draw(sc, i)
+    labels = _labels(sc, people, frame)
+    return _post(stream, sc.img, pose, t_s, rng), labels
 
 
-def _labels(cv: _Canvas, people_info: list, frame: int) -> tuple[PersonLabel, ...]:
-    w, h = cv.pose.width, cv.pose.height
-    can = np.array(cv.canopies, np.float64).reshape(-1, 4)
+def _shade(sc: _Scene, stream: SceneStream, detail: np.ndarray | None) -> None:
+    """Multiply the ground by (shadows x vignette x fine detail) in one pass."""
+    sh = cv2.GaussianBlur(sc.shadow, (0, 0), 0.7)
+    fac = cv2.subtract(stream._vignette_u8, cv2.multiply(sh, stream._vignette_u8, scale=sc.look.shadow_strength / 255.0))
+    if detail is not None:
+        fac = cv2.multiply(fac, detail, scale=1 / 128.0)
+    sc.img = cv2.multiply(sc.img, cv2.merge([fac, fac, fac]), scale=1 / 255.0)
+
+
+def _labels(sc: _Scene, people: list[_PersonGeom], frame: int) -> tuple[PersonLabel, ...]:
+    w, h = sc.pose.width, sc.pose.height
+    can = np.array(sc.canopies, np.float64).reshape(-1, 4)
     out = []
-    for p, world, box, depth in people_info:
-        x0, y0, x1, y1 = box
+    for g in people:
+        p = g.person
+        x0, y0, x1, y1 = g.box
         cx0, cy0, cx1, cy1 = max(x0, 0.0), max(y0, 0.0), min(x1, float(w)), min(y1, float(h))
-        area = (x1 - x0) * (y1 - y0)
-        inside = max(cx1 - cx0, 0.0) * max(cy1 - cy0, 0.0) / max(area, 1e-9)
+        inside = max(cx1 - cx0, 0.0) * max(cy1 - cy0, 0.0) / max((x1 - x0) * (y1 - y0), 1e-9)
         lost = inside < LOST_VISIBLE_FRACTION or (cx1 - cx0) < 1.0 or (cy1 - cy0) < 1.0
         occ = 0.0
-        if len(can):
-            uv, d = cv.project(world)
-            front = can[can[:, 3] < depth]
-            if len(front):
-                dist2 = (uv[:, None, 0] - front[None, :, 0]) ** 2 + (uv[:, None, 1] - front[None, :, 1]) ** 2
-                occ = float(np.mean(np.any(dist2 < front[None, :, 2] ** 2, axis=1)))
-        occluded = occ >= OCCLUDED_FRACTION
+        front = can[can[:, 3] < g.depth] if len(can) else can
+        if len(front):
+            uv = g.uv[:15]
+            dist2 = (uv[:, None, 0] - front[None, :, 0]) ** 2 + (uv[:, None, 1] - front[None, :, 1]) ** 2
+            occ = float(np.mean(np.any(dist2 < front[None, :, 2] ** 2, axis=1)))
         if occ >= HIDDEN_FRACTION:
             lost = True
         xyxy = (x0, y0, x1, y1) if lost else (cx0, cy0, cx1, cy1)
         actions = (p.primary,) + ((p.secondary,) if p.secondary else ())
-        out.append(make_label(p.track, xyxy, frame, actions, lost=lost, occluded=occluded))
+        out.append(make_label(p.track, xyxy, frame, actions, lost=lost, occluded=occ >= OCCLUDED_FRACTION))
     out.sort(key=lambda lb: lb.track_id)
     return tuple(out)
 
 
 def _post(stream: SceneStream, img: np.ndarray, pose: CameraPose, t_s: float, rng: np.random.Generator) -> np.ndarray:
-    """Haze, lighting, vignette, blur, sensor noise and (optionally) JPEG artefacts."""
+    """Haze and colour grading by bands of rows, motion blur, softness, sensor noise, optional JPEG round trip."""
     look = stream.look
     w, h = pose.width, pose.height
-    # range to the ground per row (centre column) -> haze
-    fwd, right, up = camera_axes(pose)
-    f = pose.focal_px
-    ys = (np.arange(h) + 0.5 - h / 2.0) / f
-    dz = fwd[2] - ys * up[2]
-    rng_m = pose.alt_m / np.maximum(-dz, 1e-3) * np.sqrt(1 + ys**2)
-    haze = 1.0 - (1.0 - look.haze_floor) * np.exp(-look.haze_per_m * rng_m)
-    mult = (look.gain * (1.0 - haze)).astype(np.float32)[:, None] * stream._vignette
-    add = (haze[:, None] * np.array(look.haze_bgr)[None, :]).astype(np.float32)
-    out = img.astype(np.float32)
-    out *= mult[:, :, None]
-    out += add[:, None, :]
-    noise = np.empty((h, w), np.float32)
-    cv2.setRNGSeed(int(rng.integers(1 << 30)))
-    cv2.randn(noise, 0.0, look.noise_sigma)
-    out += noise[:, :, None]
-    np.clip(out, 0, 255, out=out)
-    img = out.astype(np.uint8)
-    # optics: softness always, motion blur sometimes
-    if rng.uniform() < look.blur_prob:
-        prev = stream.camera_pose(max(t_s - look.exposure_s, 0.0))
+    fwd, _, up = camera_axes(pose)
+    ys = (np.arange(0, h, HAZE_BAND_PX) + HAZE_BAND_PX / 2 - h / 2.0) / pose.focal_px
+    range_m = pose.alt_m / np.maximum(-(fwd[2] - ys * up[2]), 1e-3) * np.sqrt(1 + ys**2)
+    haze = 1.0 - (1.0 - look.haze_floor) * np.exp(-look.haze_per_m * range_m)
+    out = np.empty_like(img)
+    for b, y0 in enumerate(range(0, h, HAZE_BAND_PX)):
+        m = np.concatenate([stream._grade * (look.gain * (1.0 - haze[b])), (haze[b] * np.asarray(look.haze_bgr))[:, None]], axis=1)
+        cv2.transform(img[y0:y0 + HAZE_BAND_PX], m.astype(np.float32), dst=out[y0:y0 + HAZE_BAND_PX])
+    img = out
+    if rng.uniform() < look.blur_prob:  # motion blur along the image motion of the centre during the exposure
         c = np.array([[w / 2.0, h / 2.0]])
-        g = pixel_to_ground(pose, c)
-        uv_prev, _ = ground_to_pixel(prev, g)
+        uv_prev, _ = ground_to_pixel(stream.camera_pose(t_s - look.exposure_s), pixel_to_ground(pose, c))
         mv = (uv_prev - c)[0] * rng.uniform(2.0, 6.0)
         length = float(np.hypot(*mv))
         if length >= 1.0:
             k = int(min(max(3, math.ceil(length) | 1), 9))
             ker = np.zeros((k, k), np.float32)
-            d = mv / length
-            cv2.line(ker, (int(round(k / 2 - d[0] * k / 2)), int(round(k / 2 - d[1] * k / 2))), (int(round(k / 2 + d[0] * k / 2)), int(round(k / 2 + d[1] * k / 2))), 1.0, 1)
-            ker /= ker.sum()
-            img = cv2.filter2D(img, -1, ker)
+            d = mv / length * (k - 1) / 2
+            cv2.line(ker, (int(round(k // 2 - d[0])), int(round(k // 2 - d[1]))), (int(round(k // 2 + d[0])), int(round(k // 2 + d[1]))), 1.0, 1)
+            img = cv2.filter2D(img, -1, ker / ker.sum())
     if look.softness_px > 0.4:
         img = cv2.GaussianBlur(img, (0, 0), look.softness_px)
+    # sensor noise: a random window of the stream's noise bank (positive and negative parts)
+    bank_pos, bank_neg = stream._noise_bank
+    oy = int(rng.integers(0, bank_pos.shape[0] - h + 1))
+    ox = int(rng.integers(0, bank_pos.shape[1] - w + 1))
+    img = cv2.subtract(cv2.add(img, bank_pos[oy:oy + h, ox:ox + w]), bank_neg[oy:oy + h, ox:ox + w])
     if stream.jpeg_roundtrip:
         ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, look.jpeg_quality])
         img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
