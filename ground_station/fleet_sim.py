@@ -182,6 +182,8 @@ def agent_command(plan: DronePlan, endpoint: str, args, *, scene_epoch_s: float 
                      "--duration", str(args.duration + CHILD_SELF_STOP_MARGIN_S))
     if args.weights:
         cmd += ["--weights", args.weights]
+    if args.fps:
+        cmd += ["--source-fps", str(args.fps)]
     if args.perception_factory:
         cmd += ["--perception-factory", args.perception_factory]
     if plan.mavlink_port is not None:
@@ -345,6 +347,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="test hook passed to every agent (e.g. tests.doubles:FakePerception): no real model")
     p.add_argument("--threads", type=int, help="perception threads per agent (default: cores / drones, at least 1)")
     p.add_argument("--max-rate", type=float, default=10.0, help="reports per second per agent at most (default 10)")
+    p.add_argument("--fps", type=float, help="synthetic frames per second per drone at most (default: the agent's, 10)")
     p.add_argument("--out", type=Path, default=Path("runs"), help="folder for fleet-sim.db and logs (default runs)")
     return p
 
@@ -355,9 +358,10 @@ class _Stop(Exception):
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if not 1 <= args.drones <= 16 or not (args.duration > 0 and math.isfinite(args.duration)) or args.max_rate <= 0:
-        print("fleet-sim: expected 1 <= --drones <= 16, --duration > 0 and --max-rate > 0, got "
-              f"{args.drones}, {args.duration}, {args.max_rate}", file=sys.stderr)
+    if (not 1 <= args.drones <= 16 or not (args.duration > 0 and math.isfinite(args.duration))
+            or args.max_rate <= 0 or (args.fps is not None and args.fps <= 0)):
+        print("fleet-sim: expected 1 <= --drones <= 16, --duration > 0, --max-rate > 0 and --fps > 0, got "
+              f"{args.drones}, {args.duration}, {args.max_rate}, {args.fps}", file=sys.stderr)
         return 2
     if args.threads is None:
         args.threads = max(1, (os.cpu_count() or 1) // args.drones)
@@ -381,6 +385,7 @@ def main(argv: list[str] | None = None) -> int:
     children: list[Child] = []
     controllers = []
     watcher = None
+    start = time.monotonic()
     failed: list[str] = []
     exit_code = 0
     try:
