@@ -1,7 +1,7 @@
 """A simulated flight controller speaking MAVLink (pymavlink), and a raw .tlog replayer.
 
 ``SimFlightController`` flies a path (a callable ``t_s -> (lat_deg, lon_deg, alt_agl_m, roll_deg,
-pitch_deg, yaw_deg)``) and streams HEARTBEAT (1 Hz), GLOBAL_POSITION_INT, ATTITUDE and
+pitch_deg, yaw_deg)``) and streams HEARTBEAT (``heartbeat_hz``, 1 by default), GLOBAL_POSITION_INT, ATTITUDE and
 GPS_RAW_INT (``rate_hz``, 10 by default) as system 1 / component 1, an ArduPilot quadcopter.
 It honours MAV_CMD_SET_MESSAGE_INTERVAL (answered with COMMAND_ACK) and REQUEST_DATA_STREAM
 loosely: a requested interval is kept to whole ticks of its loop. ``no_fix_s`` starts it
@@ -129,11 +129,12 @@ class SimFlightController:
 
     def __init__(self, conn: str = "udpout:127.0.0.1:14550", path: FlightPath | None = None, *,
                  origin_lat_deg: float = -35.3632, origin_lon_deg: float = 149.1652, alt_agl_m: float = 30.0,
-                 rate_hz: float = 10.0, system_id: int = 1, component_id: int = 1, no_fix_s: float = 0.0,
+                 rate_hz: float = 10.0, heartbeat_hz: float = 1.0, system_id: int = 1, component_id: int = 1, no_fix_s: float = 0.0,
                  link_drops: tuple[tuple[float, float], ...] = (), satellites: int = 12,
                  clock: Callable[[], float] = time.time) -> None:
-        if rate_hz <= 0:
-            raise TelemetryError(f"expected rate_hz > 0, got {rate_hz}")
+        if rate_hz <= 0 or heartbeat_hz <= 0:
+            raise TelemetryError(f"expected rate_hz > 0 and heartbeat_hz > 0, got {rate_hz}, {heartbeat_hz}")
+        self._heartbeat_s = 1.0 / heartbeat_hz
         self.conn = conn
         self.path = path or circle_path(origin_lat_deg, origin_lon_deg, alt_agl_m)
         self._tick_s = 1.0 / rate_hz
@@ -143,7 +144,7 @@ class SimFlightController:
         self._link_drops = tuple(link_drops)
         self._satellites = satellites
         self._clock = clock
-        # msg id -> interval in s (None = off); HEARTBEAT is always 1 Hz
+        # msg id -> interval in s (None = off); HEARTBEAT keeps heartbeat_hz
         self._intervals: dict[int, float | None] = {m: self._tick_s for m in (MSG_GLOBAL_POSITION_INT, MSG_ATTITUDE, MSG_GPS_RAW_INT)}
         self._last_sent: dict[int, float] = {}
         self.requested_intervals_us: dict[int, int] = {}  # what the client asked for, as asked
@@ -225,7 +226,7 @@ class SimFlightController:
     def _send_due(self, now: float, t_s: float) -> None:
         mav = self._mav.mav
         boot_ms = int(t_s * 1000) & 0xFFFFFFFF
-        if self._due(MSG_HEARTBEAT, now, 1.0):
+        if self._due(MSG_HEARTBEAT, now, self._heartbeat_s):
             mav.heartbeat_send(2, 3, 1 | 128 | 16, 4, 4)  # QUADROTOR, ARDUPILOTMEGA, custom+armed+guided, GUIDED, ACTIVE
             self._count("HEARTBEAT")
         send_pos = self._due(MSG_GLOBAL_POSITION_INT, now, self._intervals[MSG_GLOBAL_POSITION_INT])

@@ -20,9 +20,9 @@ bytes (pymavlink BAD_DATA) are counted as rejected, never raised.
 Samples are stamped with ``clock()`` at receipt (the capture clock of the frames must be the
 same clock) and kept in bounded rings; ``pose_at(stamp_s)`` interpolates position and attitude
 (angles across the 0/360 wrap) and dead-reckons at most ``max_extrapolate_s`` past the newest
-position with its velocity. It returns None when it cannot say (no data yet, stamp before the
-history or too far after it, e.g. after a link loss, or a gap longer than ``max_gap_s`` in the
-data), and a pose with ``gps_fix=False`` while the GPS has no 3D fix (GPS_RAW_INT fix_type < 3,
+position with its velocity (not while the link is lost). It returns None when it cannot say (no
+data yet, a stamp before the history or past its newest sample while the link is lost or by more
+than ``max_extrapolate_s``, or inside a gap longer than ``max_gap_s`` in the data), and a pose with ``gps_fix=False`` while the GPS has no 3D fix (GPS_RAW_INT fix_type < 3,
 or lat = lon = 0): callers then leave positions out of the report.
 """
 
@@ -33,6 +33,7 @@ import collections
 import logging
 import math
 import os
+import socket
 import threading
 import time
 from typing import Callable
@@ -60,6 +61,7 @@ _REQUEST_TRIES = 5
 _HEARTBEAT_PERIOD_S = 1.0
 _RATE_SNAPSHOT_S = 0.25
 _SELECT_WAIT_S = 0.05
+_UDP_RCVBUF_BYTES = 1 << 20
 
 
 def parse_connection(conn: str, baud: int) -> tuple[str, str, int]:
@@ -121,6 +123,15 @@ class _Ring:
         if span > max_gap_s:
             return None
         return a, b, (stamp_s - a[0]) / span if span > 0 else 0.0
+
+
+def _make_pose(stamp_s: float, position: tuple, att: tuple[tuple, tuple, float]) -> VehiclePose:
+    """VehiclePose of (lat, lon, alt_agl, fix, sats) and an attitude bracket (before, after, weight)."""
+    lat, lon, alt, fix, sats = position
+    r0, r1, w = att
+    return VehiclePose(stamp_s=stamp_s, lat_deg=lat, lon_deg=_wrap180(lon), alt_agl_m=alt,
+                       roll_deg=_wrap180(_lerp_angle(r0[1], r1[1], w)), pitch_deg=_wrap180(_lerp_angle(r0[2], r1[2], w)),
+                       yaw_deg=_lerp_angle(r0[3], r1[3], w) % 360.0, gps_fix=bool(fix), satellites=int(sats))
 
 
 class Telemetry:
@@ -202,8 +213,12 @@ class Telemetry:
                 return mavutil.mavlink_connection(self._device, baud=self._baud, source_system=src_sys, source_component=src_comp)
             if self._kind == "file":
                 return mavutil.mavlink_connection(self._device)
-            return mavutil.mavlink_connection(self._device, source_system=src_sys, source_component=src_comp,
-                                              retries=1, reconnect_delay=0.2)
+            mav = mavutil.mavlink_connection(self._device, source_system=src_sys, source_component=src_comp,
+                                             retries=1, reconnect_delay=0.2)
+            sock = getattr(mav, "port", None)
+            if isinstance(sock, socket.socket) and sock.type == socket.SOCK_DGRAM:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _UDP_RCVBUF_BYTES)  # ride out bursts (capped by the kernel)
+            return mav
         except ImportError as exc:  # pyserial missing
             raise TelemetryError(f"expected pyserial for serial links ({self._device}), got {exc}") from exc
         except (OSError, ValueError) as exc:  # bind/connect/open failures; pymavlink raises ValueError on bad host:port
@@ -306,6 +321,7 @@ class Telemetry:
                 return
             if self._vehicle is None:
                 self._vehicle = src
+                self._last_own_heartbeat_s = -math.inf  # introduce ourselves to it at once
                 log.info("MAVLink vehicle: system %d component %d (type %d, autopilot %d)", src[0], src[1], msg.type, msg.autopilot)
             if src != self._vehicle:
                 self._counts["ignored"] += 1
@@ -361,22 +377,17 @@ class Telemetry:
         if pos is None or att is None:
             return None
         a, b, w = pos
-        if a is b:  # past the newest sample: dead-reckon with its velocity
+        if a is b:  # past the newest sample: dead-reckon with its velocity, unless the link is lost
+            if stamp_s > a[0] and not self._link_ok(self._clock()):
+                return None
             dt = stamp_s - a[0]
             lat = a[1] + math.degrees(a[4] * dt / _EARTH_RADIUS_M)
             lon = a[2] + math.degrees(a[5] * dt / (_EARTH_RADIUS_M * max(1e-6, math.cos(math.radians(a[1])))))
-            alt, fix, sats = a[3], a[6], a[7]
+            position = (lat, lon, a[3], a[6], a[7])
         else:
-            lat = a[1] + w * (b[1] - a[1])
-            lon = a[2] + w * _wrap180(b[2] - a[2])
-            alt = a[3] + w * (b[3] - a[3])
-            fix = a[6] and b[6]
-            sats = (a if w < 0.5 else b)[7]
-        r0, r1, wr = att
-        return VehiclePose(
-            stamp_s=stamp_s, lat_deg=lat, lon_deg=_wrap180(lon), alt_agl_m=alt,
-            roll_deg=_wrap180(_lerp_angle(r0[1], r1[1], wr)), pitch_deg=_wrap180(_lerp_angle(r0[2], r1[2], wr)),
-            yaw_deg=_lerp_angle(r0[3], r1[3], wr) % 360.0, gps_fix=bool(fix), satellites=int(sats))
+            position = (a[1] + w * (b[1] - a[1]), a[2] + w * _wrap180(b[2] - a[2]), a[3] + w * (b[3] - a[3]),
+                        a[6] and b[6], (a if w < 0.5 else b)[7])
+        return _make_pose(stamp_s, position, att)
 
     def latest(self) -> VehiclePose | None:
         """The pose at the newest position sample (None before the first one)."""
@@ -385,10 +396,12 @@ class Telemetry:
         return None if newest is None else self.pose_at(newest)
 
     def history(self) -> list[VehiclePose]:
-        """Poses at every position sample still in the ring, oldest first."""
+        """One pose per position sample still in the ring, oldest first: the sample's own position
+        and fix, the attitude interpolated to its stamp (samples without attitude are left out)."""
         with self._lock:
-            stamps = [p[0] for p in self._positions.items]
-        return [p for p in (self.pose_at(s) for s in stamps) if p is not None]
+            samples = list(self._positions.items)
+            atts = [self._attitudes.bracket(p[0], self._max_gap_s, self._max_extrapolate_s) for p in samples]
+        return [_make_pose(p[0], (p[1], p[2], p[3], p[6], p[7]), att) for p, att in zip(samples, atts) if att is not None]
 
     def status(self) -> dict:
         """link_ok, gps_fix, satellites, msgs_per_s, messages, rejected, ignored, link_losses,

@@ -4,7 +4,10 @@
     people = fusion.update(observations, now_ms)        # -> list[FusedPerson], sorted by id
 
 Each ``update`` adds the given observations to the live set (the newest one per (uav, track)
-wins), drops those older than ``window_ms`` and any without a usable position, then clusters:
+wins; observations without a usable position are counted in ``rejected``). A report is a full
+snapshot of what its drone sees, so each UAV contributes the people of its newest frame only
+(a track missing from it is gone or renumbered), and nothing older than ``window_ms``. Pass each
+report's observations as it arrives, or all current ones: both give the same picture. Then:
 
 - Gating: two estimates A and B (observations or clusters) may be the same person when their
   ground distance d <= clamp(sqrt(chi2_gate * (s_A^2 + s_B^2)), gate_m, max_gate_m), where s is
@@ -116,7 +119,10 @@ class Fusion:
             if old is None or ob.stamp_ms >= old.stamp_ms:
                 self._live[key] = ob
         cutoff = now_ms - self.window_ms
-        self._live = {k: o for k, o in self._live.items() if o.stamp_ms >= cutoff}
+        newest: dict[str, int] = {}
+        for o in self._live.values():
+            newest[o.uav] = max(newest.get(o.uav, o.stamp_ms), o.stamp_ms)
+        self._live = {k: o for k, o in self._live.items() if o.stamp_ms >= cutoff and o.stamp_ms == newest[o.uav]}
         obs = sorted(self._live.values(), key=lambda o: (o.uav, o.track))
         if not obs:
             self._people = []
