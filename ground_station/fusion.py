@@ -4,10 +4,11 @@
     people = fusion.update(observations, now_ms)        # -> list[FusedPerson], sorted by id
 
 Each ``update`` adds the given observations to the live set (the newest one per (uav, track)
-wins; observations without a usable position are counted in ``rejected``). A report is a full
-snapshot of what its drone sees, so each UAV contributes the people of its newest frame only
-(a track missing from it is gone or renumbered), and nothing older than ``window_ms``. Pass each
-report's observations as it arrives, or all current ones: both give the same picture. Then:
+wins; observations without a usable position are counted in ``rejected``) and drops those older
+than ``window_ms``. Pass each report's observations as it arrives, or all current ones: both
+give the same picture. A track that a drone no longer reports stays (briefly occluded people do
+not flicker) unless a newer observation of the same drone gates with it: then the drone's
+tracker renumbered that person, and the old track is dropped so it is not counted twice. Then:
 
 - Gating: two estimates A and B (observations or clusters) may be the same person when their
   ground distance d <= clamp(sqrt(chi2_gate * (s_A^2 + s_B^2)), gate_m, max_gate_m), where s is
@@ -119,17 +120,20 @@ class Fusion:
             if old is None or ob.stamp_ms >= old.stamp_ms:
                 self._live[key] = ob
         cutoff = now_ms - self.window_ms
-        newest: dict[str, int] = {}
-        for o in self._live.values():
-            newest[o.uav] = max(newest.get(o.uav, o.stamp_ms), o.stamp_ms)
-        self._live = {k: o for k, o in self._live.items() if o.stamp_ms >= cutoff and o.stamp_ms == newest[o.uav]}
-        obs = sorted(self._live.values(), key=lambda o: (o.uav, o.track))
+        self._live = {k: o for k, o in self._live.items() if o.stamp_ms >= cutoff}
+        obs = sorted(self._live.values(), key=lambda o: (o.uav, -o.stamp_ms, o.track))
         if not obs:
             self._people = []
             return []
         ref = (obs[0].lat_deg, obs[0].lon_deg)
         xy = latlon_to_en(ref[0], ref[1], [o.lat_deg for o in obs], [o.lon_deg for o in obs])
         var = np.array([self._sigma2(o, now_ms) for o in obs])
+        keep = self._not_superseded(obs, xy, var)
+        for o, k in zip(obs, keep):
+            if not k:
+                del self._live[(o.uav, o.track)]
+        obs = [o for o, k in zip(obs, keep) if k]
+        xy, var = xy[keep], var[keep]
         clusters = self._cluster(obs, xy, var)
         self._people = self._assign_ids(obs, xy, var, clusters, ref)
         return list(self._people)
@@ -143,6 +147,21 @@ class Fusion:
         """Per-axis variance (m^2) of an observation now."""
         age_s = max(0.0, (now_ms - ob.stamp_ms) / 1000.0)
         return max(ob.err_m, self.min_err_m) ** 2 / 2.0 + (self.person_speed_mps * age_s) ** 2 / 2.0
+
+    def _not_superseded(self, obs: list[PersonObservation], xy: np.ndarray, var: np.ndarray) -> np.ndarray:
+        """False for an observation that a newer one of the same UAV gates with (obs sorted by uav,
+        newest first): the drone's tracker renumbered the person, or it is the same person later."""
+        keep = np.ones(len(obs), dtype=bool)
+        for i, o in enumerate(obs):
+            for j in range(i - 1, -1, -1):
+                k = obs[j]
+                if k.uav != o.uav:
+                    break
+                if keep[j] and k.stamp_ms > o.stamp_ms and \
+                        np.sum((xy[i] - xy[j]) ** 2) <= self._gate2(np.array(var[i] + var[j])):
+                    keep[i] = False
+                    break
+        return keep
 
     def _gate2(self, var_sum: np.ndarray) -> np.ndarray:
         """Squared gate distance (m^2) for a summed per-axis variance."""

@@ -123,16 +123,18 @@ def test_a_new_person_gets_a_fresh_id_and_a_gone_one_leaves_after_the_window():
     assert fusion.update([], 10_000) == []
 
 
-def test_each_drone_contributes_its_newest_frame_only():
+def test_renumbered_tracks_are_superseded_and_lost_ones_held_for_the_window():
     fusion = Fusion(window_ms=3000)
     fusion.update([obs("a", 1, 0, 0, stamp=0), obs("a", 2, 20, 0, stamp=0)], 0)
-    # a's next frame no longer has track 2 (it left the view), and track 1 became track 5
+    # a's next frame: track 1 became track 5 (same place), track 2 is out of view for now
     people = fusion.update([obs("a", 5, 0.3, 0, stamp=500)], 500)
-    assert len(people) == 1 and people[0].members == frozenset({("a", 5)}) and people[0].id == 1
-    # two reports of one frame (same stamp) add up
-    people = fusion.update([obs("b", 1, 40, 0, stamp=600)], 600)
-    people = fusion.update([obs("b", 2, 60, 0, stamp=600)], 600)
-    assert len(people) == 3
+    assert [(p.id, p.members) for p in people] == [(1, frozenset({("a", 5)})), (2, frozenset({("a", 2)}))]
+    assert ("a", 1) not in {m for p in fusion.update([], 600) for m in p.members}   # gone for good
+    # two people of one frame never supersede each other, however close
+    people = fusion.update([obs("b", 1, 40, 0, stamp=600), obs("b", 2, 40.5, 0, stamp=600)], 600)
+    assert len(people) == 4
+    # track 2 stays until the window passes
+    assert [p.id for p in fusion.update([], 3001)] == [1, 3, 4]
 
 
 def test_newest_observation_per_track_wins_and_old_ones_do_not_replace_it():
