@@ -373,6 +373,22 @@ def _rotated_pose(pose: CameraPose, axis: np.ndarray, angle_deg: float) -> Camer
     return CameraPose(pose.east_m, pose.north_m, pose.alt_m, heading, pitch, pose.hfov_deg, pose.width, pose.height, roll)
 
 
+def perturbed_pose(pose: CameraPose, d_alt_m: float = 0.0, d_pitch_deg: float = 0.0, d_roll_deg: float = 0.0,
+                   d_heading_deg: float = 0.0, d_east_m: float = 0.0, d_north_m: float = 0.0) -> CameraPose:
+    """pose moved and turned by small errors, as ground_uncertainty_m models them: the camera turned
+    about the horizontal axis across its heading (pitch, + = more depression), the horizontal axis
+    along it (roll, + = as a vehicle rolling right wing down: a nadir camera then looks left) and
+    the vertical (heading, + = clockwise)."""
+    h = math.radians(pose.heading_deg)
+    out = pose
+    for axis, angle in (((math.cos(h), -math.sin(h), 0.0), -d_pitch_deg), ((math.sin(h), math.cos(h), 0.0), d_roll_deg),
+                        ((0.0, 0.0, 1.0), -d_heading_deg)):
+        if angle:
+            out = _rotated_pose(out, np.asarray(axis), angle)
+    return CameraPose(out.east_m + d_east_m, out.north_m + d_north_m, out.alt_m + d_alt_m, out.heading_deg, out.pitch_deg,
+                      out.hfov_deg, out.width, out.height, out.roll_deg)
+
+
 def _central_difference(plus: np.ndarray, minus: np.ndarray, centre: np.ndarray, step: float) -> np.ndarray:
     """d(ground)/d(param) (N, 2); one-sided where a side misses the ground, inf where both do."""
     d = (plus - minus) / (2.0 * step)
@@ -394,21 +410,14 @@ def ground_uncertainty_m(pose: CameraPose, uv: np.ndarray, alt_sigma_m: float, a
     """
     heading_sigma_deg = att_sigma_deg if heading_sigma_deg is None else heading_sigma_deg
     centre = ground_points(pose, uv, max_range_m)
-    h = math.radians(pose.heading_deg)
     step_deg, step_alt = 0.01, max(1e-3, 1e-4 * pose.alt_m)
     terms = []
-    for axis, sigma in (((math.cos(h), -math.sin(h), 0.0), att_sigma_deg),
-                        ((math.sin(h), math.cos(h), 0.0), att_sigma_deg),
-                        ((0.0, 0.0, 1.0), heading_sigma_deg)):
+    for name, step, sigma in (("d_pitch_deg", step_deg, att_sigma_deg), ("d_roll_deg", step_deg, att_sigma_deg),
+                              ("d_heading_deg", step_deg, heading_sigma_deg), ("d_alt_m", step_alt, alt_sigma_m)):
         if sigma > 0:
-            ax = np.asarray(axis)
-            plus = ground_points(_rotated_pose(pose, ax, step_deg), uv)
-            minus = ground_points(_rotated_pose(pose, ax, -step_deg), uv)
-            terms.append(_central_difference(plus, minus, centre, step_deg) * sigma)
-    if alt_sigma_m > 0:
-        plus = ground_points(_replace_alt(pose, pose.alt_m + step_alt), uv)
-        minus = ground_points(_replace_alt(pose, pose.alt_m - step_alt), uv)
-        terms.append(_central_difference(plus, minus, centre, step_alt) * alt_sigma_m)
+            plus = ground_points(perturbed_pose(pose, **{name: step}), uv)
+            minus = ground_points(perturbed_pose(pose, **{name: -step}), uv)
+            terms.append(_central_difference(plus, minus, centre, step) * sigma)
     var = np.full(len(centre), float(pos_sigma_m) ** 2)
     for t in terms:
         with np.errstate(invalid="ignore"):
@@ -416,11 +425,6 @@ def ground_uncertainty_m(pose: CameraPose, uv: np.ndarray, alt_sigma_m: float, a
     err = np.sqrt(var)
     err[np.isnan(centre[:, 0])] = np.nan
     return err
-
-
-def _replace_alt(pose: CameraPose, alt_m: float) -> CameraPose:
-    return CameraPose(pose.east_m, pose.north_m, alt_m, pose.heading_deg, pose.pitch_deg, pose.hfov_deg,
-                      pose.width, pose.height, pose.roll_deg)
 
 
 def geolocate_pixels(pose: CameraPose, origin_lat_deg: float, origin_lon_deg: float, uv: np.ndarray,

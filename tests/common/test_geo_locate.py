@@ -227,3 +227,21 @@ def test_intrinsics_map_to_the_same_rays(tmp_path):
             load_intrinsics(tmp_path / "bad.json")
     with pytest.raises(GeoError):
         load_intrinsics(tmp_path / "missing.json")
+
+
+# (what, perturbation, pose, expected ground point of the centre pixel east, north)
+PERTURB_CASES = [
+    ("none", {}, CameraPose(0, 0, 100, 0, 90, 60, W, H), (0.0, 0.0)),
+    ("pitch +5 at 45: nearer", {"d_pitch_deg": 5}, CameraPose(0, 0, 100, 0, 45, 60, W, H), (0.0, 100 / math.tan(math.radians(50)))),
+    ("heading +90 at 45: east", {"d_heading_deg": 90}, CameraPose(0, 0, 100, 0, 45, 60, W, H), (100.0, 0.0)),
+    ("roll +5 at nadir: left", {"d_roll_deg": 5}, CameraPose(0, 0, 100, 0, 90, 60, W, H), (-100 * math.tan(math.radians(5)), 0.0)),
+    ("alt and shift", {"d_alt_m": 100, "d_east_m": 3, "d_north_m": -4}, CameraPose(0, 0, 100, 0, 45, 60, W, H), (3.0, 196.0)),
+]
+
+
+@pytest.mark.parametrize("what,kw,pose,expected", PERTURB_CASES, ids=[c[0] for c in PERTURB_CASES])
+def test_perturbed_pose(what, kw, pose, expected):
+    from common.geo import perturbed_pose
+
+    got = pixel_to_ground(perturbed_pose(pose, **kw), np.array([[W / 2, H / 2]]))[0]
+    np.testing.assert_allclose(got, expected, atol=1e-6)
