@@ -344,7 +344,8 @@ class DataSet:
         label_files = _find_label_files(root, label_set)
         if not label_files:
             raise DataSetError(f"expected label files under {root}/**/{label_set}/<W>x<H>/, got none")
-        names = [n for n in label_files if split == "all" or video_split(n, manifest) == split]
+        splits = {n: video_split(n, manifest) for n in label_files}  # validates the manifest for every split
+        names = [n for n in label_files if split in ("all", splits[n])]
         names.sort(key=_video_sort_key)
         frame_dirs = _find_frame_dirs(root, set(names))
         manifest_wh = tuple(manifest["parameters"]["size"]) if manifest and "parameters" in manifest else None

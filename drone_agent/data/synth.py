@@ -222,55 +222,50 @@ class _Terrain:
 
     def __init__(self, rng: np.random.Generator):
         n = TEX_PX
-        m = n // 4
-        base = cv2.resize(_fbm(rng, m, (2, 4, 8, 16)), (n, n), interpolation=cv2.INTER_LINEAR)  # layout
-        patches = cv2.resize(_fbm(rng, m, (4, 8, 16, 32, 64)), (n, n), interpolation=cv2.INTER_LINEAR)
-        grain = _fbm(rng, n, (128, 256, 512), gain=0.8)
-        fine = np.empty((n, n), np.float32)
-        cv2.setRNGSeed(int(rng.integers(1 << 30)))
-        cv2.randn(fine, 0.0, 1.0)
-
+        m = n // 2  # the colour layout is composed at half resolution, the grain at full
+        base = cv2.resize(_fbm(rng, m // 4, (2, 4, 8, 16)), (m, m), interpolation=cv2.INTER_LINEAR)
+        patches = cv2.resize(_fbm(rng, m // 4, (4, 8, 16, 32, 64)), (m, m), interpolation=cv2.INTER_LINEAR)
         dry = rng.uniform()
         grass = _bgr(_GROUND_RGB["grass"]) * (1 - dry) + _bgr(_GROUND_RGB["dry_grass"]) * dry
         cols = {k: _jitter(rng, _bgr(v), 0.05, 0.15) for k, v in _GROUND_RGB.items()}
         cols["grass"] = _jitter(rng, grass, 0.05, 0.15)
-        lum = 1 + 0.09 * base + 0.07 * patches + 0.07 * grain + 0.03 * fine  # brightness variation
-        img = np.empty((n, n, 3), np.float32)
+        img = np.empty((m, m, 3), np.float32)
         img[:] = cols["grass"]
-        kind = np.zeros((n, n), np.uint8)  # 0 grass, 1 dirt, 2 gravel, 3 road, 4 crops
+        kind = np.zeros((m, m), np.uint8)  # 0 grass, 1 dirt, 2 gravel, 3 road, 4 crops
 
-        def paint(alpha: np.ndarray, colour: np.ndarray, code: int) -> None:
-            nonlocal img
+        def paint(alpha: np.ndarray, layer: np.ndarray, code: int) -> None:
             a = alpha[..., None]
-            img = img * (1 - a) + colour[None, None, :] * a
+            img[:] += (layer - img) * a
             kind[alpha > 0.5] = code
 
-        # worn / bare patches
-        paint(np.clip((patches - _u(rng, 0.5, 1.6)) * 2.0, 0, 1), cols["dirt"], 1)
-        yy, xx = np.mgrid[0:n, 0:n].astype(np.float32)
-        if rng.uniform() < 0.45:  # crop rows in a large region, rows 0.6-1.5 m apart
-            region = np.clip((base - _u(rng, 0.2, 1.0)) * 3.0, 0, 1)
-            k = int(round(PERIOD_M / _u(rng, 0.6, 1.5)))
+        paint(np.clip((patches - _u(rng, 0.5, 1.6)) * 2.0, 0, 1), cols["dirt"], 1)  # worn / bare patches
+        yy, xx = np.mgrid[0:m, 0:m].astype(np.float32)
+        if rng.uniform() < 0.45:  # crop rows in a large region, rows 0.8-1.6 m apart
+            k = int(round(PERIOD_M / _u(rng, 0.8, 1.6)))
             kx, ky = (k, int(rng.integers(-2, 3))) if rng.uniform() < 0.5 else (int(rng.integers(-2, 3)), k)
-            stripes = (0.5 + 0.5 * np.sin(2 * np.pi * (kx * xx + ky * yy) / n))[..., None]
-            crop = cols["crop_a"][None, None, :] * stripes + cols["crop_b"][None, None, :] * (1 - stripes)
-            a = region[..., None]
-            img = img * (1 - a) + crop * a
-            kind[region > 0.5] = 4
+            stripes = (0.5 + 0.5 * np.sin(2 * np.pi * (kx * xx + ky * yy) / m))[..., None]
+            paint(np.clip((base - _u(rng, 0.2, 1.0)) * 3.0, 0, 1), cols["crop_a"] * stripes + cols["crop_b"] * (1 - stripes), 4)
         if rng.uniform() < 0.4:  # gravel yard
             paint(np.clip((-base - _u(rng, 0.5, 1.2)) * 3.0, 0, 1) * (kind != 4), cols["gravel"], 2)
-            lum += 0.08 * fine * (kind == 2)
         if rng.uniform() < 0.75:  # one road or track per period, periodic centre line
-            width_px = _u(rng, 2.5, 7.0) / TEX_RES_M
-            y0, amp, cyc = _u(rng, 0, n), _u(rng, 0, n / 6), int(rng.integers(1, 3))
-            centre = y0 + amp * np.sin(2 * np.pi * cyc * xx / n)
-            d = np.abs(((yy - centre) + n / 2) % n - n / 2)
-            road = np.clip((width_px / 2 - d) / 3.0 + 0.5, 0, 1)
+            width_px = _u(rng, 2.5, 7.0) / (TEX_RES_M * 2)
+            y0, amp, cyc = _u(rng, 0, m), _u(rng, 0, m / 6), int(rng.integers(1, 3))
+            centre = y0 + amp * np.sin(2 * np.pi * cyc * xx / m)
+            d = np.abs(((yy - centre) + m / 2) % m - m / 2)
+            road = np.clip((width_px / 2 - d) / 1.5 + 0.5, 0, 1)
             if rng.uniform() < 0.5:
                 road = np.ascontiguousarray(road.T)
             paint(road, cols["asphalt"] if rng.uniform() < 0.5 else cols["dirt"] * 1.06, 3)
-        img *= lum[..., None]
-        self.mips = _mips(np.clip(img, 0, 255).astype(np.uint8))
+        img *= (1 + 0.09 * base + 0.07 * patches)[..., None]
+        # full resolution: grain and per-pixel noise (stronger on gravel)
+        grain = _fbm(rng, n, (128, 256, 512), gain=0.8)
+        fine = np.empty((n, n), np.float32)
+        cv2.setRNGSeed(int(rng.integers(1 << 30)))
+        cv2.randn(fine, 0.0, 1.0)
+        kind = cv2.resize(kind, (n, n), interpolation=cv2.INTER_NEAREST)
+        lum = 1 + 0.07 * grain + np.where(kind == 2, 0.1, 0.03).astype(np.float32) * fine
+        full = cv2.resize(img, (n, n), interpolation=cv2.INTER_LINEAR) * lum[..., None]
+        self.mips = _mips(np.clip(full, 0, 255).astype(np.uint8))
         # fine detail (grass blades, grit) for low flights: grey, 128 = neutral
         detail = _fbm(rng, DETAIL_PX, (64, 128, 256), gain=0.9)
         dn = np.empty((DETAIL_PX, DETAIL_PX), np.float32)
@@ -654,7 +649,8 @@ class SceneStream:
             x.primary, x.secondary, x.speed_mps, x.partner, x.next_change_s = "Standing", action, 0.0, y.track, until
         self._people += [a, b]
 
-    def _spawn(self, pose: CameraPose, t_s: float, inside: bool) -> None:
+    def _spawn(self, pose: CameraPose, t_s: float, inside: bool, room: int) -> None:
+        """A person, a pair or a group (at most `room` people) inside the view or walking in from an edge."""
         rng = self._rng
         w, h = self.size
         if inside:
@@ -666,12 +662,12 @@ class SceneStream:
             uv[0, 1] = min(max(uv[0, 1], 0.02 * h), 1.06 * h)
         en = self._view_ground(pose, uv)[0]
         r = rng.uniform()
-        if r < 0.1:
+        if r < 0.1 and room >= 2:
             self._spawn_pair(float(en[0]), float(en[1]), t_s)
             return
         centre = self._view_ground(pose, np.array([[w / 2, h / 2]]))[0]
         heading = None if inside else math.atan2(centre[0] - en[0], centre[1] - en[1]) + float(rng.normal(0, 0.5))
-        group = int(rng.integers(2, 5)) if r < 0.2 else 1
+        group = min(int(rng.integers(2, 5)), room) if r < 0.2 else 1
         for _ in range(group):
             off = rng.normal(0, 1.2, 2) if group > 1 else np.zeros(2)
             p = self._new_person(float(en[0] + off[0]), float(en[1] + off[1]), t_s, heading)
@@ -724,10 +720,10 @@ class SceneStream:
         visible = int(near.sum())
         target = self._target_count(t_s)
         if self._step == 0:
-            for _ in range(target):
-                self._spawn(pose, t_s, inside=True)
+            while len(self._people) < target:
+                self._spawn(pose, t_s, True, target - len(self._people))
         elif visible < target and rng.uniform() < 0.04 and len(self._people) < MAX_PEOPLE + 6:
-            self._spawn(pose, t_s, inside=rng.uniform() < 0.15)
+            self._spawn(pose, t_s, rng.uniform() < 0.15, target - visible)
 
     # ---------------------------------------------------------------- frames
 
@@ -821,10 +817,10 @@ def _render_ground(terrain: _Terrain, pose: CameraPose) -> tuple[np.ndarray, np.
     out = np.empty((h, w, 3), np.uint8)
     _warp_mips(terrain.mips, _tex_from_image(pose, TEX_RES_M, TEX_PX), w, h, out, MIP_LEVELS)
     Md = _tex_from_image(pose, DETAIL_RES_M, DETAIL_PX)
-    if _row_scale(Md, w, h).min() > 6.0:  # detail finer than the pixels everywhere
+    if _row_scale(Md, w, h).min() > 2.5:  # detail finer than the pixels everywhere
         return out, None
     detail = np.full((h, w), 128, np.uint8)
-    _warp_mips(terrain.detail_mips, Md, w, h, detail, 2)
+    _warp_mips(terrain.detail_mips, Md, w, h, detail, 1)
     return out, detail
 
 
@@ -922,7 +918,8 @@ def _torso_pts(j: np.ndarray, depth_m: float) -> np.ndarray:
     return np.concatenate([base + n, base - n])
 
 
-def _person_geometry(sc: _Scene, p: _Person, t_s: float) -> _PersonGeom | None:
+def _person_points(p: _Person, t_s: float) -> tuple[np.ndarray, np.ndarray, list]:
+    """World points of a person: joints (15), torso (8), hair (1), props; shadow casters; prop specs."""
     joints, props = _local_joints(p, t_s)
     f = np.array([math.sin(p.heading_rad), math.cos(p.heading_rad), 0.0])
     r = np.array([math.cos(p.heading_rad), -math.sin(p.heading_rad), 0.0])
@@ -944,25 +941,41 @@ def _person_geometry(sc: _Scene, p: _Person, t_s: float) -> _PersonGeom | None:
             wp = origin[None, :] + np.asarray(pts).reshape(-1, 3) @ axes
             chunks.append(wp)
             specs.append((kind, len(wp), rad, bgr))
-    uv, d, suv, sd = sc.project(np.concatenate(chunks), np.concatenate(shadow_chunks))
-    if np.any(d <= 0.05) or np.any(sd <= 0.05):
-        return None
-    # the tight box of what is drawn: limbs (with their drawn thickness), torso, head
-    limb_t = np.maximum(1, np.round(2 * sc.px(_LIMB_R_M, (d[_LIMB_A] + d[_LIMB_B]) / 2))).astype(int)
-    shadow_t = np.maximum(1, np.round(2 * sc.px(_LIMB_R_M, (sd[_LIMB_A] + sd[_LIMB_B]) / 2))).astype(int)
-    half = limb_t[:, None] / 2
-    head_r = max(float(sc.px(HEAD_R_M, d[HEAD])), 0.5)
-    lo = np.min(np.concatenate([uv[_LIMB_A] - half, uv[_LIMB_B] - half, uv[15:23], uv[HEAD:HEAD + 1] - head_r]), axis=0)
-    hi = np.max(np.concatenate([uv[_LIMB_A] + half, uv[_LIMB_B] + half, uv[15:23], uv[HEAD:HEAD + 1] + head_r]), axis=0)
-    prop_items = []
-    k = 24
-    for kind, n, rad, bgr in specs:
-        puv, pd = uv[k:k + n], d[k:k + n]
-        prop_items.append((kind, puv, _thickness(float(sc.px(rad, pd.mean()))) if kind == "line" else 0, bgr, float(pd.mean())))
-        k += n
-    return _PersonGeom(p, float(d[:23].mean()), (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])), uv, d,
-                       limb_t.tolist(), head_r, prop_items, suv, shadow_t.tolist(),
-                       max(float(sc.px(HEAD_R_M, sd[HEAD])), 0.5), len(shadow_chunks) - 2)
+    return np.concatenate(chunks), np.concatenate(shadow_chunks), specs
+
+
+def _people_geometry(sc: _Scene, people: list[_Person], t_s: float) -> list[_PersonGeom]:
+    """Projected geometry and tight boxes of every person in front of the camera (one projection call)."""
+    pts = [_person_points(p, t_s) for p in people]
+    if not pts:
+        return []
+    uv_all, d_all, suv_all, sd_all = sc.project(np.concatenate([a for a, _, _ in pts]), np.concatenate([b for _, b, _ in pts]))
+    out = []
+    i = j = 0
+    for p, (body, casters, specs) in zip(people, pts):
+        uv, d = uv_all[i:i + len(body)], d_all[i:i + len(body)]
+        suv, sd = suv_all[j:j + len(casters)], sd_all[j:j + len(casters)]
+        i += len(body)
+        j += len(casters)
+        if np.any(d <= 0.05) or np.any(sd <= 0.05):
+            continue
+        # the tight box of what is drawn: limbs (with their drawn thickness), torso, head
+        limb_t = np.maximum(1, np.round(2 * sc.px(_LIMB_R_M, (d[_LIMB_A] + d[_LIMB_B]) / 2))).astype(int)
+        shadow_t = np.maximum(1, np.round(2 * sc.px(_LIMB_R_M, (sd[_LIMB_A] + sd[_LIMB_B]) / 2))).astype(int)
+        half = limb_t[:, None] / 2
+        head_r = max(float(sc.px(HEAD_R_M, d[HEAD])), 0.5)
+        lo = np.min(np.concatenate([uv[_LIMB_A] - half, uv[_LIMB_B] - half, uv[15:23], uv[HEAD:HEAD + 1] - head_r]), axis=0)
+        hi = np.max(np.concatenate([uv[_LIMB_A] + half, uv[_LIMB_B] + half, uv[15:23], uv[HEAD:HEAD + 1] + head_r]), axis=0)
+        prop_items = []
+        k = 24
+        for kind, n, rad, bgr in specs:
+            puv, pd = uv[k:k + n], d[k:k + n]
+            prop_items.append((kind, puv, _thickness(float(sc.px(rad, pd.mean()))) if kind == "line" else 0, bgr, float(pd.mean())))
+            k += n
+        out.append(_PersonGeom(p, float(d[:23].mean()), (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])), uv, d,
+                               limb_t.tolist(), head_r, prop_items, suv, shadow_t.tolist(),
+                               max(float(sc.px(HEAD_R_M, sd[HEAD])), 0.5), (len(casters) - 23) // 8))
+    return out
 
 
 def _draw_person_shadow(sc: _Scene, g: _PersonGeom) -> None:
@@ -1182,7 +1195,7 @@ def _render(stream: SceneStream, pose: CameraPose, t_s: float, rng: np.random.Ge
         c = obj.cars[idx].copy()
         c[:, :2] = pos
         groups.append(_Cars(sc, c, obj.car_bgr[idx]))
-    people = [g for g in (_person_geometry(sc, p, t_s) for p in stream._people) if g is not None]
+    people = _people_geometry(sc, stream._people, t_s)
 
     # shadows first (all on the ground), then everything from far to near
     for grp in groups:
