@@ -338,8 +338,7 @@ def main(args) -> int:
         log.info("signal %d: stopping", signum)
         stop.set()
 
-    signal.signal(signal.SIGTERM, _stop)
-    signal.signal(signal.SIGINT, _stop)
+    previous = {s: signal.signal(s, _stop) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
         return run_agent(config, stop)
     except WeightsError as exc:
@@ -351,3 +350,6 @@ def main(args) -> int:
     except FleetError as exc:
         log.error("failed: %s", exc)
         return 1
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)

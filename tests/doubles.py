@@ -123,3 +123,12 @@ class FakeNode:
 
     def counters(self) -> LinkCounters:
         return LinkCounters(self._link_ok, len(self.reports), len(self.statuses), self.dropped_offline, 0, 0, 1)
+
+
+class NoWeightsPerception:
+    """A perception factory that fails like Perception.load without weights (WeightsError)."""
+
+    def __init__(self, weights=None, threads: int = 2):
+        from common.errors import WeightsError
+
+        raise WeightsError(f"expected a checkpoint file, got missing path {weights}")

@@ -279,3 +279,22 @@ def test_run_agent_stops_on_event():
     node = FakeNode()
     assert run_agent(cfg(source="synthetic:1", perception_factory="tests.doubles:FakePerception"), stop, node=node) == 0
     assert node.closed and node.reports == []
+
+
+@pytest.mark.parametrize(
+    "argv, expect_code",
+    [
+        (["--uav-id", "Bad!", "--source", "synthetic:1", "--connect", "tcp/127.0.0.1:7447"], 2),  # bad uav id
+        (["--uav-id", "d1", "--source", "synthetic:1"], 2),  # a client without a router endpoint
+        (["--uav-id", "d1", "--source", "/no/such/video.mp4", "--connect", "tcp/127.0.0.1:7447",
+          "--perception-factory", "tests.doubles:FakePerception"], 2),  # unknown source
+        (["--uav-id", "d1", "--source", "synthetic:1", "--connect", "tcp/127.0.0.1:7447",
+          "--perception-factory", "tests.doubles:NoWeightsPerception"], 3),  # no weights
+    ],
+)
+def test_main_exit_codes(argv, expect_code):
+    from drone_agent.run import main
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert main(parser.parse_args(argv)) == expect_code
