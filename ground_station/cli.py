@@ -38,6 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--person-timeout-s", type=float, default=10.0, help="forget a person unseen this long")
     parser.add_argument("--no-fusion", action="store_true", help="do not fuse people seen by several UAVs")
     parser.add_argument("--fusion-gate-m", type=float, default=3.0, help="minimum fusion gate in metres")
+    parser.add_argument("--fusion-every-ms", type=int, default=1000, help="run the fusion at most this often (default 1000)")
     parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     parser.add_argument("--json-log", action="store_true", help="JSON lines (alerts, UAV changes, stats) instead of the view")
     parser.add_argument("--stats-json", type=Path, metavar="PATH", help="counters as JSON, rewritten every second")
@@ -75,7 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_fusion:
         from ground_station.fusion import Fusion
 
-        fusion = FusionHook(Fusion(gate_m=args.fusion_gate_m, window_ms=round(args.person_timeout_s * 1000)))
+        fusion = FusionHook(Fusion(gate_m=args.fusion_gate_m, window_ms=round(args.person_timeout_s * 1000)),
+                            every_ms=args.fusion_every_ms)
     view = JsonLogView() if args.json_log else (TtyView() if sys.stdout.isatty() else PlainView())
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -87,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
             gs = GroundStation(link, store, FleetState(person_timeout_ms=round(args.person_timeout_s * 1000)),
                                AlertEngine(rules), fusion=fusion,
                                config=NodeConfig(tick_ms=args.tick_ms, stats_path=args.stats_json))
-            show = lambda g, final=False: view.update(g.snapshot, g.stats(), list(g.recent_alerts), final)  # noqa: E731
+            show = lambda g, final=False: view.update(g.snapshot, g.stats(with_latency=final), list(g.recent_alerts), final)  # noqa: E731
             gs.run(stop, duration_s=args.duration, on_tick=show)
             show(gs, final=True)
             stats = gs.stats()

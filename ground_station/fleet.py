@@ -269,22 +269,36 @@ class FusionHook:
     through the fusion and come back as one ``PersonView`` per fused person (key ``fused-<id>``,
     ``sources`` = its (uav, track) members, the running action's start = the earliest among the
     members that agree with the fused action); people without a position pass through as they are.
+
+    The fusion runs at most every ``every_ms`` (it costs far more than the rest of the ground
+    station); in between, the fused people of the last run are returned again (the rules then see
+    them up to ``every_ms`` late), the unlocated people always fresh.
     """
 
-    def __init__(self, fusion, default_err_m: float = 10.0):
+    def __init__(self, fusion, default_err_m: float = 10.0, every_ms: int = 0):
         from ground_station.fusion import PersonObservation  # the fusion step, pure
 
         self._observation = PersonObservation
         self.fusion = fusion
         self.default_err_m = default_err_m
+        self.every_ms = every_ms
+        self.runs = 0
+        self._last: tuple[int, list[PersonView]] | None = None
 
     def __call__(self, people: Sequence[PersonView], now_ms: int) -> list[PersonView]:
+        unlocated = [p for p in people if p.lat_deg is None or p.lon_deg is None]
+        if self._last is None or now_ms - self._last[0] >= self.every_ms or now_ms < self._last[0]:
+            self._last = (now_ms, self._fuse(people, now_ms))
+            self.runs += 1
+        return unlocated + self._last[1]
+
+    def _fuse(self, people: Sequence[PersonView], now_ms: int) -> list[PersonView]:
         located = [p for p in people if p.lat_deg is not None and p.lon_deg is not None]
         by_source = {(p.uav, p.track): p for p in located}
         obs = [self._observation(p.uav, p.track, p.lat_deg, p.lon_deg,
                                  p.pos_err_m if p.pos_err_m is not None else self.default_err_m,
                                  p.last_seen_ms, p.primary, p.secondary) for p in located]
-        out = [p for p in people if p.lat_deg is None or p.lon_deg is None]
+        out = []
         for f in self.fusion.update(obs, now_ms):
             members = [by_source[m] for m in sorted(f.members) if m in by_source]
             if not members:

@@ -41,6 +41,11 @@ def wall_ms() -> int:
     return time.time_ns() // 1_000_000
 
 
+def precise_wall_ms() -> float:
+    """Wall clock in ms with sub-ms resolution (latency of reports is measured with it)."""
+    return time.time_ns() / 1e6
+
+
 @dataclass(frozen=True, slots=True)
 class Inbound:
     kind: str  # "report", "status", "alive", "alert"
@@ -141,7 +146,7 @@ class NodeConfig:
     stats_path: Path | None = None  # JSON counters written every stats_every_ms (atomically)
     stats_every_ms: int = 1000
     malformed_log_every_ms: int = 10_000  # per key
-    latency_samples: int = 50_000
+    latency_samples: int = 20_000
 
 
 @dataclass
@@ -159,7 +164,7 @@ class GroundStation:
     """The owned loop: decode, update state, store, run rules, publish alerts."""
 
     def __init__(self, link: Link, store: Store, fleet: FleetState, engine: AlertEngine, *,
-                 clock_ms: Callable[[], int] = wall_ms, fusion: Fusion | None = None,
+                 clock_ms: Callable[[], float] = precise_wall_ms, fusion: Fusion | None = None,
                  config: NodeConfig = NodeConfig(), on_alert: Callable[[Alert], None] | None = None):
         self.link, self.store, self.fleet, self.engine = link, store, fleet, engine
         self.clock_ms = clock_ms
@@ -167,11 +172,11 @@ class GroundStation:
         self.config = config
         self.on_alert = on_alert
         self.counters = Counters()
-        self.latencies_ms: deque[int] = deque(maxlen=config.latency_samples)
+        self.latencies_ms: deque[float] = deque(maxlen=config.latency_samples)
         self.recent_alerts: deque[Alert] = deque(store.alerts(limit=50)[::-1], maxlen=50)
-        self.snapshot: FleetSnapshot = fleet.snapshot(clock_ms())
+        self.snapshot: FleetSnapshot = fleet.snapshot(int(clock_ms()))
         self._last_malformed_log: dict[str, int] = {}
-        seeded = engine.seed(store.active_alerts(), clock_ms())
+        seeded = engine.seed(store.active_alerts(), int(clock_ms()))
         if seeded:
             log.info("restored %d active alert condition(s) from %s", seeded, store.path)
 
@@ -224,7 +229,7 @@ class GroundStation:
 
     def tick(self, now_ms: int | None = None) -> list[Alert]:
         """Rules over the current state; stores, publishes and returns the new alerts."""
-        now_ms = self.clock_ms() if now_ms is None else now_ms
+        now_ms = int(self.clock_ms()) if now_ms is None else now_ms
         snap = self.fleet.snapshot(now_ms)
         if self.fusion is not None:
             snap = snap.with_people(self.fusion(snap.people, now_ms))
@@ -246,9 +251,10 @@ class GroundStation:
         self.counters.ticks += 1
         return raised
 
-    def stats(self) -> dict:
+    def stats(self, with_latency: bool = True) -> dict:
+        """Counters; ``with_latency`` adds capture->decode latency percentiles (sorts the samples)."""
         c = self.counters
-        lat = sorted(self.latencies_ms)
+        lat = [round(v, 3) for v in sorted(self.latencies_ms)] if with_latency else []
         totals = self.fleet.totals()
         return {
             "reports": c.reports,
@@ -264,7 +270,7 @@ class GroundStation:
             "inbox_drops": self.link.drops,
             "alerts": c.alerts,
             "publish_errors": c.publish_errors,
-            "latency_ms": {
+            "latency_ms": None if not with_latency else {
                 "n": len(lat),
                 "median": lat[len(lat) // 2] if lat else None,
                 "p99": lat[min(len(lat) - 1, (99 * len(lat)) // 100)] if lat else None,

@@ -128,3 +128,18 @@ def test_fusion_hook_merges_two_uavs_and_passes_unlocated() -> None:
     assert set(f.sources) == {("a", 1), ("b", 5)} and f.primary == LYING and f.primary_for_ms == 2000
     assert [p.key for p in people if not p.key.startswith("fused-")] == ["b/6"]
     assert hook(fleet.snapshot(T0_MS + 2200).people, T0_MS + 2200)[-1].key == f.key  # stable id
+
+
+def test_fusion_hook_rate_limit() -> None:
+    from ground_station.fleet import FusionHook
+    from ground_station.fusion import Fusion
+
+    fleet = FleetState()
+    fleet.apply_report(report("a", seq=0, people=[person(1)]), T0_MS)
+    hook = FusionHook(Fusion(), every_ms=1000)
+    assert len(hook(fleet.snapshot(T0_MS).people, T0_MS)) == 1
+    fleet.apply_report(report("a", seq=1, stamp_ms=T0_MS + 500, people=[person(1), person(2, lon_deg=139.1), person(3, lat_deg=None)]),
+                       T0_MS + 500)
+    people = hook(fleet.snapshot(T0_MS + 500).people, T0_MS + 500)
+    assert hook.runs == 1 and [p.key for p in people] == ["a/3", "fused-1"]  # the unlocated one is fresh
+    assert len(hook(fleet.snapshot(T0_MS + 1000).people, T0_MS + 1000)) == 3 and hook.runs == 2
