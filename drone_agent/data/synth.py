@@ -43,6 +43,7 @@ LOST_VISIBLE_FRACTION = 0.5  # lost = 1 when less than this fraction of the box 
 OCCLUDED_FRACTION = 0.25  # occluded = 1 when at least this fraction of the joints is under a canopy
 HIDDEN_FRACTION = 0.85  # ... and lost = 1 when (almost) all of it is
 SHIFT = 4  # sub-pixel bits for cv2 drawing
+_UNIT_U8 = 200.0  # the value of a factor 1.0 in the uint8 shading image (room to brighten by 1.27 without clipping)
 _S = float(1 << SHIFT)
 
 DEFAULT_ORIGIN_LAT_DEG = 35.7890  # near Okutama, Japan
@@ -170,7 +171,7 @@ def _sample_look(rng: np.random.Generator) -> _Look:
     return _Look(
         sun_az_rad=_u(rng, 0, 2 * math.pi),
         shadow_len_per_m=1.0 / math.tan(el),
-        shadow_strength=_u(rng, 0.1, 0.25) if overcast else _u(rng, 0.35, 0.6),
+        shadow_strength=_u(rng, 0.15, 0.3) if overcast else _u(rng, 0.4, 0.65),
         gain=_u(rng, 0.75, 1.15),
         haze_bgr=tuple(float(v) for v in haze),
         haze_per_m=_u(rng, 0.001, 0.008),
@@ -270,7 +271,7 @@ class _Terrain:
         detail = _fbm(rng, DETAIL_PX, (64, 128, 256), gain=0.9)
         dn = np.empty((DETAIL_PX, DETAIL_PX), np.float32)
         cv2.randn(dn, 0.0, 1.0)
-        self.detail_mips = _mips(np.clip(128 * (1 + 0.09 * detail + 0.06 * dn), 0, 255).astype(np.uint8))
+        self.detail_mips = _mips(np.clip(128 * (1 + 0.15 * detail + 0.1 * dn), 0, 255).astype(np.uint8))
         self.kind = kind
         self.objects = self._place_objects(rng, kind)
 
@@ -560,7 +561,7 @@ class SceneStream:
         look = self.look
         yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
         r2 = ((xx - w / 2) / (w / 2)) ** 2 + ((yy - h / 2) / (h / 2)) ** 2
-        self._vignette_u8 = np.clip(255.0 * (1.0 - look.vignette * 0.5 * r2), 0, 255).astype(np.uint8)
+        self._vignette_u8 = np.clip(_UNIT_U8 * (1.0 - look.vignette * 0.5 * r2), 0, 255).astype(np.uint8)
         luma = np.array([[0.114, 0.587, 0.299]])
         s = look.saturation
         self._grade = np.diag(look.white_balance) @ (s * np.eye(3) + (1 - s) * np.repeat(luma, 3, axis=0))
@@ -820,7 +821,7 @@ def _render_ground(terrain: _Terrain, pose: CameraPose) -> tuple[np.ndarray, np.
     if _row_scale(Md, w, h).min() > 2.5:  # detail finer than the pixels everywhere
         return out, None
     detail = np.full((h, w), 128, np.uint8)
-    _warp_mips(terrain.detail_mips, Md, w, h, detail, 1)
+    _warp_mips(terrain.detail_mips, Md, w, h, detail, MIP_LEVELS)
     return out, detail
 
 
@@ -1184,7 +1185,10 @@ def _render(stream: SceneStream, pose: CameraPose, t_s: float, rng: np.random.Ge
     if len(idx):
         t = obj.trees[idx].copy()
         t[:, :2] = pos
-        groups.append(_Trees(sc, t, obj.tree_bgr[idx], obj.tree_lumps[idx]))
+        # the drone keeps clear of trees: none whose canopy comes within 3 m of the camera
+        clear = np.hypot(np.hypot(t[:, 0] - pose.east_m, t[:, 1] - pose.north_m), t[:, 3] - pose.alt_m) > t[:, 2] + 3.0
+        if clear.any():
+            groups.append(_Trees(sc, t[clear], obj.tree_bgr[idx][clear], obj.tree_lumps[idx][clear]))
     pos, idx = _cull(sc, obj.blobs[:, :2], obj.blobs[:, 3], obj.blobs[:, 2], reach)
     if len(idx):
         b = obj.blobs[idx].copy()
@@ -1222,7 +1226,7 @@ def _shade(sc: _Scene, stream: SceneStream, detail: np.ndarray | None) -> None:
     fac = cv2.subtract(stream._vignette_u8, cv2.multiply(sh, stream._vignette_u8, scale=sc.look.shadow_strength / 255.0))
     if detail is not None:
         fac = cv2.multiply(fac, detail, scale=1 / 128.0)
-    sc.img = cv2.multiply(sc.img, cv2.merge([fac, fac, fac]), scale=1 / 255.0)
+    sc.img = cv2.multiply(sc.img, cv2.merge([fac, fac, fac]), scale=1 / _UNIT_U8)
 
 
 def _labels(sc: _Scene, people: list[_PersonGeom], frame: int) -> tuple[PersonLabel, ...]:
