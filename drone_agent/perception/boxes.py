@@ -1,0 +1,205 @@
+"""The box generator (the paper's Alg. 2), vectorised, and the mapping back to frame pixels.
+
+Given S (probabilities) and R (r0, r1) at the map stride, in map cells:
+
+1. mask = S >= seg_threshold; connected components smaller than ``min_component_cells`` are
+   dropped (cv2.connectedComponentsWithStats, 8-connectivity).
+2. R' = S * R on the kept cells.
+3. Corner candidates by a max filter (cv2.dilate): a top-left candidate p1 is a cell whose R'_0
+   is the maximum of its half window {p, left, up}; a bottom-right candidate p2 likewise for
+   R'_1 over {p, right, down}. Inside one box r0 strictly grows towards the top-left corner, so
+   the half window finds exactly that corner, and a neighbour on the far side (another person
+   just right of or below it) cannot mask it, as it could in a full 3x3 window; leaving the
+   diagonal out keeps a person whose corner touches another's diagonally. At most ``max_candidates`` of each kind (highest values) are kept.
+4. Every pair (p1, p2) in the same component with p2 at or below-right of p1 (and within
+   ``max_box_cells``) is a candidate box [p1x, p1y, p2x + 1, p2y + 1] (cell edges). The pair
+   count is bounded by max_candidates ** 2.
+5. The delta test: at least ``delta`` (0.9) of the cells of the box are segmented, by an
+   integral image (cv2.integral), O(1) per pair. Score = mean S inside (integral image too).
+6. Sub-cell refinement along the diagonal: r0 at p1 says how far the cell centre lies from the
+   true corner along the box diagonal (e1 = 1 - r0 = (p1 - c0) . u / alpha); each corner is moved
+   along u to agree, by at most half a cell. On ground-truth maps of cell-aligned boxes this is
+   a no-op; it recovers the sub-cell extent of tiny people along their diagonal.
+7. Dedup: first a box that contains (IoA >= ``contain_ioa``) two distinct smaller boxes
+   (mutual IoU < 0.5) covering at least ``contain_cover`` of it is dropped: it is the union of
+   touching people (p1 of one paired with p2 of the other), which passes the delta test. Then
+   among boxes overlapping with IoU > ``dedup_iou`` the best scored stays.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True, slots=True)
+class BoxConfig:
+    seg_threshold: float = 0.5
+    min_component_cells: int = 1  # 1 keeps single-cell people (6 px tall at stride 4 = 1.5 cells)
+    peak_min: float = 0.2  # minimum R' at a corner candidate
+    delta: float = 0.9  # minimum segmented fraction of a candidate box
+    max_candidates: int = 400  # per corner kind; bounds the pairs at max_candidates ** 2
+    max_box_cells: int = 128  # longest side of a box in cells
+    refine: bool = True
+    dedup_iou: float = 0.6
+    contain_ioa: float = 0.9
+    contain_cover: float = 0.7
+    min_score: float = 0.0
+    max_boxes: int = 200  # boxes entering the dedup (by score)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+_KERNEL_UP_LEFT = np.array([[0, 1], [1, 1]], np.uint8)  # anchor (1, 1): {p, left, up}
+_KERNEL_DOWN_RIGHT = np.array([[1, 1], [1, 0]], np.uint8)  # anchor (0, 0): {p, right, down}
+
+
+def _half_window_max(a: np.ndarray, up_left: bool) -> np.ndarray:
+    """Max over {p, left, up} (up_left) or {p, right, down}."""
+    kernel, anchor = (_KERNEL_UP_LEFT, (1, 1)) if up_left else (_KERNEL_DOWN_RIGHT, (0, 0))
+    return cv2.dilate(a, kernel, anchor=anchor, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def _box_sum(ii: np.ndarray, x0: np.ndarray, y0: np.ndarray, x1: np.ndarray, y1: np.ndarray) -> np.ndarray:
+    """Sums over cells [x0, x1) x [y0, y1) from an integral image (h + 1, w + 1)."""
+    return ii[y1, x1] - ii[y0, x1] - ii[y1, x0] + ii[y0, x0]
+
+
+def _iou_matrix(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(IoU (N, M), intersection / area of b (N, M))."""
+    ix0 = np.maximum(a[:, None, 0], b[None, :, 0])
+    iy0 = np.maximum(a[:, None, 1], b[None, :, 1])
+    ix1 = np.minimum(a[:, None, 2], b[None, :, 2])
+    iy1 = np.minimum(a[:, None, 3], b[None, :, 3])
+    inter = np.clip(ix1 - ix0, 0, None) * np.clip(iy1 - iy0, 0, None)
+    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
+    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    union = area_a[:, None] + area_b[None, :] - inter
+    return inter / np.maximum(union, 1e-9), inter / np.maximum(area_b[None, :], 1e-9)
+
+
+def _candidates(peaks: np.ndarray, values: np.ndarray, limit: int) -> tuple[np.ndarray, np.ndarray]:
+    ys, xs = np.nonzero(peaks)
+    if len(xs) > limit:
+        top = np.argsort(-values[ys, xs], kind="stable")[:limit]
+        ys, xs = ys[top], xs[top]
+    return xs, ys
+
+
+def _refine(boxes: np.ndarray, e1: np.ndarray, e2: np.ndarray, iterations: int = 2) -> np.ndarray:
+    """Move each corner along the diagonal so the cell-centre offsets agree with e1 and e2."""
+    q0, q1 = boxes[:, :2].copy(), boxes[:, 2:].copy()
+    c1_cell = q1 - 1.0  # cell holding the bottom-right corner
+    p1c, p2c = q0 + 0.5, c1_cell + 0.5
+    c0, c1 = q0, q1
+    for _ in range(iterations):
+        d = c1 - c0
+        alpha = np.linalg.norm(d, axis=1, keepdims=True)
+        u = d / np.maximum(alpha, 1e-9)
+        s0 = np.sum((p1c - q0) * u, axis=1, keepdims=True) - e1[:, None] * alpha
+        s1 = np.sum((p2c - q1) * u, axis=1, keepdims=True) + e2[:, None] * alpha
+        c0 = q0 + np.clip(s0, -0.5, 0.5) * u
+        c1 = q1 + np.clip(s1, -0.5, 0.5) * u
+    return np.concatenate([c0, c1], axis=1)
+
+
+def generate_boxes(seg_prob: np.ndarray, reg: np.ndarray, cfg: BoxConfig = BoxConfig()) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes (N, 4) float32 in map cells (x0, y0, x1, y1) and scores (N,) float32."""
+    seg = np.ascontiguousarray(seg_prob, np.float32)
+    reg = np.asarray(reg, np.float32)
+    if seg.ndim != 2 or reg.shape != (2,) + seg.shape:
+        raise ValueError(f"expected seg (h, w) and reg (2, h, w), got {seg.shape} and {reg.shape}")
+    empty = (np.zeros((0, 4), np.float32), np.zeros((0,), np.float32))
+    mask = (seg >= cfg.seg_threshold).astype(np.uint8)
+    n_labels, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    if n_labels <= 1:
+        return empty
+    small = stats[:, cv2.CC_STAT_AREA] < cfg.min_component_cells
+    small[0] = True
+    labels = np.where(small[labels], 0, labels)
+    kept = (labels > 0).astype(np.float32)
+    seg_kept = seg * kept
+    r_prime = reg * seg_kept[None]
+    r0, r1 = np.ascontiguousarray(r_prime[0]), np.ascontiguousarray(r_prime[1])
+    tl = (r0 >= _half_window_max(r0, up_left=True)) & (r0 >= cfg.peak_min) & (kept > 0)
+    br = (r1 >= _half_window_max(r1, up_left=False)) & (r1 >= cfg.peak_min) & (kept > 0)
+    x1s, y1s = _candidates(tl, r0, cfg.max_candidates)
+    x2s, y2s = _candidates(br, r1, cfg.max_candidates)
+    if len(x1s) == 0 or len(x2s) == 0:
+        return empty
+    # all pairs, vectorised over (N1, N2)
+    ok = (
+        (labels[y1s, x1s][:, None] == labels[y2s, x2s][None, :])
+        & (x2s[None, :] >= x1s[:, None])
+        & (y2s[None, :] >= y1s[:, None])
+        & (x2s[None, :] - x1s[:, None] < cfg.max_box_cells)
+        & (y2s[None, :] - y1s[:, None] < cfg.max_box_cells)
+    )
+    i1, i2 = np.nonzero(ok)
+    if len(i1) == 0:
+        return empty
+    bx0, by0, bx1, by1 = x1s[i1], y1s[i1], x2s[i2] + 1, y2s[i2] + 1
+    cells = ((bx1 - bx0) * (by1 - by0)).astype(np.float64)
+    seg_frac = _box_sum(cv2.integral(mask * (labels > 0).astype(np.uint8)), bx0, by0, bx1, by1) / cells
+    good = seg_frac >= cfg.delta
+    if not np.any(good):
+        return empty
+    bx0, by0, bx1, by1, cells = bx0[good], by0[good], bx1[good], by1[good], cells[good]
+    i1, i2 = i1[good], i2[good]
+    scores = _box_sum(cv2.integral(seg_kept, sdepth=cv2.CV_64F), bx0, by0, bx1, by1) / cells
+    boxes = np.stack([bx0, by0, bx1, by1], axis=1).astype(np.float64)
+    if cfg.refine:
+        e1 = 1.0 - reg[0][y1s[i1], x1s[i1]].astype(np.float64)
+        e2 = 1.0 - reg[1][y2s[i2], x2s[i2]].astype(np.float64)
+        boxes = _refine(boxes, e1, e2)
+    keep = scores >= cfg.min_score
+    boxes, scores = _dedup(boxes[keep], scores[keep], cfg)
+    return boxes.astype(np.float32), scores.astype(np.float32)
+
+
+def _dedup(boxes: np.ndarray, scores: np.ndarray, cfg: BoxConfig) -> tuple[np.ndarray, np.ndarray]:
+    if len(boxes) == 0:
+        return boxes, scores
+    order = np.argsort(-scores, kind="stable")[: cfg.max_boxes]
+    boxes, scores = boxes[order], scores[order]
+    iou, ioa = _iou_matrix(boxes, boxes)  # ioa[i, j] = |i & j| / |j|
+    area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
+    # 1. unions of people: box u holds two distinct (IoU < 0.5) smaller boxes j, k that cover it
+    inside = (ioa >= cfg.contain_ioa) & (area[None, :] < area[:, None])
+    np.fill_diagonal(inside, False)
+    inter = iou * (area[:, None] + area[None, :]) / (1.0 + iou)
+    pair_area = np.where(iou < 0.5, area[:, None] + area[None, :] - inter, 0.0)
+    covered = np.zeros(len(boxes), bool)
+    for u in np.nonzero(inside.sum(axis=1) >= 2)[0]:  # few: only boxes holding two others
+        js = np.nonzero(inside[u])[0]
+        covered[u] = pair_area[np.ix_(js, js)].max() >= cfg.contain_cover * area[u]
+    boxes, scores, iou = boxes[~covered], scores[~covered], iou[np.ix_(~covered, ~covered)]
+    # 2. duplicates: a better-scored kept box overlaps it with IoU > dedup_iou
+    dup_of_better = np.triu(iou > cfg.dedup_iou, k=1)
+    kept = np.ones(len(boxes), bool)
+    for i in range(len(boxes)):
+        if kept[i]:
+            kept[dup_of_better[i]] = False
+    return boxes[kept], scores[kept]
+
+
+def map_boxes_to_frame(
+    boxes_map: np.ndarray, stride: int, scale_xy: tuple[float, float], frame_wh: tuple[int, int]
+) -> np.ndarray:
+    """Boxes in map cells -> frame pixels.
+
+    scale_xy: network-input pixels per frame pixel in x and y (the resize applied to the frame);
+    boxes are clipped to the frame [0, W] x [0, H]. Returns (N, 4) float32.
+    """
+    b = np.asarray(boxes_map, np.float64).reshape(-1, 4) * float(stride)
+    sx, sy = scale_xy
+    if sx <= 0 or sy <= 0:
+        raise ValueError(f"expected positive scale_xy, got {scale_xy}")
+    b = b / np.array([sx, sy, sx, sy])
+    w, h = frame_wh
+    b[:, [0, 2]] = np.clip(b[:, [0, 2]], 0, w)
+    b[:, [1, 3]] = np.clip(b[:, [1, 3]], 0, h)
+    return b.astype(np.float32)

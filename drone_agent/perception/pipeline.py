@@ -1,0 +1,213 @@
+"""Perception: checkpoint -> network -> box generator -> Detections in frame pixels.
+
+Stages are named methods (after torchvision's detection models): ``prepare`` (resize, BGR->RGB,
+[0, 1]), ``detect_raw`` (the network and the box generator: boxes in map cells + F_t), and the
+mapping back to frame pixels (``boxes.map_boxes_to_frame``). ``__call__`` chains them. A
+"joint" checkpoint (tracks + actions) extends this class; it reuses ``detect_raw``.
+
+For inference the network's conv + BN pairs are fused and it runs channels-last (NHWC).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch import Tensor, nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+from common.actions import PRIMARY, SECONDARY_WITH_NONE
+from common.errors import WeightsError
+from drone_agent.perception.boxes import BoxConfig, generate_boxes, map_boxes_to_frame
+from drone_agent.perception.poinet import POINet, POINetConfig
+from drone_agent.perception.types import Detections
+
+log = logging.getLogger(__name__)
+
+CKPT_FORMAT = "drone-fleet-ckpt/1"
+MODEL_KINDS = ("poinet", "joint", "dense-baseline")
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "default.pt"
+DEFAULT_INPUT_WH = (960, 544)  # native network input; frames are resized to fit, keeping aspect
+NET_MULTIPLE = 32
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def read_checkpoint(weights: str | Path | None) -> tuple[dict, Path]:
+    """The checkpoint dict at ``weights`` (None = the shipped default), validated; WeightsError."""
+    path = DEFAULT_WEIGHTS if weights is None else Path(weights)
+    if not path.is_file():
+        hint = " (the shipped default; train one with `drone-agent train` or pass --weights)" if weights is None else ""
+        raise WeightsError(f"expected a checkpoint file, got missing path {path}{hint}")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for a corrupt file
+        raise WeightsError(f"expected a torch checkpoint at {path}, got an unreadable file ({exc})") from exc
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CKPT_FORMAT:
+        got = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise WeightsError(f"expected a checkpoint of format {CKPT_FORMAT!r} at {path}, got {got!r}")
+    for key, typ in (("model", str), ("config", dict), ("state_dict", dict)):
+        if not isinstance(ckpt.get(key), typ):
+            raise WeightsError(f"expected checkpoint key {key!r} of type {typ.__name__} in {path}, got {type(ckpt.get(key)).__name__}")
+    if ckpt["model"] not in MODEL_KINDS:
+        raise WeightsError(f"expected model in {MODEL_KINDS} in {path}, got {ckpt['model']!r}")
+    return ckpt, path
+
+
+def build_detector(kind: str, config: dict) -> nn.Module:
+    """An untrained network of ``kind`` ("poinet" or "dense-baseline") from a checkpoint config."""
+    if kind == "poinet":
+        return POINet(POINetConfig.from_dict(config))
+    if kind == "dense-baseline":
+        # The baseline lives with the training code; only a comparison checkpoint reaches here,
+        # never the drone's shipped model, so the runtime does not import training otherwise.
+        from drone_agent.training.baseline import DenseBaseline, DenseBaselineConfig
+
+        return DenseBaseline(DenseBaselineConfig.from_dict(config))
+    raise WeightsError(f"expected a detector model ('poinet' or 'dense-baseline'), got {kind!r}")
+
+
+def load_state(model: nn.Module, state_dict: dict, where: str) -> None:
+    try:
+        model.load_state_dict(state_dict, strict=True)
+    except RuntimeError as exc:
+        raise WeightsError(f"expected weights that fit the checkpoint's config in {where}, got: {str(exc)[:400]}") from exc
+
+
+def fuse_conv_bn(module: nn.Module) -> nn.Module:
+    """Fold every Conv2d directly followed by BatchNorm2d in an nn.Sequential (eval mode, in place)."""
+    for child in module.children():
+        if isinstance(child, nn.Sequential):
+            names = list(child._modules)
+            for a, b in zip(names, names[1:]):
+                conv, bn = child._modules[a], child._modules[b]
+                if isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d):
+                    child._modules[a] = fuse_conv_bn_eval(conv, bn)
+                    child._modules[b] = nn.Identity()
+        fuse_conv_bn(child)
+    return module
+
+
+def network_size(frame_wh: tuple[int, int], input_wh: tuple[int, int] = DEFAULT_INPUT_WH) -> tuple[tuple[int, int], float]:
+    """((resized w, h), scale): the frame scaled to fit ``input_wh`` keeping its aspect. The
+    network input is the resized frame padded right/bottom to multiples of 32."""
+    w, h = frame_wh
+    if w < 1 or h < 1:
+        raise ValueError(f"expected a frame of positive size, got {frame_wh}")
+    scale = min(input_wh[0] / w, input_wh[1] / h)
+    return (max(1, round(w * scale)), max(1, round(h * scale))), scale
+
+
+def _pad_to(n: int) -> int:
+    return -(-n // NET_MULTIPLE) * NET_MULTIPLE
+
+
+@dataclass(frozen=True)
+class RawDetections:
+    """Output of the detector stage, before mapping to frame pixels."""
+
+    boxes_map: np.ndarray  # (N, 4) in map cells
+    scores: np.ndarray  # (N,)
+    features: Tensor | None  # F_t (1, C, h, w) or None (dense baseline)
+    stride: int
+    scale_xy: tuple[float, float]  # network pixels per frame pixel
+    frame_wh: tuple[int, int]
+
+    def to_frame(self) -> np.ndarray:
+        return map_boxes_to_frame(self.boxes_map, self.stride, self.scale_xy, self.frame_wh)
+
+
+class Perception:
+    def __init__(self, model: nn.Module, kind: str, model_id: str, box_cfg: BoxConfig = BoxConfig(),
+                 input_wh: tuple[int, int] = DEFAULT_INPUT_WH, threads: int = 2, optimise: bool = True):
+        self.kind = kind
+        self.model_id = model_id
+        self.box_cfg = box_cfg
+        self.input_wh = tuple(input_wh)
+        self.threads = threads
+        torch.set_num_threads(threads)
+        model.eval()
+        if optimise:
+            fuse_conv_bn(model)
+            model.to(memory_format=torch.channels_last)
+        self.channels_last = optimise
+        self.model = model
+        self.stride = int(model.config.stride)
+
+    @classmethod
+    def load(cls, weights: str | Path | None = None, threads: int = 2) -> "Perception":
+        ckpt, path = read_checkpoint(weights)
+        kind = ckpt["model"]
+        if kind == "joint":
+            # the joint (tracks + actions) pipeline extends this class in its own module
+            from drone_agent.perception.joint_pipeline import JointPerception  # noqa: PLC0415
+
+            return JointPerception.from_checkpoint(ckpt, path, threads)
+        model = build_detector(kind, ckpt["config"])
+        load_state(model, ckpt["state_dict"], str(path))
+        width = ckpt["config"].get("width", "?")
+        model_id = f"{kind}-w{width}-{file_sha256(path)[:8]}"
+        box_cfg = BoxConfig(**ckpt["config"].get("box", {}))
+        input_wh = tuple(ckpt["config"].get("input_wh", DEFAULT_INPUT_WH))
+        return cls(model, kind, model_id, box_cfg, input_wh, threads)
+
+    def reset(self) -> None:
+        """New video: the detector keeps no state between frames (joint pipelines do)."""
+
+    def prepare(self, frame_bgr: np.ndarray) -> tuple[Tensor, tuple[float, float]]:
+        """Network input (1, 3, H, W) RGB [0, 1], H, W multiples of 32, and scale_xy."""
+        if not isinstance(frame_bgr, np.ndarray) or frame_bgr.ndim != 3 or frame_bgr.shape[2] != 3:
+            got = getattr(frame_bgr, "shape", type(frame_bgr).__name__)
+            raise ValueError(f"expected a BGR frame (H, W, 3), got {got}")
+        h, w = frame_bgr.shape[:2]
+        (rw, rh), scale = network_size((w, h), self.input_wh)
+        img = frame_bgr if (rw, rh) == (w, h) else cv2.resize(
+            frame_bgr, (rw, rh), interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
+        canvas = np.zeros((_pad_to(rh), _pad_to(rw), 3), np.uint8)
+        canvas[:rh, :rw] = img[:, :, ::-1]
+        x = torch.from_numpy(canvas).permute(2, 0, 1).unsqueeze(0).float().div_(255.0)
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        return x, (rw / w, rh / h)
+
+    def detect_raw(self, frame_bgr: np.ndarray) -> RawDetections:
+        x, scale_xy = self.prepare(frame_bgr)
+        with torch.inference_mode():
+            out = self.model(x)
+        if self.kind == "dense-baseline":
+            boxes_map, scores = self.model.decode(out, self.box_cfg)
+            features = None
+        else:
+            seg = torch.sigmoid(out["seg_logits"][0, 0]).numpy()
+            reg = out["reg"][0].numpy()
+            boxes_map, scores = generate_boxes(seg, reg, self.box_cfg)
+            features = out["features"]
+        h, w = frame_bgr.shape[:2]
+        return RawDetections(boxes_map, scores, features, self.stride, scale_xy, (w, h))
+
+    def __call__(self, frame_bgr: np.ndarray) -> Detections:
+        raw = self.detect_raw(frame_bgr)
+        return Detections(raw.to_frame(), np.clip(raw.scores, 0, 1).astype(np.float32))
+
+
+def checkpoint_dict(kind: str, config: dict, state_dict: dict, meta: dict) -> dict:
+    """A checkpoint in the CONTRACTS.md format."""
+    return {
+        "format": CKPT_FORMAT,
+        "model": kind,
+        "config": config,
+        "state_dict": state_dict,
+        "classes": {"primary": list(PRIMARY), "secondary": list(SECONDARY_WITH_NONE)},
+        "meta": meta,
+    }

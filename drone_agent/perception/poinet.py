@@ -1,0 +1,114 @@
+"""POINet: MobileNetV2 features brought to one stride and concatenated into F_t, two small heads.
+
+``forward(x)`` returns ``{"features": F_t, "seg_logits": S logits, "reg": R}`` (CONTRACTS.md):
+each backbone stage (strides 4, 8, 16, 32) goes through a 1x1 conv + BN + ReLU to
+``lateral_channels`` channels, is resized to ``stride`` (bilinear up / average-pool down) and the
+four maps are concatenated: F_t has ``feat_channels = 4 * lateral_channels`` channels. The heads
+are depthwise-separable: 3x3 depthwise + 1x1 to ``head_channels`` + ReLU + 1x1 to the output
+(S: 1 channel of logits; R: 2 channels through a sigmoid, so r0, r1 lie in [0, 1]).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from drone_agent.perception.backbone import STRIDES, MobileNetV2Backbone
+
+SEG_PRIOR = 0.01  # initial foreground probability of the S head (focal-loss style bias)
+# ImageNet normalisation, applied inside the model so callers pass RGB in [0, 1]
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass(frozen=True, slots=True)
+class POINetConfig:
+    width: float = 0.5  # MobileNetV2 width multiplier
+    stride: int = 4  # output stride of F_t, S and R
+    lateral_channels: int = 16  # channels each backbone stage contributes to F_t
+    head_channels: int = 32  # hidden channels of the S and R heads
+
+    @property
+    def feat_channels(self) -> int:  # channels of F_t
+        return len(STRIDES) * self.lateral_channels
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "POINetConfig":
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+    def __post_init__(self) -> None:
+        if self.stride not in STRIDES:
+            raise ValueError(f"expected stride in {STRIDES}, got {self.stride}")
+
+
+def conv_bn_relu(c_in: int, c_out: int, kernel: int = 1, groups: int = 1) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(c_in, c_out, kernel, 1, kernel // 2, groups=groups, bias=False),
+        nn.BatchNorm2d(c_out),
+        nn.ReLU(inplace=True),
+    )
+
+
+class Head(nn.Sequential):
+    """3x3 depthwise + 1x1 pointwise (BN, ReLU) then a 1x1 conv with bias to ``c_out``."""
+
+    def __init__(self, c_in: int, hidden: int, c_out: int, bias_init: float = 0.0):
+        super().__init__(
+            conv_bn_relu(c_in, c_in, kernel=3, groups=c_in),
+            conv_bn_relu(c_in, hidden),
+            nn.Conv2d(hidden, c_out, 1),
+        )
+        nn.init.normal_(self[-1].weight, std=0.01)
+        nn.init.constant_(self[-1].bias, bias_init)
+
+
+class MultiScaleNeck(nn.Module):
+    """Backbone stages -> 1x1 lateral convs -> one stride -> concatenation (F_t)."""
+
+    def __init__(self, in_channels: dict[int, int], lateral: int, stride: int):
+        super().__init__()
+        self.stride = stride
+        self.laterals = nn.ModuleDict({str(s): conv_bn_relu(c, lateral) for s, c in sorted(in_channels.items())})
+
+    def forward(self, feats: dict[int, Tensor]) -> Tensor:
+        target = feats[self.stride].shape[-2:]
+        maps = []
+        for s in STRIDES:
+            m = self.laterals[str(s)](feats[s])
+            if s > self.stride:
+                m = F.interpolate(m, size=target, mode="bilinear", align_corners=False)
+            elif s < self.stride:
+                m = F.avg_pool2d(m, self.stride // s)
+            maps.append(m)
+        return torch.cat(maps, dim=1)
+
+
+class POINet(nn.Module):
+    def __init__(self, config: POINetConfig = POINetConfig()):
+        super().__init__()
+        self.config = config
+        self.backbone = MobileNetV2Backbone(config.width)
+        self.neck = MultiScaleNeck(self.backbone.channels, config.lateral_channels, config.stride)
+        c = config.feat_channels
+        self.seg_head = Head(c, config.head_channels, 1, bias_init=-math.log((1 - SEG_PRIOR) / SEG_PRIOR))
+        self.reg_head = Head(c, config.head_channels, 2)
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, x: Tensor) -> dict[str, Tensor]:
+        if x.dim() != 4 or x.shape[1] != 3 or x.shape[2] % 32 or x.shape[3] % 32:
+            raise ValueError(f"expected input (B, 3, H, W) with H, W multiples of 32, got {tuple(x.shape)}")
+        f_t = self.neck(self.backbone((x - self.mean) / self.std))
+        return {
+            "features": f_t,
+            "seg_logits": self.seg_head(f_t),
+            "reg": torch.sigmoid(self.reg_head(f_t)),
+        }

@@ -1,0 +1,45 @@
+"""Detection losses of POINet: S by focal loss plus dice, R by L1 masked to the people."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+FOCAL_ALPHA = 0.25
+FOCAL_GAMMA = 2.0
+
+
+def focal_loss(logits: Tensor, target: Tensor, alpha: float = FOCAL_ALPHA, gamma: float = FOCAL_GAMMA) -> Tensor:
+    """Sigmoid focal loss summed over cells and divided by the positive count (at least 1)."""
+    p = torch.sigmoid(logits)
+    ce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
+    p_t = p * target + (1 - p) * (1 - target)
+    a_t = alpha * target + (1 - alpha) * (1 - target)
+    return (a_t * (1 - p_t) ** gamma * ce).sum() / target.sum().clamp(min=1.0)
+
+
+def dice_loss(logits: Tensor, target: Tensor, eps: float = 1.0) -> Tensor:
+    """1 - soft dice per image, averaged over the batch."""
+    p = torch.sigmoid(logits).flatten(1)
+    t = target.flatten(1)
+    inter = (p * t).sum(1)
+    return (1 - (2 * inter + eps) / (p.sum(1) + t.sum(1) + eps)).mean()
+
+
+def masked_l1(pred: Tensor, target: Tensor, mask: Tensor) -> Tensor:
+    """Mean absolute error of R over the cells where mask (B, 1, h, w) is 1, both channels."""
+    m = mask.expand_as(pred)
+    return (torch.abs(pred - target) * m).sum() / m.sum().clamp(min=1.0)
+
+
+def poinet_loss(outputs: dict[str, Tensor], seg: Tensor, reg: Tensor, reg_weight: float = 2.0) -> dict[str, Tensor]:
+    """{"loss", "seg", "dice", "reg"} for outputs of POINet and targets seg (B, 1, h, w), reg (B, 2, h, w)."""
+    logits = outputs["seg_logits"]
+    if logits.shape != seg.shape or outputs["reg"].shape != reg.shape:
+        raise ValueError(f"expected targets of shapes {tuple(logits.shape)} / {tuple(outputs['reg'].shape)}, "
+                         f"got {tuple(seg.shape)} / {tuple(reg.shape)}")
+    l_seg = focal_loss(logits, seg)
+    l_dice = dice_loss(logits, seg)
+    l_reg = masked_l1(outputs["reg"], reg, seg)
+    return {"loss": l_seg + l_dice + reg_weight * l_reg, "seg": l_seg, "dice": l_dice, "reg": l_reg}

@@ -1,0 +1,131 @@
+"""Perception: checkpoint loading and errors, odd frame sizes, fused network = eager, detect CLI."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from common.errors import WeightsError
+from drone_agent.cli import main as cli_main
+from drone_agent.perception.boxes import BoxConfig
+from drone_agent.perception.pipeline import (
+    DEFAULT_INPUT_WH, Perception, build_detector, checkpoint_dict, network_size, read_checkpoint,
+)
+from drone_agent.perception.poinet import POINetConfig
+
+torch.set_num_threads(1)
+SMALL = POINetConfig(width=0.5, lateral_channels=4, head_channels=4)
+
+
+def write_ckpt(path, seg_bias: float = 0.0, input_wh=(128, 96), kind="poinet"):
+    config = {**SMALL.to_dict(), "input_wh": list(input_wh), "box": BoxConfig().to_dict()}
+    torch.manual_seed(0)
+    net = build_detector(kind, config)
+    if kind == "poinet":
+        with torch.no_grad():  # a constant "everything is a person" S map: boxes everywhere
+            net.seg_head[-1].bias.fill_(seg_bias)
+    torch.save(checkpoint_dict(kind, config, net.state_dict(), {"note": "test"}), path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    return write_ckpt(tmp_path_factory.mktemp("w") / "w.pt", seg_bias=5.0)
+
+
+def test_missing_and_invalid_checkpoints(tmp_path):
+    with pytest.raises(WeightsError, match="missing path"):
+        Perception.load(tmp_path / "none.pt")
+    (tmp_path / "junk.pt").write_bytes(b"junk")
+    with pytest.raises(WeightsError, match="unreadable"):
+        Perception.load(tmp_path / "junk.pt")
+    torch.save({"format": "other"}, tmp_path / "other.pt")
+    with pytest.raises(WeightsError, match="format"):
+        Perception.load(tmp_path / "other.pt")
+    torch.save({"format": "drone-fleet-ckpt/1", "model": "yolo", "config": {}, "state_dict": {}}, tmp_path / "k.pt")
+    with pytest.raises(WeightsError, match="model in"):
+        Perception.load(tmp_path / "k.pt")
+    good = read_checkpoint(write_ckpt(tmp_path / "g.pt"))[0]
+    good["state_dict"].pop("backbone.features.0.0.weight")
+    torch.save(good, tmp_path / "bad_sd.pt")
+    with pytest.raises(WeightsError, match="fit"):
+        Perception.load(tmp_path / "bad_sd.pt")
+
+
+@pytest.mark.parametrize(
+    "frame_wh, expected",
+    [((960, 544), ((960, 544), 1.0)), ((1920, 1080), ((960, 540), 0.5)), ((100, 544), ((100, 544), 1.0)),
+     ((480, 272), ((960, 544), 2.0))],
+)
+def test_network_size_keeps_aspect(frame_wh, expected):
+    assert network_size(frame_wh, DEFAULT_INPUT_WH) == expected
+
+
+@pytest.mark.parametrize("hw", [(96, 128), (37, 61), (200, 90), (1, 1)])
+def test_any_frame_size(ckpt, hw):
+    p = Perception.load(ckpt, threads=1)
+    assert p.model_id.startswith("poinet-w0.5-") and len(p.model_id.split("-")[-1]) == 8
+    frame = np.random.default_rng(0).integers(0, 255, (*hw, 3), dtype=np.uint8)
+    x, scale = p.prepare(frame)
+    assert x.shape[2] % 32 == 0 and x.shape[3] % 32 == 0
+    det = p(frame)
+    assert len(det) > 0  # S is everywhere 1: the whole frame is one "person"
+    assert (det.xyxy[:, [0, 2]] >= 0).all() and (det.xyxy[:, [0, 2]] <= hw[1] + 1e-3).all()
+    assert (det.xyxy[:, [1, 3]] >= 0).all() and (det.xyxy[:, [1, 3]] <= hw[0] + 1e-3).all()
+    assert ((det.conf >= 0) & (det.conf <= 1)).all()
+
+
+def test_bad_frames(ckpt):
+    p = Perception.load(ckpt, threads=1)
+    for bad in (np.zeros((10, 10), np.uint8), np.zeros((10, 10, 4), np.uint8), "frame"):
+        with pytest.raises(ValueError, match="BGR"):
+            p(bad)
+
+
+def test_fused_channels_last_equals_eager(ckpt):
+    fast = Perception.load(ckpt, threads=1)
+    ck = read_checkpoint(ckpt)[0]
+    eager = build_detector("poinet", ck["config"])
+    eager.load_state_dict(ck["state_dict"])
+    eager.eval()
+    frame = np.random.default_rng(1).integers(0, 255, (96, 128, 3), dtype=np.uint8)
+    x, _ = fast.prepare(frame)
+    with torch.inference_mode():
+        a, b = fast.model(x), eager(x.contiguous())
+    for k in ("features", "seg_logits", "reg"):
+        assert torch.allclose(a[k], b[k], atol=1e-4), k
+
+
+def test_detect_raw_gives_features_for_the_action_stage(ckpt):
+    p = Perception.load(ckpt, threads=1)
+    raw = p.detect_raw(np.zeros((96, 128, 3), np.uint8))
+    assert raw.features.shape[1] == SMALL.feat_channels and raw.stride == 4
+    assert raw.to_frame().shape == (len(raw.boxes_map), 4)
+
+
+def test_detect_cli_folder(tmp_path, ckpt):
+    src = tmp_path / "frames"
+    src.mkdir()
+    for i, wh in enumerate([(128, 96), (61, 37)]):
+        cv2.imwrite(str(src / f"{i}.jpg"), np.full((wh[1], wh[0], 3), 90, np.uint8))
+    (src / "broken.jpg").write_bytes(b"not a jpeg")
+    out = tmp_path / "out"
+    assert cli_main(["detect", "--source", str(src), "--weights", str(ckpt), "--out", str(out), "--min-conf", "0"]) == 0
+    lines = [json.loads(s) for s in (out / "detections.jsonl").read_text().splitlines()]
+    assert [d["frame"] for d in lines] == [0, 1]
+    assert [d["source"] for d in lines] == ["0.jpg", "1.jpg"]
+    for d in lines:
+        assert (out / d["image"]).is_file()
+        assert d["people"] and set(d["people"][0]) >= {"xyxy", "conf"}
+        assert all(0 <= p["xyxy"][2] <= d["frame_wh"][0] for p in d["people"])
+
+
+@pytest.mark.parametrize("source", ["missing_dir/nothing.mp4", "empty_dir"])
+def test_detect_cli_bad_source_exits_2(tmp_path, ckpt, source, capsys):
+    (tmp_path / "empty_dir").mkdir()
+    rc = cli_main(["detect", "--source", str(tmp_path / source), "--weights", str(ckpt), "--out", str(tmp_path / "o")])
+    assert rc == 2
+    assert "expected" in capsys.readouterr().err
+    assert not (tmp_path / "o" / "detections.jsonl").exists()
