@@ -51,3 +51,32 @@ def test_port_taken_exits_nonzero() -> None:
 def test_bad_arguments(argv: list[str], expected: str, capsys) -> None:
     assert main(argv) == 2
     assert expected in capsys.readouterr().err
+
+
+def test_killed_client_liveliness_dropped_quickly() -> None:
+    """A SIGKILLed agent's liveliness token goes within a few seconds (DELETE at the subscriber)."""
+    endpoint = free_tcp_endpoint()
+    events: queue.Queue = queue.Queue()
+    child_code = (
+        "import sys, time, zenoh\n"
+        "from common.zenoh_config import client_config\n"
+        f"s = zenoh.open(client_config({endpoint!r}))\n"
+        "t = s.liveliness().declare_token('fleet/doomed/alive')\n"
+        "print('up', flush=True)\n"
+        "time.sleep(60)\n"
+    )
+    with RouterProcess([endpoint]):
+        with zenoh.open(client_config(endpoint)) as s:
+            sub = s.liveliness().declare_subscriber("fleet/*/alive", lambda smp: events.put((str(smp.key_expr), smp.kind)), history=True)
+            child = subprocess.Popen([sys.executable, "-c", child_code], stdout=subprocess.PIPE, text=True)
+            try:
+                assert child.stdout.readline().strip() == "up"
+                assert events.get(timeout=10) == ("fleet/doomed/alive", zenoh.SampleKind.PUT)
+                t0 = time.monotonic()
+                child.kill()
+                assert events.get(timeout=10) == ("fleet/doomed/alive", zenoh.SampleKind.DELETE)
+                assert time.monotonic() - t0 < 5
+            finally:
+                child.kill()
+                child.wait(timeout=10)
+            sub.undeclare()
