@@ -19,6 +19,12 @@ tracker renumbered that person, and the old track is dropped so it is not counte
   its people apart, so two of its tracks are two people.
 - Agglomerative: the admissible pair with the smallest Mahalanobis distance merges first, until
   none is left; a cluster's position is the inverse-variance mean of its members.
+- Registration (``register_iterations`` rounds, 2 by default): one drone's errors in a frame are
+  mostly common to all its people (GPS, heading, attitude biases), so each UAV's median offset
+  against the others in shared clusters (at least ``min_shared``) is removed and the clustering
+  redone. In bench_geo.py's 3-drone simulation this takes the exact-count share for 20 people
+  from about 0.5 to 0.9. chi2_gate defaults to 13.8 (99.9 % for 2 degrees of freedom): a
+  missed merge counts a person twice, as bad as a wrong one.
 - Stable ids: the new clusters are matched to the previous update's people (Hungarian, scipy's
   linear_sum_assignment) by shared (uav, track) members first, then by gated distance; the
   unmatched get fresh ids from the instance's own counter.
@@ -88,8 +94,8 @@ class Fusion:
     """Stateful fusion across updates; see the module docstring."""
 
     def __init__(self, gate_m: float = 3.0, window_ms: int = 3000, *, max_gate_m: float = 25.0,
-                 chi2_gate: float = 9.21, person_speed_mps: float = 1.5, min_err_m: float = 0.5,
-                 first_id: int = 1) -> None:
+                 chi2_gate: float = 13.8, person_speed_mps: float = 1.5, min_err_m: float = 0.5,
+                 register_iterations: int = 2, min_shared: int = 2, first_id: int = 1) -> None:
         if not (0 < gate_m <= max_gate_m) or window_ms <= 0 or chi2_gate <= 0 or min_err_m <= 0:
             raise ValueError(f"expected 0 < gate_m <= max_gate_m, window_ms > 0, chi2_gate > 0, min_err_m > 0, "
                              f"got {gate_m}, {max_gate_m}, {window_ms}, {chi2_gate}, {min_err_m}")
@@ -99,6 +105,8 @@ class Fusion:
         self.chi2_gate = float(chi2_gate)
         self.person_speed_mps = float(person_speed_mps)
         self.min_err_m = float(min_err_m)
+        self.register_iterations = int(register_iterations)
+        self.min_shared = int(min_shared)
         self._next_id = int(first_id)
         self._live: dict[tuple[str, int], PersonObservation] = {}
         self._people: list[FusedPerson] = []
@@ -135,6 +143,12 @@ class Fusion:
         obs = [o for o, k in zip(obs, keep) if k]
         xy, var = xy[keep], var[keep]
         clusters = self._cluster(obs, xy, var)
+        for _ in range(self.register_iterations):
+            shift = self._uav_shifts(obs, xy, var, clusters)
+            if shift is None:
+                break
+            xy = xy - shift
+            clusters = self._cluster(obs, xy, var)
         self._people = self._assign_ids(obs, xy, var, clusters, ref)
         return list(self._people)
 
@@ -162,6 +176,31 @@ class Fusion:
                     keep[i] = False
                     break
         return keep
+
+    def _uav_shifts(self, obs, xy: np.ndarray, var: np.ndarray, clusters: list[list[int]]) -> np.ndarray | None:
+        """Per-observation shift (N, 2) removing each UAV's common offset from the others, or None.
+
+        A drone's errors in one frame are mostly shared by all its people (GPS, heading and
+        attitude biases), so the median of its members' residuals against the other members of
+        their clusters estimates that offset; it needs >= min_shared shared people. The offsets
+        are taken relative to their mean over all UAVs, so the picture as a whole does not move.
+        """
+        residuals: dict[str, list[np.ndarray]] = {}
+        for c in clusters:
+            if len(c) < 2:
+                continue
+            w = 1.0 / var[c]
+            total = (xy[c] * w[:, None]).sum(axis=0)
+            for k, i in enumerate(c):
+                others = (total - xy[i] * w[k]) / (w.sum() - w[k])
+                residuals.setdefault(obs[i].uav, []).append(xy[i] - others)
+        uavs = sorted({o.uav for o in obs})
+        offset = {u: np.median(residuals[u], axis=0) if len(residuals.get(u, ())) >= self.min_shared else np.zeros(2)
+                  for u in uavs}
+        if all(not v.any() for v in offset.values()):
+            return None
+        mean = np.mean([offset[u] for u in uavs], axis=0)
+        return np.array([offset[o.uav] - mean for o in obs])
 
     def _gate2(self, var_sum: np.ndarray) -> np.ndarray:
         """Squared gate distance (m^2) for a summed per-axis variance."""

@@ -167,3 +167,35 @@ def test_observations_from_report():
 def test_bad_parameters(kwargs):
     with pytest.raises(ValueError, match="expected"):
         Fusion(**kwargs)
+
+
+def biased_drones(seed, biases, n=12, spacing_m=2.5, noise_m=0.3):
+    rng = np.random.default_rng(seed)
+    truth = []
+    while len(truth) < n:
+        c = rng.uniform(-15, 15, 2)
+        if all(np.hypot(*(c - q)) >= spacing_m for q in truth):
+            truth.append(c)
+    return [obs(f"u{u}", k, *(t + np.asarray(b) + rng.normal(0, noise_m, 2)), err=1.0)
+            for u, b in enumerate(biases) for k, t in enumerate(truth)]
+
+
+def right_and_pure(people, n):
+    return len(people) == n and all(len({t for _, t in p.members}) == 1 for p in people)
+
+
+def test_registration_removes_per_drone_offsets():
+    # each drone's people are shifted together (GPS / heading bias) by about the spacing of the crowd
+    biases = [(0.0, 0.0), (2.2, 0.5), (-1.0, -2.0)]
+    registered = [right_and_pure(Fusion().update(biased_drones(s, biases), 0), 12) for s in range(10)]
+    plain = [right_and_pure(Fusion(register_iterations=0).update(biased_drones(s, biases), 0), 12) for s in range(10)]
+    assert sum(registered) >= 9 and sum(plain) <= 1, (registered, plain)
+    # the picture as a whole stays at the drones' mean offset
+    people = Fusion().update(biased_drones(0, biases, n=5, spacing_m=6.0, noise_m=0.0), 0)
+    plain = Fusion(register_iterations=0, gate_m=5.0).update(biased_drones(0, biases, n=5, spacing_m=6.0, noise_m=0.0), 0)
+    assert right_and_pure(people, 5) and right_and_pure(plain, 5)
+    mean = lambda ps: np.mean([en(p) for p in ps], axis=0)  # noqa: E731
+    np.testing.assert_allclose(mean(people), mean(plain), atol=0.05)
+    # registration needs people in common: one shared person does not move anybody
+    one = Fusion().update([obs("a", 1, 0, 0), obs("b", 1, 2, 0)], 0)
+    assert len(one) == 1 and en(one[0])[0] == pytest.approx(1.0, abs=1e-6)
