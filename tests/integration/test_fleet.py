@@ -94,13 +94,26 @@ def test_fleet_reports_query_malformed_lost_and_restart(procs, tmp_path, image_f
     reports_before = read_stats(stats)["reports"]
     wait_for(lambda: read_stats(stats).get("reports", 0) > reports_before + 5, 10.0, "reports after the bad ones")
 
-    # 4. SIGKILL of an agent: a UAV-lost alert within the liveliness lease
+    # 4a. a drone that goes silent (frozen: its TCP link stays open): a UAV-lost alert once the
+    # liveliness lease runs out, and alive again once it talks again
+    frozen_at = time.monotonic()
+    os.kill(agents["uav-2"].pid, signal.SIGSTOP)
+    try:
+        wait_for(lambda: lost_alerts(db, "uav-2"), LEASE_S + 5.0, "a uav_lost alert for the silent uav-2")
+        silent_s = time.monotonic() - frozen_at
+        assert LEASE_S - 0.5 <= silent_s <= LEASE_S + 2.0, silent_s
+    finally:
+        os.kill(agents["uav-2"].pid, signal.SIGCONT)
+    wait_for(lambda: read_stats(stats).get("uavs", {}).get("uav-2", {}).get("alive"), 15.0, "uav-2 alive again")
+
+    # 4b. SIGKILL of an agent: the kernel closes its link, the alert comes at once
     killed_at = time.monotonic()
     os.kill(agents["uav-3"].pid, signal.SIGKILL)
     agents["uav-3"].proc.wait(5.0)
     alerts = wait_for(lambda: lost_alerts(db, "uav-3"), LEASE_S + 5.0, "a uav_lost alert for uav-3")
     assert time.monotonic() - killed_at <= LEASE_S + 2.0  # lease + the ground station's tick and commit
     assert not lost_alerts(db, "uav-1")
+    assert agents["uav-2"].alive()
 
     # 5. a restarted ground station still has its alerts (and does not raise them again)
     assert gs.stop() == 0
@@ -109,6 +122,7 @@ def test_fleet_reports_query_malformed_lost_and_restart(procs, tmp_path, image_f
     wait_for(lambda: all(read_stats(stats2).get("uavs", {}).get(u, {}).get("reports", 0) > 0 for u in UAVS[:2]),
              20.0, "the restarted ground station to get reports")
     assert [a.id for a in lost_alerts(db, "uav-3")] == [alerts[0].id]
+    assert len(lost_alerts(db, "uav-2")) == 1
     assert read_stats(stats2)["alerts"] == 0 and gs2.alive()
 
 
