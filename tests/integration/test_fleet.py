@@ -239,7 +239,8 @@ def test_agent_with_the_real_model(procs):
     with zenoh.open(client_config(endpoint)) as session:
         reports = session.declare_subscriber(keys.report_key("uav-r"))
         statuses = session.declare_subscriber(keys.status_key("uav-r"))
-        agent = procs.agent("uav-r", endpoint, "synthetic:11", "--source-fps", "4", duration_s=60.0)
+        agent = procs.agent("uav-r", endpoint, "synthetic:11", "--source-fps", "4", "--weights", str(WEIGHTS),
+                            duration_s=60.0)
         got = []
         deadline = time.monotonic() + 90.0
         while len(got) < 5 and time.monotonic() < deadline and agent.alive():
