@@ -34,6 +34,8 @@ PERIOD_M = TEX_PX * TEX_RES_M  # the terrain and its objects repeat every 102.4 
 DETAIL_PX = 512
 DETAIL_RES_M = 0.025  # fine detail texture for low flights (12.8 m period)
 HAZE_BAND_PX = 16
+WARP_BAND_PX = 68  # rows per warp call at most (keeps each band inside the tiled texture)
+DETAIL_LEVELS = 3  # detail mip levels drawn; its contrast fades to none at this level
 MIP_LEVELS = 5
 ALT_RANGE_M = (10.0, 45.0)
 PITCH_RANGE_DEG = (45.0, 90.0)
@@ -272,6 +274,9 @@ class _Terrain:
         dn = np.empty((DETAIL_PX, DETAIL_PX), np.float32)
         cv2.randn(dn, 0.0, 1.0)
         self.detail_mips = _mips(np.clip(128 * (1 + 0.15 * detail + 0.1 * dn), 0, 255).astype(np.uint8))
+        for lv, (m_, _) in enumerate(self.detail_mips):  # contrast fades out with the level: no seam where it stops
+            faded = (128 + (m_.astype(np.float32) - 128) * max(0.0, 1 - lv / DETAIL_LEVELS)).astype(np.uint8)
+            self.detail_mips[lv] = (faded, np.tile(faded, (3, 3)))
         self.kind = kind
         self.objects = self._place_objects(rng, kind)
 
@@ -785,14 +790,21 @@ def _row_scale(M: np.ndarray, w: int, h: int) -> np.ndarray:
     return np.sqrt(sx * sy) * (np.maximum(sx, sy) / np.maximum(np.minimum(sx, sy), 1e-9)) ** 0.25
 
 
-def _warp_mips(mips: list[tuple[np.ndarray, np.ndarray]], M: np.ndarray, w: int, h: int, out: np.ndarray, max_level: int) -> None:
-    """Warp the mip level that suits each band of rows into out (rows whose level exceeds max_level are left)."""
+def _warp_mips(mips: list[tuple[np.ndarray, np.ndarray]], M: np.ndarray, w: int, h: int, out: np.ndarray,
+               max_level: int, wrap_fallback: bool = True) -> None:
+    """Warp the mip level that suits each band of rows into out.
+
+    Rows whose level exceeds max_level are left as they are. A band is warped from the 3 x 3 tiled
+    copy when it fits into it (fast); otherwise from the plain level with BORDER_WRAP (slow, same
+    pixels) when wrap_fallback, else left as it is.
+    """
     level = np.clip(np.floor(np.log2(np.maximum(_row_scale(M, w, h), 1e-9)) + 0.3), 0, len(mips) - 1).astype(int)
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
     y0 = 0
     while y0 < h:
         lv = level[y0]
         y1 = y0 + 1
-        while y1 < h and level[y1] == lv:
+        while y1 < h and level[y1] == lv and y1 - y0 < WARP_BAND_PX:
             y1 += 1
         if lv <= max_level:
             s = 1.0 / (1 << lv)
@@ -803,11 +815,10 @@ def _warp_mips(mips: list[tuple[np.ndarray, np.ndarray]], M: np.ndarray, w: int,
             q = q[:, :2] / q[:, 2:3]
             k = np.floor(q.mean(0) / period) - 1  # put the band into the middle tile
             q -= k * period
-            flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
             if q.min() >= 1 and q.max() <= 3 * period - 2:
                 Ml = np.array([[1, 0, -k[0] * period], [0, 1, -k[1] * period], [0, 0, 1.0]]) @ Ml
                 cv2.warpPerspective(tiled, Ml, (w, y1 - y0), dst=out[y0:y1], flags=flags, borderMode=cv2.BORDER_REPLICATE)
-            else:  # a band wider than three periods: wrap (slower, same result)
+            elif wrap_fallback:
                 cv2.warpPerspective(mip, Ml, (w, y1 - y0), dst=out[y0:y1], flags=flags, borderMode=cv2.BORDER_WRAP)
         y0 = y1
 
@@ -821,7 +832,7 @@ def _render_ground(terrain: _Terrain, pose: CameraPose) -> tuple[np.ndarray, np.
     if _row_scale(Md, w, h).min() > 2.5:  # detail finer than the pixels everywhere
         return out, None
     detail = np.full((h, w), 128, np.uint8)
-    _warp_mips(terrain.detail_mips, Md, w, h, detail, MIP_LEVELS)
+    _warp_mips(terrain.detail_mips, Md, w, h, detail, DETAIL_LEVELS - 1, wrap_fallback=False)
     return out, detail
 
 
