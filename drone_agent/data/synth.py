@@ -350,7 +350,7 @@ def _mips(tex: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
 
 
 _SECONDARY_BY_PRIMARY: dict[str, tuple[tuple[str | None, float], ...]] = {
-    "Standing": ((None, 0.4), ("Carrying", 0.14), ("Calling", 0.14), ("Drinking", 0.12), ("Reading", 0.14), ("Pushing/Pulling", 0.06)),
+    "Standing": ((None, 0.42), ("Carrying", 0.15), ("Calling", 0.15), ("Drinking", 0.13), ("Reading", 0.15)),
     "Walking": ((None, 0.45), ("Carrying", 0.22), ("Pushing/Pulling", 0.17), ("Calling", 0.11), ("Drinking", 0.05)),
     "Running": ((None, 0.85), ("Carrying", 0.15)),
     "Sitting": ((None, 0.45), ("Calling", 0.17), ("Drinking", 0.17), ("Reading", 0.21)),
@@ -596,9 +596,6 @@ class SceneStream:
 
     # ---------------------------------------------------------------- people simulation
 
-    def _view_ground(self, pose: CameraPose, uv: np.ndarray) -> np.ndarray:
-        return pixel_to_ground(pose, uv)
-
     def _new_person(self, east: float, north: float, t_s: float, heading: float | None = None) -> _Person:
         rng = self._rng
         rgb = lambda pal: _bgr(pal[int(rng.integers(len(pal)))]) * rng.uniform(0.8, 1.1)  # noqa: E731
@@ -666,12 +663,12 @@ class SceneStream:
             s = rng.uniform(0.05, 0.95)
             uv = np.array([[(-0.06 if edge == 0 else 1.06) * w, s * h]] if edge < 2 else [[s * w, (-0.06 if edge == 2 else 1.06) * h]])
             uv[0, 1] = min(max(uv[0, 1], 0.02 * h), 1.06 * h)
-        en = self._view_ground(pose, uv)[0]
+        en = pixel_to_ground(pose, uv)[0]
         r = rng.uniform()
         if r < 0.1 and room >= 2:
             self._spawn_pair(float(en[0]), float(en[1]), t_s)
             return
-        centre = self._view_ground(pose, np.array([[w / 2, h / 2]]))[0]
+        centre = pixel_to_ground(pose, np.array([[w / 2, h / 2]]))[0]
         heading = None if inside else math.atan2(centre[0] - en[0], centre[1] - en[1]) + float(rng.normal(0, 0.5))
         group = min(int(rng.integers(2, 5)), room) if r < 0.2 else 1
         for _ in range(group):
@@ -736,6 +733,8 @@ class SceneStream:
     def advance_to(self, t_s: float) -> SynthFrame:
         """The frame at time t_s (seconds since the stream started); t_s must not decrease."""
         t_s = float(t_s)
+        if not t_s >= 0.0:
+            raise ValueError(f"expected t_s >= 0, got {t_s}")
         if t_s < self._last_t:
             raise ValueError(f"expected non-decreasing t_s, got {t_s} after {self._last_t}")
         self._last_t = t_s

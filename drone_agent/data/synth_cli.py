@@ -23,9 +23,9 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from common.actions import SECONDARY_NONE_INDEX
+from common.actions import SECONDARY_NONE_INDEX, primary_index
 from common.errors import ConfigError
-from drone_agent.data.okutama import LABEL_SETS, MANIFEST_NAME, PersonLabel, write_label_file
+from drone_agent.data.okutama import LABEL_SETS, MANIFEST_NAME, PersonLabel, make_label, write_label_file
 from drone_agent.data.synth import GENERATOR_VERSION, SceneStream
 
 log = logging.getLogger(__name__)
@@ -72,13 +72,11 @@ def video_split(index: int, mode: str) -> str:
 
 def single_action(label: PersonLabel) -> PersonLabel:
     """The SingleActionTrackingLabels line: one action (the secondary if any, else the primary)."""
-    from dataclasses import replace
-
     if label.secondary != SECONDARY_NONE_INDEX:
-        keep = tuple(a for a in label.actions if a.lower() not in ("standing", "walking", "running", "sitting", "lying"))
+        keep = tuple(a for a in label.actions if primary_index(a) is None)
     else:
-        keep = label.actions[:1]
-    return replace(label, actions=keep[:1])
+        keep = label.actions
+    return make_label(label.track_id, label.xyxy, label.frame, keep[:1], label.lost, label.occluded, label.generated)
 
 
 def pose_record(k: int, frame) -> dict:
