@@ -100,8 +100,16 @@ def pose_record(k: int, frame) -> dict:
 
 
 def render_video(job: SynthJob, progress=None) -> dict:
-    """Render and write one video; returns its manifest entry."""
+    """Render and write one video (OpenCV on one thread meanwhile); returns its manifest entry."""
+    threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
+    try:
+        return _render_video(job, progress)
+    finally:
+        cv2.setNumThreads(threads)
+
+
+def _render_video(job: SynthJob, progress) -> dict:
     stream = SceneStream(job.seed, job.size, jpeg_roundtrip=False)
     quality = stream.look.jpeg_quality
     frame_dir = job.out / "Frames" / job.name
