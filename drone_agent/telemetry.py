@@ -61,6 +61,7 @@ _REQUEST_TRIES = 5
 _HEARTBEAT_PERIOD_S = 1.0
 _RATE_SNAPSHOT_S = 0.25
 _SELECT_WAIT_S = 0.05
+_PERIODIC_S = 0.01  # heartbeat out, stream requests, link check, rate snapshot
 _UDP_RCVBUF_BYTES = 1 << 20
 
 
@@ -229,9 +230,8 @@ class Telemetry:
     # -- reader thread ---------------------------------------------------------------------------
     def _run(self) -> None:
         mav = self._mav
+        last_periodic = -math.inf
         while not self._stop.is_set():
-            now = self._clock()
-            self._periodic(mav, now)
             try:
                 msg = mav.recv_msg()
             except Exception as exc:  # garbage must never stop the reader; pymavlink raises many kinds
@@ -241,6 +241,11 @@ class Telemetry:
                 if isinstance(exc, OSError):
                     self._stop.wait(0.5)  # a broken socket / serial port: do not spin
                 continue
+            now = self._clock()  # the receipt stamp of msg
+            tick = time.monotonic()  # throttles the periodic work (whatever clock() is)
+            if tick - last_periodic >= _PERIODIC_S:
+                self._periodic(mav, now)
+                last_periodic = tick
             if msg is None:
                 if self._kind == "file":
                     self._eof = True
@@ -248,10 +253,12 @@ class Telemetry:
                     return
                 mav.select(_SELECT_WAIT_S)
                 continue
-            if self._kind == "file" and not self._pace(msg):
-                return
+            if self._kind == "file":
+                if not self._pace(msg):
+                    return
+                now = self._clock()
             try:
-                self._handle(mav, msg, self._clock())
+                self._handle(mav, msg, now)
             except (AttributeError, TypeError, ValueError) as exc:  # a message with unexpected field values
                 self._counts["rejected"] += 1
                 log.debug("bad %s from %s: %s", msg.get_type(), self.conn, exc)
