@@ -77,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
         from ground_station.fusion import Fusion
 
         fusion = FusionHook(Fusion(gate_m=args.fusion_gate_m, window_ms=round(args.person_timeout_s * 1000)),
-                            every_ms=args.fusion_every_ms)
+                            every_ms=args.fusion_every_ms, background=True)
     view = JsonLogView() if args.json_log else (TtyView() if sys.stdout.isatty() else PlainView())
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -96,6 +96,9 @@ def main(argv: list[str] | None = None) -> int:
     except zenoh.ZError as exc:
         print(f"ground-station: cannot open the Zenoh session: {exc}", file=sys.stderr)
         return 1
+    finally:
+        if fusion is not None:
+            fusion.close()
     print("ground-station: stats " + json.dumps(stats, sort_keys=True), file=sys.stderr)
     return 0
 

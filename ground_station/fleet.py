@@ -16,6 +16,7 @@ newest report (by capture stamp) updates the UAV's pose and people.
 from __future__ import annotations
 
 from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from typing import Sequence
 
@@ -272,10 +273,12 @@ class FusionHook:
 
     The fusion runs at most every ``every_ms`` (it costs far more than the rest of the ground
     station); in between, the fused people of the last run are returned again (the rules then see
-    them up to ``every_ms`` late), the unlocated people always fresh.
+    them up to ``every_ms`` late), the unlocated people always fresh. With ``background=True`` it
+    runs in one worker thread, so the loop keeps decoding reports meanwhile (it then returns the
+    last finished run; ``close()`` stops the worker).
     """
 
-    def __init__(self, fusion, default_err_m: float = 10.0, every_ms: int = 0):
+    def __init__(self, fusion, default_err_m: float = 10.0, every_ms: int = 0, background: bool = False):
         from ground_station.fusion import PersonObservation  # the fusion step, pure
 
         self._observation = PersonObservation
@@ -283,14 +286,29 @@ class FusionHook:
         self.default_err_m = default_err_m
         self.every_ms = every_ms
         self.runs = 0
-        self._last: tuple[int, list[PersonView]] | None = None
+        self._started_ms: int | None = None
+        self._fused: list[PersonView] = []
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fusion") if background else None
+        self._pending: Future | None = None
 
     def __call__(self, people: Sequence[PersonView], now_ms: int) -> list[PersonView]:
         unlocated = [p for p in people if p.lat_deg is None or p.lon_deg is None]
-        if self._last is None or now_ms - self._last[0] >= self.every_ms or now_ms < self._last[0]:
-            self._last = (now_ms, self._fuse(people, now_ms))
+        if self._pending is not None and self._pending.done():
+            self._fused, self._pending = self._pending.result(), None
             self.runs += 1
-        return unlocated + self._last[1]
+        due = self._started_ms is None or not 0 <= now_ms - self._started_ms < self.every_ms
+        if due and self._pending is None:
+            self._started_ms = now_ms
+            if self._pool is None:
+                self._fused = self._fuse(people, now_ms)
+                self.runs += 1
+            else:
+                self._pending = self._pool.submit(self._fuse, tuple(people), now_ms)
+        return unlocated + self._fused
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
 
     def _fuse(self, people: Sequence[PersonView], now_ms: int) -> list[PersonView]:
         located = [p for p in people if p.lat_deg is not None and p.lon_deg is not None]

@@ -143,3 +143,24 @@ def test_fusion_hook_rate_limit() -> None:
     people = hook(fleet.snapshot(T0_MS + 500).people, T0_MS + 500)
     assert hook.runs == 1 and [p.key for p in people] == ["a/3", "fused-1"]  # the unlocated one is fresh
     assert len(hook(fleet.snapshot(T0_MS + 1000).people, T0_MS + 1000)) == 3 and hook.runs == 2
+
+
+def test_fusion_hook_background_worker() -> None:
+    import time
+
+    from ground_station.fleet import FusionHook
+    from ground_station.fusion import Fusion
+
+    fleet = FleetState()
+    fleet.apply_report(report("a", seq=0, people=[person(1), person(2, lat_deg=None)]), T0_MS)
+    hook = FusionHook(Fusion(), every_ms=0, background=True)
+    try:
+        people = fleet.snapshot(T0_MS).people
+        assert [p.key for p in hook(people, T0_MS)] == ["a/2"]  # the first run is still going
+        deadline = time.monotonic() + 10
+        while hook.runs == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+            result = hook(people, T0_MS + 1)
+        assert [p.key for p in result] == ["a/2", "fused-1"]
+    finally:
+        hook.close()
