@@ -171,9 +171,12 @@ def match_targets(xyxy: np.ndarray, bidx: np.ndarray, truth_t: list[FrameTruth],
 
 def joint_loss(
     model: JointModel, images: Tensor, truth: list[tuple[FrameTruth, ...]], cfg: JointLossConfig,
-    det_loss_fn: DetLossFn, box_fn: BoxFn, rng: np.random.Generator,
+    det_loss_fn: DetLossFn, box_fn: BoxFn, rng: np.random.Generator, freeze_detector: bool = False,
 ) -> tuple[Tensor, dict[str, float]]:
-    """The joint loss of a batch: images (B, T, 3, H, W), truth per clip and frame."""
+    """The joint loss of a batch: images (B, T, 3, H, W), truth per clip and frame.
+
+    freeze_detector: POINet runs without gradients and the detection loss is left out (the
+    warm-up of the action head; ~3x cheaper per frame on a CPU)."""
     b_size, t_len = images.shape[:2]
     window_wh = (images.shape[-1], images.shape[-2])
     stride = model.poinet.config.stride
@@ -184,9 +187,14 @@ def joint_loss(
     sums = {"primary": images.new_zeros(()), "secondary": images.new_zeros(()), "conf": images.new_zeros(())}
     counts = {"primary": 0, "secondary": 0, "conf": 0}
     for t in range(t_len):
-        out = model.poinet(images[:, t])
         truth_t = [clip[t] for clip in truth]
-        det_total = det_total + det_loss_fn(out, [f.xyxy for f in truth_t])
+        x = images[:, t].contiguous(memory_format=torch.channels_last)  # NHWC: ~1.3x faster on CPU
+        if freeze_detector:
+            with torch.no_grad():
+                out = model.poinet(x)
+        else:
+            out = model.poinet(x)
+            det_total = det_total + det_loss_fn(out, [f.xyxy for f in truth_t])
         seg = torch.sigmoid(out["seg_logits"].detach())[:, 0].numpy()
         reg = out["reg"].detach().numpy()
         predicted = []
@@ -256,6 +264,9 @@ def save_loss_curve(history: list[dict], path) -> None:
             ax.plot(steps[19:], vals, label=key)
         else:
             ax.plot(steps, vals, label=key)
+    thawed = [h["step"] for h in history if not h.get("frozen", 0)]
+    if thawed and any(h.get("frozen", 0) for h in history):
+        ax.axvline(thawed[0], color="grey", ls="--", lw=1, label="detector unfrozen")
     ax.set_xlabel("step")
     ax.set_ylabel("loss (running mean of 20 steps)")
     ax.set_title("Joint training (POINet + ActivityNet)")
@@ -291,6 +302,8 @@ def add_joint_arguments(parser: argparse.ArgumentParser) -> None:
     _add(parser, "--lr", type=float, default=1e-4, help="Adam learning rate (the paper's 1e-4)")
     _add(parser, "--activity-lr", type=float, default=None, help="joint: learning rate of ActivityNet (default: --lr)")
     _add(parser, "--train-bn", action="store_true", help="joint: update POINet's BN statistics (default: frozen, weights trained)")
+    _add(parser, "--frozen-frac", type=float, default=0.0,
+         help="joint: first fraction of the run (of the time budget, else of the steps) with POINet frozen (action-head warm-up)")
     _add(parser, "--max-clips", type=int, default=None, help="joint: use at most N training clips (evenly spaced)")
     _add(parser, "--seed", type=int, default=0)
     _add(parser, "--threads", type=int, default=2, help="torch CPU threads")
@@ -377,6 +390,11 @@ def train_joint(args) -> int:
     from drone_agent.perception.boxes import BoxConfig, generate_boxes
     from drone_agent.training.clips import ClipConfig, ClipDataset, collate_clips
 
+    defaults = argparse.ArgumentParser(add_help=False)
+    add_joint_arguments(defaults)
+    for name, value in vars(defaults.parse_args([])).items():  # options the caller's parser lacks
+        if not hasattr(args, name):
+            setattr(args, name, value)
     torch.set_num_threads(int(_opt(args, "threads", 2)))
     torch.manual_seed(args.seed)
     out = Path(args.out)
@@ -436,7 +454,7 @@ def train_joint(args) -> int:
         "init_sha8": init.get("meta", {}).get("init_sha8") if train_state else file_sha256(Path(args.init))[:8],
         "data": str(Path(args.data).resolve()), "clips": len(clips), "clip_len": clip_cfg.length, "window_wh": list(window),
         "batch": batch, "lr": args.lr, "activity_lr": args.activity_lr, "lambda_w": args.lambda_w,
-        "train_bn": bool(args.train_bn), "seed": args.seed, "threads": torch.get_num_threads(), "torch": str(torch.__version__),
+        "train_bn": bool(args.train_bn), "frozen_frac": float(getattr(args, "frozen_frac", 0.0) or 0.0), "seed": args.seed, "threads": torch.get_num_threads(), "torch": str(torch.__version__),
     }
     runtime = RuntimeConfig(tracker=TrackerConfig())
     t_start = time.time()
@@ -446,6 +464,12 @@ def train_joint(args) -> int:
 
     def wall() -> float:
         return prev_wall + time.time() - t_start
+
+    def in_frozen_phase() -> bool:
+        frac = float(getattr(args, "frozen_frac", 0.0) or 0.0)
+        if budget_s is not None:
+            return wall() < frac * (prev_wall + budget_s)
+        return len(history) < frac * total_steps
 
     def save(final: bool) -> None:
         m = {**meta, "steps": len(history), "epochs": round(len(history) / batches_per_epoch, 3), "wall_s": round(wall(), 1),
@@ -460,6 +484,7 @@ def train_joint(args) -> int:
             save_loss_curve(history, curve_png_path(out))
         log.info("saved %s at step %d%s", out, len(history), " (final)" if final else "")
 
+    model.poinet.to(memory_format=torch.channels_last)
     model.train()
     if not args.train_bn:
         _freeze_bn_stats(model.poinet)
@@ -475,7 +500,9 @@ def train_joint(args) -> int:
         )
         for k, (images, truth) in enumerate(loader, start=first_batch):
             rng = np.random.default_rng([args.seed, epoch, k])
-            loss, parts = joint_loss(model, images, truth, loss_cfg, det_loss_fn, box_fn, rng)
+            frozen = in_frozen_phase()
+            loss, parts = joint_loss(model, images, truth, loss_cfg, det_loss_fn, box_fn, rng, freeze_detector=frozen)
+            parts["frozen"] = int(frozen)
             position["batch"] = k + 1
             if not math.isfinite(parts["loss"]):
                 skipped += 1

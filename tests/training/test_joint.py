@@ -100,6 +100,12 @@ def test_action_gradient_reaches_the_detector():
     loss.backward()
     assert model.poinet.body[0].weight.grad.abs().sum() > 0
     assert model.poinet.seg.weight.grad is None or model.poinet.seg.weight.grad.abs().sum() == 0
+    model.zero_grad(set_to_none=True)
+    loss, parts = joint_loss(model, images, clips, JointLossConfig(), det_loss_double, lambda s, r: (np.zeros((0, 4)), np.zeros(0)),
+                             np.random.default_rng(1), freeze_detector=True)
+    loss.backward()
+    assert parts["det"] == 0.0 and all(p.grad is None for p in model.poinet.parameters())
+    assert model.activity.conf_head.weight.grad.abs().sum() > 0
 
 
 def test_match_targets_table():
@@ -240,8 +246,9 @@ def test_train_joint_command_writes_a_loadable_checkpoint_and_resumes(tmp_path):
     assert dets.primary_p is not None and dets.primary_p.shape[1] == 5
     ckpt = torch.load(out, weights_only=True)
     assert ckpt["model"] == "joint" and ckpt["meta"]["steps"] == 1 and ckpt["classes"]["secondary"][-1] == "none"
-    assert train_joint(_args(tmp_path, no_attention=True, epochs=3, resume=True)) == 0
-    assert len(torch.load(out, weights_only=True)["train"]["history"]) == 3
+    assert train_joint(_args(tmp_path, no_attention=True, epochs=3, resume=True, frozen_frac=0.5)) == 0
+    history = torch.load(out, weights_only=True)["train"]["history"]
+    assert [h["frozen"] for h in history] == [0, 1, 0]  # frozen while step < 0.5 x 3 planned; step 1 ran before, unfrozen
 
 
 def test_train_joint_needs_init(tmp_path):
