@@ -15,15 +15,20 @@ Given S (probabilities) and R (r0, r1) at the map stride, in map cells:
    ``max_box_cells``) is a candidate box [p1x, p1y, p2x + 1, p2y + 1] (cell edges). The pair
    count is bounded by max_candidates ** 2.
 5. The delta test: at least ``delta`` (0.9) of the cells of the box are segmented, by an
-   integral image (cv2.integral), O(1) per pair. Score = mean S inside (integral image too).
-6. Sub-cell refinement along the diagonal: r0 at p1 says how far the cell centre lies from the
+   integral image (cv2.integral), O(1) per pair. Score = mean S inside (integral image too)
+   times exp(-rms^2 / 2 reg_sigma^2), rms = how far R inside the box is from the r0, r1 the
+   paper's equations give for that box (integral images again, O(1) per box). This separates
+   a person from the union with a touching neighbour, which the delta test cannot.
+6. (after step 7, on the kept boxes) Sub-cell refinement along the diagonal: r0 at p1 says how far the cell centre lies from the
    true corner along the box diagonal (e1 = 1 - r0 = (p1 - c0) . u / alpha); each corner is moved
    along u to agree, by at most half a cell. On ground-truth maps of cell-aligned boxes this is
    a no-op; it recovers the sub-cell extent of tiny people along their diagonal.
 7. Dedup: first a box that contains (IoA >= ``contain_ioa``) two distinct smaller boxes
    (mutual IoU < 0.5) covering at least ``contain_cover`` of it is dropped: it is the union of
    touching people (p1 of one paired with p2 of the other), which passes the delta test. Then
-   among boxes overlapping with IoU > ``dedup_iou`` the best scored stays.
+   among boxes overlapping with IoU > ``dedup_iou`` the best scored stays. Known limit: where
+   two people overlap, p1 of the one in front paired with p2 of the one behind can give an
+   extra box over the overlap; the R misfit lowers its score but does not remove it.
 """
 
 from __future__ import annotations
@@ -47,6 +52,7 @@ class BoxConfig:
     contain_ioa: float = 0.9
     contain_cover: float = 0.7
     min_score: float = 0.0
+    reg_sigma: float = 0.15  # score *= exp(-rms^2 / 2 sigma^2), rms = R's misfit to the box (0: off)
     max_boxes: int = 200  # boxes entering the dedup (by score)
 
     def to_dict(self) -> dict:
@@ -89,6 +95,29 @@ def _candidates(peaks: np.ndarray, values: np.ndarray, limit: int) -> tuple[np.n
     return xs, ys
 
 
+def _plane_rms(reg: np.ndarray, kept: np.ndarray, bx0, by0, bx1, by1) -> np.ndarray:
+    """RMS difference, over the cells of each box, between the measured (r0, r1) and the values
+    the paper's equations give for that box, in O(1) per box from integral images: r1 of a box
+    is the plane a . p + c with a = (w, h) / alpha^2, c = -(x0 w + y0 h) / alpha^2, r0 = 1 - r1."""
+    h, w = kept.shape
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64) + 0.5
+    r0, r1 = reg[0] * kept, reg[1] * kept
+    maps = {"r0": r0, "r1": r1, "r0r0": r0 * r0, "r1r1": r1 * r1, "r0x": r0 * xs, "r0y": r0 * ys,
+            "r1x": r1 * xs, "r1y": r1 * ys, "x": xs, "y": ys, "xx": xs * xs, "yy": ys * ys, "xy": xs * ys}
+    S = {k: _box_sum(cv2.integral(np.ascontiguousarray(v, np.float64), sdepth=cv2.CV_64F), bx0, by0, bx1, by1)
+         for k, v in maps.items()}
+    n = ((bx1 - bx0) * (by1 - by0)).astype(np.float64)
+    bw, bh = (bx1 - bx0).astype(np.float64), (by1 - by0).astype(np.float64)
+    a2 = bw * bw + bh * bh
+    ax, ay, c = bw / a2, bh / a2, -(bx0 * bw + by0 * bh) / a2
+    q = (ax * ax * S["xx"] + ay * ay * S["yy"] + c * c * n + 2 * ax * ay * S["xy"]
+         + 2 * ax * c * S["x"] + 2 * ay * c * S["y"])  # sum of e^2
+    sse1 = S["r1r1"] - 2 * (ax * S["r1x"] + ay * S["r1y"] + c * S["r1"]) + q
+    sse0 = (S["r0r0"] - 2 * S["r0"] + n
+            + 2 * (ax * (S["r0x"] - S["x"]) + ay * (S["r0y"] - S["y"]) + c * (S["r0"] - n)) + q)
+    return np.sqrt(np.clip((sse0 + sse1) / (2 * n), 0, None))
+
+
 def _refine(boxes: np.ndarray, e1: np.ndarray, e2: np.ndarray, iterations: int = 2) -> np.ndarray:
     """Move each corner along the diagonal so the cell-centre offsets agree with e1 and e2."""
     q0, q1 = boxes[:, :2].copy(), boxes[:, 2:].copy()
@@ -113,6 +142,8 @@ def generate_boxes(seg_prob: np.ndarray, reg: np.ndarray, cfg: BoxConfig = BoxCo
     if seg.ndim != 2 or reg.shape != (2,) + seg.shape:
         raise ValueError(f"expected seg (h, w) and reg (2, h, w), got {seg.shape} and {reg.shape}")
     empty = (np.zeros((0, 4), np.float32), np.zeros((0,), np.float32))
+    if seg.size == 0:
+        return empty
     mask = (seg >= cfg.seg_threshold).astype(np.uint8)
     n_labels, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     if n_labels <= 1:
@@ -150,19 +181,24 @@ def generate_boxes(seg_prob: np.ndarray, reg: np.ndarray, cfg: BoxConfig = BoxCo
     bx0, by0, bx1, by1, cells = bx0[good], by0[good], bx1[good], by1[good], cells[good]
     i1, i2 = i1[good], i2[good]
     scores = _box_sum(cv2.integral(seg_kept, sdepth=cv2.CV_64F), bx0, by0, bx1, by1) / cells
+    if cfg.reg_sigma > 0:
+        rms = _plane_rms(reg, kept, bx0, by0, bx1, by1)
+        scores = scores * np.exp(-0.5 * (rms / cfg.reg_sigma) ** 2)
     boxes = np.stack([bx0, by0, bx1, by1], axis=1).astype(np.float64)
-    if cfg.refine:
-        e1 = 1.0 - reg[0][y1s[i1], x1s[i1]].astype(np.float64)
-        e2 = 1.0 - reg[1][y2s[i2], x2s[i2]].astype(np.float64)
-        boxes = _refine(boxes, e1, e2)
+    e1 = 1.0 - reg[0][y1s[i1], x1s[i1]].astype(np.float64)
+    e2 = 1.0 - reg[1][y2s[i2], x2s[i2]].astype(np.float64)
     keep = scores >= cfg.min_score
-    boxes, scores = _dedup(boxes[keep], scores[keep], cfg)
+    kept_idx = _dedup(boxes[keep], scores[keep], cfg)  # on the exact cell boxes, then refine
+    boxes, scores = boxes[keep][kept_idx], scores[keep][kept_idx]
+    if cfg.refine and len(boxes):
+        boxes = _refine(boxes, e1[keep][kept_idx], e2[keep][kept_idx])
     return boxes.astype(np.float32), scores.astype(np.float32)
 
 
-def _dedup(boxes: np.ndarray, scores: np.ndarray, cfg: BoxConfig) -> tuple[np.ndarray, np.ndarray]:
+def _dedup(boxes: np.ndarray, scores: np.ndarray, cfg: BoxConfig) -> np.ndarray:
+    """Indices of the boxes kept, best score first."""
     if len(boxes) == 0:
-        return boxes, scores
+        return np.zeros((0,), np.int64)
     order = np.argsort(-scores, kind="stable")[: cfg.max_boxes]
     boxes, scores = boxes[order], scores[order]
     iou, ioa = _iou_matrix(boxes, boxes)  # ioa[i, j] = |i & j| / |j|
@@ -176,14 +212,14 @@ def _dedup(boxes: np.ndarray, scores: np.ndarray, cfg: BoxConfig) -> tuple[np.nd
     for u in np.nonzero(inside.sum(axis=1) >= 2)[0]:  # few: only boxes holding two others
         js = np.nonzero(inside[u])[0]
         covered[u] = pair_area[np.ix_(js, js)].max() >= cfg.contain_cover * area[u]
-    boxes, scores, iou = boxes[~covered], scores[~covered], iou[np.ix_(~covered, ~covered)]
+    order, boxes, iou = order[~covered], boxes[~covered], iou[np.ix_(~covered, ~covered)]
     # 2. duplicates: a better-scored kept box overlaps it with IoU > dedup_iou
     dup_of_better = np.triu(iou > cfg.dedup_iou, k=1)
     kept = np.ones(len(boxes), bool)
     for i in range(len(boxes)):
         if kept[i]:
             kept[dup_of_better[i]] = False
-    return boxes[kept], scores[kept]
+    return order[kept]
 
 
 def map_boxes_to_frame(

@@ -350,7 +350,8 @@ def train_detector(args) -> int:
             optimizer.step()
             step += 1
             for k, v in losses.items():
-                ema[k] = float(v) if k not in ema else 0.9 * ema[k] + 0.1 * float(v)
+                v = float(v.detach())
+                ema[k] = v if k not in ema else 0.9 * ema[k] + 0.1 * v
             bar.update(1)
             if step % args.log_every == 0:
                 curve.append({"step": step, "epoch": round(step / steps_per_epoch, 3), "lr": lr,

@@ -1,0 +1,122 @@
+"""Detector training: a tiny overfit, the train command's checkpoints, resume and curve."""
+
+import numpy as np
+import pytest
+import torch
+
+from common.errors import ConfigError, WeightsError
+from drone_agent.cli import main as cli_main
+from drone_agent.perception.pipeline import Perception, read_checkpoint
+from drone_agent.perception.poinet import POINet, POINetConfig
+from drone_agent.training.losses import poinet_loss
+from drone_agent.training.targets import encode_targets
+from drone_agent.training.train import curve_png_path, lr_at, strip_training_state
+
+torch.set_num_threads(1)
+
+
+def blob_frame(rng: np.random.Generator, wh=(96, 64), n=3):
+    """A bright noisy frame with n dark person-like blobs and their boxes."""
+    w, h = wh
+    img = np.clip(rng.normal(170, 12, (h, w, 3)), 0, 255).astype(np.uint8)
+    boxes = []
+    for _ in range(n):
+        bw, bh = int(rng.integers(5, 9)), int(rng.integers(12, 20))
+        x0, y0 = int(rng.integers(0, w - bw)), int(rng.integers(0, h - bh))
+        img[y0:y0 + bh, x0:x0 + bw] = (40, 30, 60)
+        boxes.append([x0, y0, x0 + bw, y0 + bh])
+    return img, np.array(boxes, np.float32)
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    """A data set in the Okutama-Action layout: one train video, one test video."""
+    import cv2
+
+    from drone_agent.data.okutama import make_label, write_label_file
+
+    root = tmp_path_factory.mktemp("tiny")
+    rng = np.random.default_rng(0)
+    for video, frames in (("1.1.1", 4), ("1.1.8", 1)):  # 1.1.8 is in the official test split
+        labels = []
+        for f in range(frames):
+            img, boxes = blob_frame(rng)
+            (root / "Frames" / video).mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(root / "Frames" / video / f"{f}.jpg"), img)
+            labels += [make_label(t, tuple(b), f, ("Standing",)) for t, b in enumerate(boxes)]
+        write_label_file(root / "Labels" / "MultiActionLabels" / "96x64" / f"{video}.txt", labels)
+    return root
+
+
+def test_tiny_overfit_reduces_the_loss():
+    torch.manual_seed(0)
+    rng = np.random.default_rng(1)
+    net = POINet(POINetConfig(width=0.5, lateral_channels=8, head_channels=8)).train()
+    imgs, segs, regs = [], [], []
+    for _ in range(2):
+        img, boxes = blob_frame(rng, (64, 64))
+        seg, reg = encode_targets(boxes, (16, 16), 4)
+        imgs.append(torch.from_numpy(img[:, :, ::-1].copy()).permute(2, 0, 1).float() / 255)
+        segs.append(torch.from_numpy(seg)[None])
+        regs.append(torch.from_numpy(reg))
+    x, seg, reg = torch.stack(imgs), torch.stack(segs), torch.stack(regs)
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(25):
+        loss = poinet_loss(net(x), seg, reg)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert losses[-1] < 0.7 * losses[0], losses
+
+
+@pytest.mark.parametrize(
+    "step, progress, expected",
+    [(0, 0.0, 1e-4), (50, 0.0, 5.5e-4), (100, 0.0, 1e-3), (100, 1.0, 5e-5), (100, 0.5, 5.25e-4)],
+)
+def test_lr_schedule(step, progress, expected):
+    assert lr_at(progress, step, 1e-3, 100, 0.05) == pytest.approx(expected)
+
+
+def _train(data, out, *extra):
+    return cli_main(["train", "--data", str(data), "--out", str(out), "--batch", "2", "--size", "64",
+                     "--workers", "0", "--threads", "1", "--log-every", "1", "--no-progress", *extra])
+
+
+def test_train_checkpoint_resume_and_curve(tiny_data, tmp_path):
+    out = tmp_path / "w.pt"
+    assert _train(tiny_data, out, "--max-steps", "2", "--lr", "1e-3") == 0
+    ckpt, _ = read_checkpoint(out)
+    assert ckpt["model"] == "poinet" and ckpt["config"]["width"] == 0.5 and ckpt["config"]["stride"] == 4
+    assert ckpt["classes"]["primary"][0] == "Standing" and ckpt["classes"]["secondary"][-1] == "none"
+    meta = ckpt["meta"]
+    assert meta["steps"] == 2 and meta["data"]["frames"] == 4 and meta["data"]["videos"] == 1
+    assert meta["command"].startswith("drone-agent") and meta["wall_s"] > 0
+    assert ckpt["train"]["step"] == 2 and curve_png_path(out).is_file()
+    assert _train(tiny_data, out, "--max-steps", "4", "--resume", "--lr", "1e-3") == 0
+    resumed, _ = read_checkpoint(out)
+    steps = [c["step"] for c in resumed["train"]["curve"]]
+    assert resumed["meta"]["steps"] == 4 and steps == sorted(steps) and steps[0] == 1 and steps[-1] == 4
+    assert resumed["train"]["optimizer"]["state"]  # Adam moments carried over
+    shipped = tmp_path / "ship.pt"
+    strip_training_state(out, shipped)
+    assert "train" not in read_checkpoint(shipped)[0] and shipped.stat().st_size < out.stat().st_size
+    det = Perception.load(shipped, threads=1)(np.zeros((64, 96, 3), np.uint8))
+    assert det.xyxy.shape[1] == 4
+
+
+def test_dense_baseline_trains_and_runs(tiny_data, tmp_path):
+    out = tmp_path / "b.pt"
+    assert _train(tiny_data, out, "--max-steps", "2", "--model", "dense-baseline") == 0
+    p = Perception.load(out, threads=1)
+    assert p.model_id.startswith("dense-baseline-w0.5-")
+    det = p(np.full((64, 96, 3), 128, np.uint8))
+    assert det.xyxy.shape == (len(det), 4)
+
+
+def test_bad_arguments(tiny_data, tmp_path):
+    with pytest.raises(ConfigError, match="multiple of 32"):
+        _train(tiny_data, tmp_path / "x.pt", "--size", "50")
+    with pytest.raises(WeightsError, match="resume"):
+        _train(tiny_data, tmp_path / "none.pt", "--resume")
