@@ -70,6 +70,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--save-every-min", type=float, default=5.0)
     p.add_argument("--log-every", type=int, default=25, help="steps between curve points / log lines")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    try:  # the joint stage's own options (its module adds only those not defined above)
+        from drone_agent.training.joint import add_joint_arguments
+    except ModuleNotFoundError as exc:
+        if exc.name != "drone_agent.training.joint":
+            raise
+    else:
+        add_joint_arguments(p)
 
 
 # --------------------------------------------------------------------------- the two models
