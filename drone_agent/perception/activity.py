@@ -115,7 +115,7 @@ class ActivityNet(nn.Module):
 class RuntimeConfig:
     tracker: TrackerConfig = TrackerConfig()
     nms_iou: float = 0.5        # confidence NMS after the heads
-    min_conf: float = 0.05      # boxes below this confidence are dropped
+    min_conf: float = 0.01      # boxes below this confidence are dropped
     max_boxes: int = 64         # candidate boxes fed to the tracker per frame (by detector score)
 
 
@@ -143,9 +143,21 @@ class ActivityRuntime:
         self.tracker.reset()
         self.states.clear()
 
-    @torch.inference_mode()
     def __call__(self, features: Tensor, xyxy: np.ndarray, det_scores: np.ndarray) -> FrameActions:
-        """features (1, C, h, w) of this frame; candidate boxes (N, 4) in input pixels with scores (N,)."""
+        """features (1, C, h, w) of this frame; candidate boxes (N, 4) in input pixels with scores (N,).
+
+        Runs on one torch thread: its ops are tiny, and splitting them over a thread pool made
+        them 20-40x slower on a busy 2-core CPU (measured: 64 boxes 272 ms on 2 threads, 7.6 ms on 1).
+        """
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            with torch.inference_mode():
+                return self._step(features, xyxy, det_scores)
+        finally:
+            torch.set_num_threads(threads)
+
+    def _step(self, features: Tensor, xyxy: np.ndarray, det_scores: np.ndarray) -> FrameActions:
         boxes = np.asarray(xyxy, dtype=np.float32).reshape(-1, 4)
         scores = np.asarray(det_scores, dtype=np.float32).reshape(-1)
         if len(boxes) != len(scores):
