@@ -70,14 +70,20 @@ def test_runtime_tracks_states_and_nms():
     assert len(rt.states) == 0
 
 
-def test_runtime_caps_candidates_and_checks_lengths():
+def test_runtime_caps_candidates_checks_lengths_and_restores_threads():
     rt = _runtime(max_boxes=2)
     feats = torch.randn(1, 4, 32, 32)
     boxes = np.array([[0, 0, 10, 10], [40, 40, 50, 50], [80, 80, 90, 90]], dtype=np.float32)
-    rt(feats, boxes, np.array([0.1, 0.9, 0.8]))
-    assert len(rt.states) == 2
-    with pytest.raises(ConfigError):
-        rt(feats, boxes, np.zeros(2))
+    torch.set_num_threads(2)
+    try:
+        rt(feats, boxes, np.array([0.1, 0.9, 0.8]))
+        assert torch.get_num_threads() == 2
+        assert len(rt.states) == 2
+        with pytest.raises(ConfigError):
+            rt(feats, boxes, np.zeros(2))
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(1)
 
 
 # --------------------------------------------------------------------------- the joint pipeline
