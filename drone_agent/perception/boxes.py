@@ -19,10 +19,14 @@ Given S (probabilities) and R (r0, r1) at the map stride, in map cells:
    times exp(-rms^2 / 2 reg_sigma^2), rms = how far R inside the box is from the r0, r1 the
    paper's equations give for that box (integral images again, O(1) per box). This separates
    a person from the union with a touching neighbour, which the delta test cannot.
-6. (after step 7, on the kept boxes) Sub-cell refinement along the diagonal: r0 at p1 says how far the cell centre lies from the
-   true corner along the box diagonal (e1 = 1 - r0 = (p1 - c0) . u / alpha); each corner is moved
-   along u to agree, by at most half a cell. On ground-truth maps of cell-aligned boxes this is
-   a no-op; it recovers the sub-cell extent of tiny people along their diagonal.
+6. (after step 7, on the kept boxes) Sub-cell refinement. "plane": inside a box
+   r1 = 1 - r0 is a plane a . p + c with a = (w, h) / alpha^2, so a least-squares fit over the
+   box's cells (those that fit the cell box's plane) gives its size and offset along a exactly,
+   leaving only the offset across a to the cells; cells of an overlapping person can bias it.
+   "diagonal" (default): r0 at p1 says how far the cell
+   centre lies from the true corner along the diagonal (e1 = 1 - r0 = (p1 - c0) . u / alpha);
+   each corner moves along u to agree, by at most half a cell. Both are no-ops on ground-truth
+   maps of cell-aligned boxes.
 7. Dedup: first a box that contains (IoA >= ``contain_ioa``) two distinct smaller boxes
    (mutual IoU < 0.5) covering at least ``contain_cover`` of it is dropped: it is the union of
    touching people (p1 of one paired with p2 of the other), which passes the delta test. Then
@@ -47,7 +51,8 @@ class BoxConfig:
     delta: float = 0.9  # minimum segmented fraction of a candidate box
     max_candidates: int = 400  # per corner kind; bounds the pairs at max_candidates ** 2
     max_box_cells: int = 128  # longest side of a box in cells
-    refine: bool = True
+    refine: str | bool = "diagonal"  # sub-cell refinement: "diagonal", "plane" or "none" (True = "diagonal")
+    plane_ridge: float = 0.02  # pulls the plane fit's gradient towards the cell box's (cells^2)
     dedup_iou: float = 0.6
     contain_ioa: float = 0.9
     contain_cover: float = 0.7
@@ -116,6 +121,59 @@ def _plane_rms(reg: np.ndarray, kept: np.ndarray, bx0, by0, bx1, by1) -> np.ndar
     sse0 = (S["r0r0"] - 2 * S["r0"] + n
             + 2 * (ax * (S["r0x"] - S["x"]) + ay * (S["r0y"] - S["y"]) + c * (S["r0"] - n)) + q)
     return np.sqrt(np.clip((sse0 + sse1) / (2 * n), 0, None))
+
+
+def _plane_refine(boxes: np.ndarray, reg: np.ndarray, kept: np.ndarray, ridge: float,
+                  inlier_tol: float = 0.2) -> np.ndarray:
+    """Sub-cell boxes from a least-squares fit of the paper's plane to R inside each cell box.
+
+    Inside a box r1(p) = 1 - r0(p) = a . p + c with a = (w, h) / alpha^2: the fitted gradient a
+    gives the size (w, h) = a / |a|^2 and c the position along a (r1 = 0.5 at the centre); across
+    a the cell box's centre is kept. Only segmented cells within ``inlier_tol`` of the cell box's
+    own plane take part, then those within half that of the fitted plane (cells of an
+    overlapping person drop out); a ridge term pulls a towards
+    the cell box's gradient where the cells do not determine it (one row or column). Boxes with
+    fewer than 3 such cells stay as they are; sizes stay within [0.5, 2] x the cell box, the
+    centre within one cell. A loop over the boxes (tens per frame, each tens of cells).
+    """
+    out = boxes.copy()
+    t_map = (reg[1] + 1.0 - reg[0]) / 2.0  # both channels estimate the same plane
+    for i, (x0, y0, x1, y1) in enumerate(boxes.astype(np.int64)):
+        bw, bh = float(x1 - x0), float(y1 - y0)
+        a2 = bw * bw + bh * bh
+        a0 = np.array([bw / a2, bh / a2])
+        c0 = -(x0 * a0[0] + y0 * a0[1])
+        ys, xs = np.nonzero(kept[y0:y1, x0:x1])
+        px, py = xs + x0 + 0.5, ys + y0 + 0.5
+        t = t_map[ys + y0, xs + x0]
+        plane = (a0[0], a0[1], c0)
+        fitted = None
+        for tol in (inlier_tol, inlier_tol / 2):  # against the cell box's plane, then the fitted one
+            inl = np.abs(t - (plane[0] * px + plane[1] * py + plane[2])) < tol
+            if inl.sum() < 3:
+                break
+            qx, qy, qt = px[inl], py[inl], t[inl]
+            n = float(len(qt))
+            A = np.array([[qx @ qx + ridge * n, qx @ qy, qx.sum()],
+                          [qx @ qy, qy @ qy + ridge * n, qy.sum()],
+                          [qx.sum(), qy.sum(), n]])
+            rhs = np.array([qx @ qt + ridge * n * a0[0], qy @ qt + ridge * n * a0[1], qt.sum()])
+            try:
+                plane = fitted = tuple(np.linalg.solve(A, rhs))
+            except np.linalg.LinAlgError:
+                break
+        if fitted is None:
+            continue
+        ax, ay, c = fitted
+        if ax <= 1e-4 or ay <= 1e-4:
+            continue
+        norm2 = ax * ax + ay * ay
+        size = np.clip(np.array([ax, ay]) / norm2, 0.5 * np.array([bw, bh]), 2.0 * np.array([bw, bh]))
+        centre = np.array([(x0 + x1) / 2.0, (y0 + y1) / 2.0])
+        shift = (0.5 - c - centre @ np.array([ax, ay])) / norm2
+        centre = centre + np.clip(shift * np.array([ax, ay]), -1.0, 1.0)
+        out[i] = np.concatenate([centre - size / 2, centre + size / 2])
+    return out
 
 
 def _refine(boxes: np.ndarray, e1: np.ndarray, e2: np.ndarray, iterations: int = 2) -> np.ndarray:
@@ -190,7 +248,12 @@ def generate_boxes(seg_prob: np.ndarray, reg: np.ndarray, cfg: BoxConfig = BoxCo
     keep = scores >= cfg.min_score
     kept_idx = _dedup(boxes[keep], scores[keep], cfg)  # on the exact cell boxes, then refine
     boxes, scores = boxes[keep][kept_idx], scores[keep][kept_idx]
-    if cfg.refine and len(boxes):
+    mode = {True: "diagonal", False: "none"}.get(cfg.refine, cfg.refine)
+    if mode not in ("plane", "diagonal", "none"):
+        raise ValueError(f"expected refine 'plane', 'diagonal' or 'none', got {cfg.refine!r}")
+    if mode == "plane" and len(boxes):
+        boxes = _plane_refine(boxes, reg, kept, cfg.plane_ridge)
+    elif mode == "diagonal" and len(boxes):
         boxes = _refine(boxes, e1[keep][kept_idx], e2[keep][kept_idx])
     return boxes.astype(np.float32), scores.astype(np.float32)
 

@@ -94,21 +94,28 @@ def test_hand_layouts_come_back_exactly(boxes):
     assert len(found) <= len(b) + 1
 
 
-def test_sub_cell_boxes_keep_most_of_their_overlap():
-    """Boxes at arbitrary sub-cell positions: the cells quantise them; the diagonal
-    refinement keeps the IoU high for people of 4 or more cells."""
+@pytest.mark.parametrize("refine, mean_iou", [("none", 0.75), ("diagonal", 0.8), ("plane", 0.83)])
+def test_sub_cell_boxes_keep_most_of_their_overlap(refine, mean_iou):
+    """Isolated boxes at arbitrary sub-cell positions: the cells quantise them; the refinements
+    recover part of the sub-cell extent (measured means: 0.78 none, 0.83 diagonal, 0.85 plane)."""
     rng = np.random.default_rng(7)
     ious = []
     for _ in range(300):
-        bh = rng.uniform(4, 12)
+        bh = rng.uniform(1.5, 12)
         bw = max(1.0, bh * rng.uniform(0.35, 0.8))
         x0, y0 = rng.uniform(1, W - bw - 1), rng.uniform(1, H - bh - 1)
         b = np.array([[x0, y0, x0 + bw, y0 + bh]])
         seg, reg = encode_targets(b * 4, (H, W), 4)
-        found, _ = generate_boxes(seg, reg)
+        found, _ = generate_boxes(seg, reg, BoxConfig(refine=refine))
         ious.append(iou(b, found.astype(float)).max() if len(found) else 0.0)
     ious = np.array(ious)
-    assert ious.min() >= 0.5 and ious.mean() >= 0.8
+    assert (ious >= 0.5).mean() >= 0.9 and ious.mean() >= mean_iou
+
+
+def test_bad_refine_mode():
+    seg, reg = encode_targets(np.array([[8, 8, 24, 40]]), (H, W), 4)
+    with pytest.raises(ValueError, match="refine"):
+        generate_boxes(seg, reg, BoxConfig(refine="cubic"))
 
 
 def test_empty_and_below_threshold_maps():
