@@ -37,7 +37,7 @@ Given S (probabilities) and R (r0, r1) at the map stride, in map cells:
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 
 import cv2
 import numpy as np
@@ -62,6 +62,12 @@ class BoxConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "BoxConfig":
+        """From a checkpoint's "box" entry; keys this version does not know are ignored."""
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in (d or {}).items() if k in names})
 
 
 _KERNEL_UP_LEFT = np.array([[0, 1], [1, 1]], np.uint8)  # anchor (1, 1): {p, left, up}

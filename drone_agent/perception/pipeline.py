@@ -158,7 +158,7 @@ class Perception:
         load_state(model, ckpt["state_dict"], str(path))
         width = ckpt["config"].get("width", "?")
         model_id = f"{kind}-w{width}-{file_sha256(path)[:8]}"
-        box_cfg = BoxConfig(**ckpt["config"].get("box", {}))
+        box_cfg = BoxConfig.from_dict(ckpt["config"].get("box"))
         input_wh = tuple(ckpt["config"].get("input_wh", DEFAULT_INPUT_WH))
         return cls(model, kind, model_id, box_cfg, input_wh, threads)
 

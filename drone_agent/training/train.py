@@ -231,7 +231,7 @@ def quick_validation(model: nn.Module, task: Task, val_data: str, frames: int) -
     frames = max(frames, -(-(WARMUP_FRAMES + MIN_TIMED_FRAMES) // max(len(ds.videos), 1)))
     net = copy.deepcopy(model).eval()
     threads = torch.get_num_threads()
-    perception = Perception(net, task.kind, f"{task.kind}-training", BoxConfig(**task.config["box"]),
+    perception = Perception(net, task.kind, f"{task.kind}-training", BoxConfig.from_dict(task.config.get("box")),
                             tuple(task.config["input_wh"]), threads=threads)
     res = evaluate_model(ds, perception, split="test", max_frames=frames, progress=False)
     torch.set_num_threads(threads)
