@@ -75,7 +75,7 @@ class JointPerception(Perception):
         load_state(poinet, parts["poinet"], f"{path} (poinet)")
         load_state(activity, parts["activity"], f"{path} (activity)")
         model_id = f"joint-w{cfg.get('width', '?')}-{file_sha256(path)[:8]}"
-        return cls(poinet, activity, model_id, BoxConfig(**cfg.get("box", {})), tuple(cfg.get("input_wh", DEFAULT_INPUT_WH)),
+        return cls(poinet, activity, model_id, BoxConfig.from_dict(cfg.get("box")), tuple(cfg.get("input_wh", DEFAULT_INPUT_WH)),
                    threads, runtime_config_from_dict(cfg.get("runtime")))
 
     def reset(self) -> None:

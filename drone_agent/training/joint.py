@@ -431,7 +431,7 @@ def train_joint(args) -> int:
     max_steps = getattr(args, "max_steps", None)
     budget_s = None if getattr(args, "time_budget_min", None) is None else 60.0 * args.time_budget_min
     loss_cfg = JointLossConfig(lambda_w=args.lambda_w)
-    box_cfg = BoxConfig(**detector_config.get("box", {}))
+    box_cfg = BoxConfig.from_dict(detector_config.get("box"))
     box_fn = lambda s, r: generate_boxes(s, r, box_cfg)  # noqa: E731
     det_loss_fn = poinet_det_loss(model.poinet.config.stride)
     opt = make_optimizer(model, args.lr, args.activity_lr)
