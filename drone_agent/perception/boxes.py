@@ -57,6 +57,7 @@ class BoxConfig:
     contain_ioa: float = 0.9
     contain_cover: float = 0.7
     min_score: float = 0.0
+    soft_mask: bool = True  # R' = S * R (the paper); False: R' = R on the cells with S >= seg_threshold
     reg_sigma: float = 0.15  # score *= exp(-rms^2 / 2 sigma^2), rms = R's misfit to the box (0: off)
     max_boxes: int = 200  # boxes entering the dedup (by score)
 
@@ -217,7 +218,7 @@ def generate_boxes(seg_prob: np.ndarray, reg: np.ndarray, cfg: BoxConfig = BoxCo
     labels = np.where(small[labels], 0, labels)
     kept = (labels > 0).astype(np.float32)
     seg_kept = seg * kept
-    r_prime = reg * seg_kept[None]
+    r_prime = reg * (seg_kept if cfg.soft_mask else kept)[None]
     r0, r1 = np.ascontiguousarray(r_prime[0]), np.ascontiguousarray(r_prime[1])
     tl = (r0 >= _half_window_max(r0, up_left=True)) & (r0 >= cfg.peak_min) & (kept > 0)
     br = (r1 >= _half_window_max(r1, up_left=False)) & (r1 >= cfg.peak_min) & (kept > 0)
