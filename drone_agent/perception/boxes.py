@@ -57,6 +57,7 @@ class BoxConfig:
     contain_ioa: float = 0.9
     contain_cover: float = 0.7
     min_score: float = 0.0
+    component_boxes: bool = False  # also propose each segmented component's bounding box
     soft_mask: bool = True  # R' = S * R (the paper); False: R' = R on the cells with S >= seg_threshold
     reg_sigma: float = 0.15  # score *= exp(-rms^2 / 2 sigma^2), rms = R's misfit to the box (0: off)
     max_boxes: int = 200  # boxes entering the dedup (by score)
@@ -224,8 +225,6 @@ def generate_boxes(seg_prob: np.ndarray, reg: np.ndarray, cfg: BoxConfig = BoxCo
     br = (r1 >= _half_window_max(r1, up_left=False)) & (r1 >= cfg.peak_min) & (kept > 0)
     x1s, y1s = _candidates(tl, r0, cfg.max_candidates)
     x2s, y2s = _candidates(br, r1, cfg.max_candidates)
-    if len(x1s) == 0 or len(x2s) == 0:
-        return empty
     # all pairs, vectorised over (N1, N2)
     ok = (
         (labels[y1s, x1s][:, None] == labels[y2s, x2s][None, :])
@@ -235,23 +234,31 @@ def generate_boxes(seg_prob: np.ndarray, reg: np.ndarray, cfg: BoxConfig = BoxCo
         & (y2s[None, :] - y1s[:, None] < cfg.max_box_cells)
     )
     i1, i2 = np.nonzero(ok)
-    if len(i1) == 0:
-        return empty
     bx0, by0, bx1, by1 = x1s[i1], y1s[i1], x2s[i2] + 1, y2s[i2] + 1
+    e1 = 1.0 - reg[0][y1s[i1], x1s[i1]].astype(np.float64)
+    e2 = 1.0 - reg[1][y2s[i2], x2s[i2]].astype(np.float64)
+    if cfg.component_boxes:  # each kept component's bounding box is a candidate too
+        comp = stats[1:][~small[1:]]
+        cx0, cy0 = comp[:, cv2.CC_STAT_LEFT], comp[:, cv2.CC_STAT_TOP]
+        cx1, cy1 = cx0 + comp[:, cv2.CC_STAT_WIDTH], cy0 + comp[:, cv2.CC_STAT_HEIGHT]
+        cw, ch = (cx1 - cx0).astype(np.float64), (cy1 - cy0).astype(np.float64)
+        e_flat = 0.5 * (cw + ch) / (cw * cw + ch * ch)  # the cell-aligned value: no refinement shift
+        bx0, by0, bx1, by1 = (np.concatenate([a, b]) for a, b in ((bx0, cx0), (by0, cy0), (bx1, cx1), (by1, cy1)))
+        e1, e2 = np.concatenate([e1, e_flat]), np.concatenate([e2, e_flat])
+    if len(bx0) == 0:
+        return empty
     cells = ((bx1 - bx0) * (by1 - by0)).astype(np.float64)
     seg_frac = _box_sum(cv2.integral(mask * (labels > 0).astype(np.uint8)), bx0, by0, bx1, by1) / cells
     good = seg_frac >= cfg.delta
     if not np.any(good):
         return empty
     bx0, by0, bx1, by1, cells = bx0[good], by0[good], bx1[good], by1[good], cells[good]
-    i1, i2 = i1[good], i2[good]
+    e1, e2 = e1[good], e2[good]
     scores = _box_sum(cv2.integral(seg_kept, sdepth=cv2.CV_64F), bx0, by0, bx1, by1) / cells
     if cfg.reg_sigma > 0:
         rms = _plane_rms(reg, kept, bx0, by0, bx1, by1)
         scores = scores * np.exp(-0.5 * (rms / cfg.reg_sigma) ** 2)
     boxes = np.stack([bx0, by0, bx1, by1], axis=1).astype(np.float64)
-    e1 = 1.0 - reg[0][y1s[i1], x1s[i1]].astype(np.float64)
-    e2 = 1.0 - reg[1][y2s[i2], x2s[i2]].astype(np.float64)
     keep = scores >= cfg.min_score
     kept_idx = _dedup(boxes[keep], scores[keep], cfg)  # on the exact cell boxes, then refine
     boxes, scores = boxes[keep][kept_idx], scores[keep][kept_idx]
