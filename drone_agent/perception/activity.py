@@ -26,6 +26,9 @@ from drone_agent.perception.nms import nms
 from drone_agent.perception.tracking import Tracker, TrackerConfig
 
 MOTION_DIMS = 4  # dx / s, dy / s, log(w / h), log(s / s_prev) with s = max(w, h) of the previous box
+# Per-frame displacements are ~0.1 s; scaled to order 1 like the other inputs (Adam's steps are
+# per weight, so an input's scale sets how fast its weights move).
+MOTION_SCALE = (10.0, 10.0, 1.0, 10.0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -65,13 +68,15 @@ class ActivityConfig:
 
 
 def motion_features(xyxy: Tensor, prev_xyxy: Tensor) -> Tensor:
-    """(N, MOTION_DIMS) box motion relative to the previous box's size (zeros for a new track)."""
+    """(N, MOTION_DIMS) box motion relative to the previous box's size (zeros for a new track),
+    times MOTION_SCALE."""
     s_prev = torch.maximum(prev_xyxy[:, 2] - prev_xyxy[:, 0], prev_xyxy[:, 3] - prev_xyxy[:, 1]).clamp(min=1.0)
     w = (xyxy[:, 2] - xyxy[:, 0]).clamp(min=1.0)
     h = (xyxy[:, 3] - xyxy[:, 1]).clamp(min=1.0)
     dx = ((xyxy[:, 0] + xyxy[:, 2]) - (prev_xyxy[:, 0] + prev_xyxy[:, 2])) * 0.5 / s_prev
     dy = ((xyxy[:, 1] + xyxy[:, 3]) - (prev_xyxy[:, 1] + prev_xyxy[:, 3])) * 0.5 / s_prev
-    return torch.stack([dx, dy, torch.log(w / h), torch.log(torch.maximum(w, h) / s_prev)], dim=1)
+    feats = torch.stack([dx, dy, torch.log(w / h), torch.log(torch.maximum(w, h) / s_prev)], dim=1)
+    return feats * feats.new_tensor(MOTION_SCALE)
 
 
 def _conv_bn(c_in: int, c_out: int, stride: int) -> nn.Sequential:

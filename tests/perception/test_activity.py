@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from common.errors import ConfigError, WeightsError
-from drone_agent.perception.activity import MOTION_DIMS, ActivityConfig, ActivityNet, ActivityRuntime, RuntimeConfig, motion_features
+from drone_agent.perception.activity import MOTION_DIMS, MOTION_SCALE, ActivityConfig, ActivityNet, ActivityRuntime, RuntimeConfig, motion_features
 from drone_agent.perception.tracking import TrackerConfig
 
 torch.set_num_threads(1)
@@ -27,7 +27,7 @@ def test_encode_and_step_shapes(attention, motion):
 def test_motion_features():
     prev = torch.tensor([[0.0, 0.0, 10.0, 20.0]])
     cur = torch.tensor([[10.0, 4.0, 20.0, 24.0]])
-    np.testing.assert_allclose(motion_features(cur, prev)[0].numpy(), [0.5, 0.2, np.log(0.5), 0.0], atol=1e-6)
+    np.testing.assert_allclose(motion_features(cur, prev)[0].numpy(), np.array([0.5, 0.2, np.log(0.5), 0.0]) * MOTION_SCALE, atol=1e-5)
     np.testing.assert_allclose(motion_features(prev, prev)[0, [0, 1, 3]].numpy(), 0.0)
 
 
