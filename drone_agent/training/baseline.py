@@ -71,22 +71,27 @@ class DenseBaseline(nn.Module):
         return {"features": f_t, "obj_logits": cls[:, :1], "ctr_logits": cls[:, 1:], "ltrb": torch.exp(self.box_head(f_t).clamp(max=6.0))}
 
     def decode(self, out: dict[str, Tensor], box_cfg: BoxConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Boxes (N, 4) in map cells and scores of image 0 of ``out``: threshold, top-k, NMS."""
-        score = (torch.sigmoid(out["obj_logits"][0, 0]) * torch.sigmoid(out["ctr_logits"][0, 0])).numpy()
-        ltrb = out["ltrb"][0].numpy()
-        ys, xs = np.nonzero(score >= SCORE_THRESHOLD)
-        if len(xs) == 0:
-            return np.zeros((0, 4), np.float32), np.zeros((0,), np.float32)
-        s = score[ys, xs]
-        top = np.argsort(-s, kind="stable")[:TOP_K]
-        ys, xs, s = ys[top], xs[top], s[top]
-        cx, cy = xs + 0.5, ys + 0.5
-        l, t, r, b = (ltrb[k, ys, xs] for k in range(4))
-        boxes = np.stack([cx - l, cy - t, cx + r, cy + b], axis=1)
-        keep = cv2.dnn.NMSBoxes([[float(a), float(c), float(e - a), float(d - c)] for a, c, e, d in boxes],
-                                s.astype(float).tolist(), SCORE_THRESHOLD, NMS_IOU)
-        keep = np.asarray(keep, int).reshape(-1)
-        return boxes[keep].astype(np.float32), s[keep].astype(np.float32)
+        """Boxes (N, 4) in map cells and scores of image 0 of ``out`` (see :func:`decode_dense`)."""
+        return decode_dense(out)
+
+
+def decode_dense(out: dict[str, Tensor]) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes (N, 4) in map cells and scores of image 0 of ``out``: threshold, top-k, NMS."""
+    score = (torch.sigmoid(out["obj_logits"][0, 0]) * torch.sigmoid(out["ctr_logits"][0, 0])).numpy()
+    ltrb = out["ltrb"][0].numpy()
+    ys, xs = np.nonzero(score >= SCORE_THRESHOLD)
+    if len(xs) == 0:
+        return np.zeros((0, 4), np.float32), np.zeros((0,), np.float32)
+    s = score[ys, xs]
+    top = np.argsort(-s, kind="stable")[:TOP_K]
+    ys, xs, s = ys[top], xs[top], s[top]
+    cx, cy = xs + 0.5, ys + 0.5
+    l, t, r, b = (ltrb[k, ys, xs] for k in range(4))
+    boxes = np.stack([cx - l, cy - t, cx + r, cy + b], axis=1)
+    keep = cv2.dnn.NMSBoxes([[float(a), float(c), float(e - a), float(d - c)] for a, c, e, d in boxes],
+                            s.astype(float).tolist(), SCORE_THRESHOLD, NMS_IOU)
+    keep = np.asarray(keep, int).reshape(-1)
+    return boxes[keep].astype(np.float32), s[keep].astype(np.float32)
 
 
 def dense_encode(boxes_px: np.ndarray, map_hw: tuple[int, int], stride: int) -> dict[str, np.ndarray]:
