@@ -129,3 +129,12 @@ def test_detect_cli_bad_source_exits_2(tmp_path, ckpt, source, capsys):
     assert rc == 2
     assert "expected" in capsys.readouterr().err
     assert not (tmp_path / "o" / "detections.jsonl").exists()
+
+
+def test_export_onnx_matches_torch(tmp_path, ckpt):
+    out = tmp_path / "m.onnx"
+    assert cli_main(["export", "--weights", str(ckpt), "--out", str(out), "--size", "90x60"]) == 0
+    side = json.loads((tmp_path / "m.onnx.json").read_text())
+    assert side["input_wh"] == [96, 64] and side["max_abs_diff"] < 1e-3 and out.stat().st_size > 0
+    assert cli_main(["export", "--weights", str(tmp_path / "none.pt"), "--out", str(out)]) == 2
+    assert cli_main(["export", "--weights", str(ckpt), "--out", str(out), "--size", "big"]) == 2
