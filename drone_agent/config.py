@@ -22,6 +22,7 @@ class AgentConfig:
     weights: str | None = None  # None: the shipped default weights
     threads: int = 2  # perception threads
     max_rate_hz: float = 10.0  # reports per second at most (the bandwidth budget)
+    min_conf: float = 0.3  # people below this confidence stay off the report (same default as detect)
     # Fallback pose (and camera mount): used when no MAVLink pose with a GPS fix exists and the
     # source carries no pose of its own. Position all-or-none.
     lat_deg: float | None = None
@@ -53,6 +54,8 @@ class AgentConfig:
         _positive("threads", self.threads, integer=True)
         _positive("max_rate_hz", self.max_rate_hz)
         _positive("status_period_s", self.status_period_s)
+        if not 0.0 <= self.min_conf <= 1.0:
+            raise ConfigError(f"expected min_conf in [0, 1], got {self.min_conf!r}")
         _positive("baud", self.baud, integer=True)
         for name in ("duration_s", "source_fps"):
             if getattr(self, name) is not None:

@@ -223,6 +223,7 @@ def run_agent(config: AgentConfig, stop: threading.Event, *, node=None, clock: C
             if frame is not None:
                 t0 = time.perf_counter()
                 dets = perception(frame.image)
+                dets = dets.select(dets.conf >= config.min_conf)
                 c.infer_ms_sum += (time.perf_counter() - t0) * 1000.0
                 c.frames += 1
                 c.frames_since_status += 1
@@ -291,6 +292,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--weights", help="model weights (default: the shipped drone_agent/weights/default.pt)")
     parser.add_argument("--threads", type=int, default=2, help="perception threads (default 2)")
     parser.add_argument("--max-rate", type=float, default=10.0, metavar="HZ", help="reports per second at most (default 10)")
+    parser.add_argument("--min-conf", type=float, default=0.3, help="people below this confidence are left out (default 0.3)")
     pose = parser.add_argument_group("fallback pose and camera mount",
                                      "used when neither MAVLink nor the source give a pose")
     pose.add_argument("--lat", type=float, help="latitude, degrees")
@@ -317,7 +319,7 @@ def add_arguments(parser) -> None:
 def config_from_args(args) -> AgentConfig:
     return AgentConfig(
         uav_id=args.uav_id, source=args.source, zenoh=settings_from_args(args), weights=args.weights,
-        threads=args.threads, max_rate_hz=args.max_rate, lat_deg=args.lat, lon_deg=args.lon,
+        threads=args.threads, max_rate_hz=args.max_rate, min_conf=args.min_conf, lat_deg=args.lat, lon_deg=args.lon,
         alt_agl_m=args.alt_agl, heading_deg=args.heading, pitch_deg=args.pitch, hfov_deg=args.hfov,
         fixed_mount=args.fixed_mount,
         mavlink=args.mavlink, baud=args.baud, status_period_s=args.status_period, duration_s=args.duration,

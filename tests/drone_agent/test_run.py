@@ -211,6 +211,9 @@ def test_rate_limiter_rejects_bad_rate():
         ({"max_rate_hz": float("nan")}, False),
         ({"duration_s": -1.0}, False),
         ({"threads": 0}, False),
+        ({"min_conf": 0.0}, True),
+        ({"min_conf": 1.5}, False),
+        ({"min_conf": float("nan")}, False),
         ({"perception_factory": "tests.doubles:FakePerception"}, True),
         ({"perception_factory": "no-colon"}, False),
     ],
@@ -248,8 +251,8 @@ def test_load_perception_factory(spec, ok):
 # ----------------------------------------------------------------------------- the loop
 
 
-@pytest.mark.parametrize("link_ok", [True, False])
-def test_run_agent_on_a_folder_with_doubles(tmp_path, link_ok):
+@pytest.mark.parametrize("link_ok, min_conf, people", [(True, 0.3, 3), (False, 0.3, 3), (True, 0.75, 2), (True, 0.95, 0)])
+def test_run_agent_on_a_folder_with_doubles(tmp_path, link_ok, min_conf, people):
     folder = tmp_path / "imgs"
     folder.mkdir()
     for i in range(12):
@@ -257,7 +260,7 @@ def test_run_agent_on_a_folder_with_doubles(tmp_path, link_ok):
     node = FakeNode(link_ok=link_ok)
     config = cfg(source=str(folder), source_fps=40.0, max_rate_hz=20.0, status_period_s=0.1,
                  lat_deg=35.0, lon_deg=139.0, alt_agl_m=30.0, perception_factory="tests.doubles:FakePerception",
-                 duration_s=20.0)
+                 duration_s=20.0, min_conf=min_conf)
     assert run_agent(config, threading.Event(), node=node) == 0  # ends with the folder
     assert node.opened and node.closed
     if not link_ok:
@@ -266,7 +269,7 @@ def test_run_agent_on_a_folder_with_doubles(tmp_path, link_ok):
     reports = [decode_report(p) for p in node.reports]
     assert 1 <= len(reports) <= 12
     assert [r.seq for r in reports] == list(range(len(reports)))
-    assert all(r.frame_wh == (160, 120) and r.gps_fix and len(r.people) == 3 for r in reports)
+    assert all(r.frame_wh == (160, 120) and r.gps_fix and len(r.people) == people for r in reports)
     assert all(p.lat_deg is not None for r in reports for p in r.people)
     assert node.latest == node.reports[-1]
     statuses = [decode_status(p) for p in node.statuses]
