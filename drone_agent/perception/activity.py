@@ -2,7 +2,9 @@
 
 For every box: crop F_t to M x M around the expanded square box, concatenate the attention
 channel, encode with two small convolutions, add the box's motion since the previous frame
-(optional, see ``ActivityConfig.motion``), step the track's BNLSTM, and read three heads:
+(optional, see ``ActivityConfig.motion``; with ``ego_motion`` the camera's own motion, the
+global image shift between the two frames by phase correlation, is taken out of it: in image
+space the drone's drift is as fast as a walking person), step the track's BNLSTM, and read three heads:
 primary action (5 classes), secondary action (7 + none) and a confidence logit.
 
 ``ActivityRuntime`` is the inference side for one video: tracker -> crops -> one batched BNLSTM
@@ -13,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
 
+import cv2
 import numpy as np
 import torch
 from torch import Tensor, nn
@@ -43,6 +46,7 @@ class ActivityConfig:
     hidden: int = 64
     max_steps: int = 8                              # per-step BN statistics (clamped past it)
     motion: bool = True                             # feed the box displacement to the BNLSTM
+    ego_motion: bool = True                         # ... minus the global image shift (camera motion)
     n_primary: int = len(PRIMARY)
     n_secondary: int = len(SECONDARY_WITH_NONE)
 
@@ -64,6 +68,7 @@ class ActivityConfig:
         d = dict(d)
         if "sigma_scale" in d:
             d["sigma_scale"] = tuple(float(v) for v in d["sigma_scale"])
+        d.setdefault("ego_motion", False)  # checkpoints from before the option did not compensate
         return cls(**d)
 
 
@@ -77,6 +82,40 @@ def motion_features(xyxy: Tensor, prev_xyxy: Tensor) -> Tensor:
     dy = ((xyxy[:, 1] + xyxy[:, 3]) - (prev_xyxy[:, 1] + prev_xyxy[:, 3])) * 0.5 / s_prev
     feats = torch.stack([dx, dy, torch.log(w / h), torch.log(torch.maximum(w, h) / s_prev)], dim=1)
     return feats * feats.new_tensor(MOTION_SCALE)
+
+
+class GlobalShift:
+    """Global translation (dx, dy) of an image sequence between consecutive frames, in the
+    pixels of the images given, by phase correlation (cv2.phaseCorrelate, Hann window) on a
+    copy downscaled by an integer factor to at most ``max_width`` pixels: a static ground
+    point at p moves to p + (dx, dy). Zeros for the first frame and whenever the image size
+    changes. About 1 ms at 240 x 136."""
+
+    def __init__(self, max_width: int = 240):
+        if max_width < 16:
+            raise ConfigError(f"expected max_width >= 16, got {max_width}")
+        self.max_width = max_width
+        self._prev: np.ndarray | None = None
+        self._window: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self._prev = None
+
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        """image: (H, W) or (H, W, 3) BGR/RGB, uint8 or float; returns (2,) float64."""
+        img = np.asarray(image)
+        h, w = img.shape[:2]
+        factor = -(-w // self.max_width)
+        size = (max(w // factor, 8), max(h // factor, 8))
+        small = cv2.resize(img, size, interpolation=cv2.INTER_AREA).astype(np.float32)
+        if small.ndim == 3:
+            small = small.mean(axis=2)
+        prev, self._prev = self._prev, small
+        if prev is None or prev.shape != small.shape:
+            self._window = cv2.createHanningWindow(size, cv2.CV_32F)
+            return np.zeros(2)
+        (dx, dy), _ = cv2.phaseCorrelate(prev, small, self._window)
+        return np.array([dx * w / size[0], dy * h / size[1]])
 
 
 def _conv_bn(c_in: int, c_out: int, stride: int) -> nn.Sequential:
@@ -143,13 +182,17 @@ class ActivityRuntime:
         self.config = config
         self.tracker = Tracker(config.tracker)
         self.states = TrackStates(net.config.hidden)
+        self.last_xyxy: dict[int, np.ndarray] = {}  # track key -> last box, moved with the camera
 
     def reset(self) -> None:
         self.tracker.reset()
         self.states.clear()
+        self.last_xyxy.clear()
 
-    def __call__(self, features: Tensor, xyxy: np.ndarray, det_scores: np.ndarray) -> FrameActions:
-        """features (1, C, h, w) of this frame; candidate boxes (N, 4) in input pixels with scores (N,).
+    def __call__(self, features: Tensor, xyxy: np.ndarray, det_scores: np.ndarray, shift_xy: np.ndarray | None = None) -> FrameActions:
+        """features (1, C, h, w) of this frame; candidate boxes (N, 4) in input pixels with scores (N,);
+        shift_xy: the global image shift since the previous frame (input pixels), taken out of the
+        box motion when the model was trained with ``ego_motion``.
 
         Runs on one torch thread: its ops are tiny, and splitting them over a thread pool made
         them 20-40x slower on a busy 2-core CPU (measured: 64 boxes 272 ms on 2 threads, 7.6 ms on 1).
@@ -158,11 +201,11 @@ class ActivityRuntime:
         torch.set_num_threads(1)
         try:
             with torch.inference_mode():
-                return self._step(features, xyxy, det_scores)
+                return self._step(features, xyxy, det_scores, shift_xy)
         finally:
             torch.set_num_threads(threads)
 
-    def _step(self, features: Tensor, xyxy: np.ndarray, det_scores: np.ndarray) -> FrameActions:
+    def _step(self, features: Tensor, xyxy: np.ndarray, det_scores: np.ndarray, shift_xy: np.ndarray | None) -> FrameActions:
         boxes = np.asarray(xyxy, dtype=np.float32).reshape(-1, 4)
         scores = np.asarray(det_scores, dtype=np.float32).reshape(-1)
         if len(boxes) != len(scores):
@@ -172,13 +215,20 @@ class ActivityRuntime:
             boxes, scores = boxes[top], scores[top]
         upd = self.tracker.update(boxes)
         self.states.drop(upd.died)
+        for k in upd.died:
+            self.last_xyxy.pop(k, None)
+        if self.net.config.ego_motion and shift_xy is not None:
+            move = np.tile(np.asarray(shift_xy, np.float64).reshape(2), 2)
+            self.last_xyxy = {k: b + move for k, b in self.last_xyxy.items()}
         n_cls = (self.net.config.n_primary, self.net.config.n_secondary)
         if len(boxes) == 0:
             z = np.zeros((0,), np.float32)
             return FrameActions(boxes, z, np.zeros(0, np.int64), np.zeros((0, n_cls[0]), np.float32), np.zeros((0, n_cls[1]), np.float32))
-        box_t = torch.from_numpy(boxes)
-        zin = self.net.encode(features, box_t, torch.zeros(len(boxes), dtype=torch.long), torch.from_numpy(upd.prev_xyxy.astype(np.float32)))
         keys = upd.key.tolist()
+        prev = np.stack([self.last_xyxy.get(k, b) for k, b in zip(keys, boxes.astype(np.float64))])
+        self.last_xyxy.update(zip(keys, boxes.astype(np.float64)))
+        box_t = torch.from_numpy(boxes)
+        zin = self.net.encode(features, box_t, torch.zeros(len(boxes), dtype=torch.long), torch.from_numpy(prev.astype(np.float32)))
         h, c, step = self.states.gather(keys, zin)
         h, c, out = self.net.step(zin, h, c, step)
         self.states.scatter(keys, h, c, step)

@@ -1,6 +1,7 @@
 """Perception for a "joint" checkpoint (POINet + ActivityNet): tracks, actions, confidence.
 
-detector (``Perception.detect_raw``) -> candidate boxes -> tracker -> crops + attention ->
+detector (``Perception.detect_raw``) -> candidate boxes -> tracker -> (global image shift, for
+the camera's own motion) -> crops + attention ->
 one batched BNLSTM step for all tracks -> heads -> confidence -> NMS -> Detections with track
 ids, primary_p, secondary_p and conf = the ActivityNet confidence.
 
@@ -17,7 +18,7 @@ import numpy as np
 from torch import nn
 
 from common.errors import WeightsError
-from drone_agent.perception.activity import ActivityConfig, ActivityNet, ActivityRuntime, RuntimeConfig
+from drone_agent.perception.activity import ActivityConfig, ActivityNet, ActivityRuntime, GlobalShift, RuntimeConfig
 from drone_agent.perception.boxes import BoxConfig, map_boxes_to_frame
 from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, Perception, file_sha256, fuse_conv_bn, load_state
 from drone_agent.perception.poinet import POINet, POINetConfig
@@ -63,6 +64,7 @@ class JointPerception(Perception):
             fuse_conv_bn(activity)
         self.activity = activity
         self.runtime = ActivityRuntime(activity, runtime)
+        self.shift = GlobalShift()
 
     @classmethod
     def from_checkpoint(cls, ckpt: dict, path: Path, threads: int = 2) -> "JointPerception":
@@ -81,10 +83,14 @@ class JointPerception(Perception):
     def reset(self) -> None:
         """New video: drop the tracks and their recurrent state."""
         self.runtime.reset()
+        self.shift.reset()
 
     def __call__(self, frame_bgr: np.ndarray) -> Detections:
         raw = self.detect_raw(frame_bgr)
         boxes_in = np.asarray(raw.boxes_map, np.float32).reshape(-1, 4) * raw.stride
-        act = self.runtime(raw.features, boxes_in, raw.scores)
+        shift_xy = None
+        if self.activity.config.ego_motion:  # frame pixels -> network-input pixels
+            shift_xy = self.shift(frame_bgr) * np.asarray(raw.scale_xy)
+        act = self.runtime(raw.features, boxes_in, raw.scores, shift_xy)
         xyxy = map_boxes_to_frame(act.xyxy / raw.stride, raw.stride, raw.scale_xy, raw.frame_wh)
         return Detections(xyxy, act.conf, act.track, act.primary_p, act.secondary_p)

@@ -36,7 +36,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from common.errors import ConfigError, WeightsError
-from drone_agent.perception.activity import ActivityConfig, ActivityNet, RuntimeConfig
+from drone_agent.perception.activity import ActivityConfig, ActivityNet, GlobalShift, RuntimeConfig
 from drone_agent.perception.bnlstm import TrackStates
 from drone_agent.perception.joint_pipeline import runtime_config_to_dict, split_state_dict
 from drone_agent.perception.nms import iou_matrix
@@ -183,11 +183,16 @@ def joint_loss(
     seqs = ClipSequences(truth, window_wh, cfg, rng)
     states = TrackStates(model.activity.config.hidden)
     prev_box: dict[tuple, np.ndarray] = {}
+    ego = model.activity.config.motion and model.activity.config.ego_motion
+    shifts = [GlobalShift() for _ in range(b_size)]
     det_total = images.new_zeros(())
     sums = {"primary": images.new_zeros(()), "secondary": images.new_zeros(()), "conf": images.new_zeros(())}
     counts = {"primary": 0, "secondary": 0, "conf": 0}
     for t in range(t_len):
         truth_t = [clip[t] for clip in truth]
+        if ego:  # move every stored previous box with the camera (global image shift since t - 1)
+            shift = [np.tile(shifts[b](images[b, t].mean(0).numpy()), 2) for b in range(b_size)]
+            prev_box = {k: box + shift[k[1]] for k, box in prev_box.items()}
         x = images[:, t].contiguous(memory_format=torch.channels_last)  # NHWC: ~1.3x faster on CPU
         if freeze_detector:
             with torch.no_grad():
@@ -294,6 +299,7 @@ def add_joint_arguments(parser: argparse.ArgumentParser) -> None:
     _add(parser, "--window", default="384x288", help="joint: training window WxH cut from the resized frames (multiples of 32)")
     _add(parser, "--no-attention", action="store_true", help="joint: ActivityNet without the attention channel (ablation)")
     _add(parser, "--no-motion", action="store_true", help="joint: do not feed the box motion to the BNLSTM")
+    _add(parser, "--no-ego-motion", action="store_true", help="joint: do not take the camera motion (global image shift) out of the box motion")
     _add(parser, "--expand", type=float, default=1.5, help="joint: alpha_e, expansion of the square crop box")
     _add(parser, "--crop-size", type=int, default=8, help="joint: M, crop grid size")
     _add(parser, "--hidden", type=int, default=64, help="joint: BNLSTM hidden size")
@@ -368,7 +374,8 @@ def _build_model(args, init: dict) -> tuple[JointModel, dict]:
         load_state(poinet, init["state_dict"], "--init")
         activity = ActivityNet(ActivityConfig(
             feat_channels=poinet.config.feat_channels, stride=poinet.config.stride, crop_size=args.crop_size,
-            alpha_e=args.expand, attention=not args.no_attention, motion=not args.no_motion, hidden=args.hidden,
+            alpha_e=args.expand, attention=not args.no_attention, motion=not args.no_motion,
+            ego_motion=not args.no_ego_motion, hidden=args.hidden,
             enc_channels=args.enc_channels, max_steps=args.clip_len,
         ))
     return JointModel(poinet, activity), detector_config

@@ -33,7 +33,9 @@ def test_motion_features():
 
 def test_config_roundtrip_and_errors():
     cfg = ActivityConfig(feat_channels=4, sigma_scale=(0.3, 0.7), attention=False)
-    assert ActivityConfig.from_dict(cfg.to_dict()) == cfg
+    assert ActivityConfig.from_dict(cfg.to_dict()) == cfg and cfg.ego_motion
+    old = {k: v for k, v in cfg.to_dict().items() if k != "ego_motion"}
+    assert ActivityConfig.from_dict(old).ego_motion is False  # checkpoints from before the option
     with pytest.raises(WeightsError):
         ActivityConfig.from_dict({**cfg.to_dict(), "bogus": 1})
     for bad in ({"crop_size": 7}, {"alpha_e": 0.5}, {"feat_channels": 0}):
@@ -145,3 +147,41 @@ def test_joint_checkpoint_errors(tmp_path):
         torch.save(checkpoint_dict("joint", cfg, sd, {}), tmp_path / name)
         with pytest.raises(WeightsError):
             Perception.load(tmp_path / name, threads=1)
+
+
+def _texture(h=300, w=500, seed=0):
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    return cv2.GaussianBlur((rng.random((h, w, 3)) * 255).astype(np.uint8), (0, 0), 3)
+
+
+@pytest.mark.parametrize("dx, dy", [(0, 0), (-12, 7), (5, -3), (20, 0)])
+def test_global_shift_recovers_the_camera_translation(dx, dy):
+    from drone_agent.perception.activity import GlobalShift
+
+    big = _texture()
+    g = GlobalShift()  # 400 px wide: phase correlation at 200 px
+    a = big[40:240, 40:440]
+    b = big[40 - dy:240 - dy, 40 - dx:440 - dx]  # content moves by (dx, dy)
+    assert g(a).tolist() == [0.0, 0.0]  # first frame
+    np.testing.assert_allclose(g(b), [dx, dy], atol=1.0)
+    assert g(a[:100]).tolist() == [0.0, 0.0]  # size change: no reference
+    g.reset()
+    assert g(a).tolist() == [0.0, 0.0]
+
+
+def test_runtime_takes_the_camera_shift_out_of_the_motion(monkeypatch):
+    rt = _runtime()
+    seen = []
+    real = rt.net.encode
+    monkeypatch.setattr(rt.net, "encode", lambda f, b, i, p: seen.append(p.numpy().copy()) or real(f, b, i, p))
+    feats = torch.randn(1, 4, 32, 32)
+    box = np.array([[20.0, 20.0, 30.0, 40.0]])
+    rt(feats, box, np.ones(1), np.zeros(2))
+    rt(feats, box + [4, 2, 4, 2], np.ones(1), np.array([4.0, 2.0]))  # the person moved with the camera
+    rt(feats, np.zeros((0, 4)), np.zeros(0), np.array([1.0, 0.0]))   # missed, camera moves on
+    rt(feats, box + [5, 2, 5, 2], np.ones(1), np.array([0.0, 0.0]))
+    np.testing.assert_allclose(seen[0], box)
+    np.testing.assert_allclose(seen[1], box + [4, 2, 4, 2])          # previous box moved by the shift: no own motion
+    np.testing.assert_allclose(seen[2], box + [5, 2, 5, 2])          # the shift during the miss is kept too
