@@ -10,6 +10,7 @@ message on a missing / unreadable source or bad weights.
 
 from __future__ import annotations
 
+from common.naming import natural_key
 import json
 import logging
 import sys
@@ -50,7 +51,7 @@ def iter_frames(source: str) -> Iterator[tuple[np.ndarray, str | None]]:
         yield img, path.name
         return
     if path.is_dir():
-        files = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+        files = sorted((p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES), key=natural_key)
         if not files:
             raise SourceError(f"expected image files ({', '.join(IMAGE_SUFFIXES)}) in {source!r}, got none")
         skipped = 0

@@ -19,6 +19,7 @@ the scene's epoch; endless; each frame carries the scene's camera pose and origi
 
 from __future__ import annotations
 
+from common.naming import natural_key
 import logging
 import math
 import threading
@@ -151,7 +152,7 @@ class FolderReader:
     def open(self) -> None:
         if not self._folder.is_dir():
             raise SourceError(f"expected an image folder, got {self.name!r} that is not a directory")
-        paths = sorted(p for p in self._folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
+        paths = sorted((p for p in self._folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()), key=natural_key)
         if not paths:
             raise SourceError(f"expected image files ({', '.join(IMAGE_SUFFIXES)}) in {self.name!r}, got none")
         self._paths = paths
