@@ -3,7 +3,12 @@
 ``forward(x)`` returns ``{"features": F_t, "seg_logits": S logits, "reg": R}`` (CONTRACTS.md):
 each backbone stage (strides 4, 8, 16, 32) goes through a 1x1 conv + BN + ReLU to
 ``lateral_channels`` channels, is resized to ``stride`` (bilinear up / average-pool down) and the
-four maps are concatenated: F_t has ``feat_channels = 4 * lateral_channels`` channels. The heads
+four maps are concatenated: F_t has ``feat_channels = 4 * lateral_channels`` channels.
+``neck = "fpn"`` (the default for new training) first runs a top-down pass over the laterals, as
+in a feature pyramid: each level adds the upsampled coarser one and goes through a
+depthwise-separable 3x3 block, so the fine stride-4 map sees the deep features before the
+concatenation and S can be both sharp and informed. ``neck = "concat"`` is the plain
+concatenation (checkpoints without a "neck" entry). The heads
 are depthwise-separable: 3x3 depthwise + 1x1 to ``head_channels`` + ReLU + 1x1 to the output
 (S: 1 channel of logits; R: 2 channels through a sigmoid, so r0, r1 lie in [0, 1]).
 """
@@ -23,6 +28,7 @@ SEG_PRIOR = 0.01  # initial foreground probability of the S head (focal-loss sty
 # ImageNet normalisation, applied inside the model so callers pass RGB in [0, 1]
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+NECKS = ("concat", "fpn")
 
 
 @dataclass(frozen=True, slots=True)
@@ -31,6 +37,7 @@ class POINetConfig:
     stride: int = 4  # output stride of F_t, S and R
     lateral_channels: int = 16  # channels each backbone stage contributes to F_t
     head_channels: int = 32  # hidden channels of the S and R heads
+    neck: str = "concat"  # "concat" or "fpn" (top-down pass before the concatenation)
 
     @property
     def feat_channels(self) -> int:  # channels of F_t
@@ -47,6 +54,8 @@ class POINetConfig:
     def __post_init__(self) -> None:
         if self.stride not in STRIDES:
             raise ValueError(f"expected stride in {STRIDES}, got {self.stride}")
+        if self.neck not in NECKS:
+            raise ValueError(f"expected neck in {NECKS}, got {self.neck!r}")
 
 
 def conv_bn_relu(c_in: int, c_out: int, kernel: int = 1, groups: int = 1) -> nn.Sequential:
@@ -71,18 +80,27 @@ class Head(nn.Sequential):
 
 
 class MultiScaleNeck(nn.Module):
-    """Backbone stages -> 1x1 lateral convs -> one stride -> concatenation (F_t)."""
+    """Backbone stages -> 1x1 lateral convs -> (top-down pass) -> one stride -> concatenation (F_t)."""
 
-    def __init__(self, in_channels: dict[int, int], lateral: int, stride: int):
+    def __init__(self, in_channels: dict[int, int], lateral: int, stride: int, top_down: bool = False):
         super().__init__()
         self.stride = stride
         self.laterals = nn.ModuleDict({str(s): conv_bn_relu(c, lateral) for s, c in sorted(in_channels.items())})
+        # one 3x3 depthwise + 1x1 block per level below the coarsest, after adding the coarser level
+        self.smooth = nn.ModuleDict({str(s): nn.Sequential(conv_bn_relu(lateral, lateral, 3, groups=lateral),
+                                                           conv_bn_relu(lateral, lateral))
+                                     for s in STRIDES[:-1]}) if top_down else None
 
     def forward(self, feats: dict[int, Tensor]) -> Tensor:
         target = feats[self.stride].shape[-2:]
+        levels = {s: self.laterals[str(s)](feats[s]) for s in STRIDES}
+        if self.smooth is not None:
+            for coarse, s in zip(STRIDES[::-1], STRIDES[-2::-1]):
+                up = F.interpolate(levels[coarse], size=levels[s].shape[-2:], mode="bilinear", align_corners=False)
+                levels[s] = self.smooth[str(s)](levels[s] + up)
         maps = []
         for s in STRIDES:
-            m = self.laterals[str(s)](feats[s])
+            m = levels[s]
             if s > self.stride:
                 m = F.interpolate(m, size=target, mode="bilinear", align_corners=False)
             elif s < self.stride:
@@ -96,7 +114,8 @@ class POINet(nn.Module):
         super().__init__()
         self.config = config
         self.backbone = MobileNetV2Backbone(config.width)
-        self.neck = MultiScaleNeck(self.backbone.channels, config.lateral_channels, config.stride)
+        self.neck = MultiScaleNeck(self.backbone.channels, config.lateral_channels, config.stride,
+                                   top_down=config.neck == "fpn")
         c = config.feat_channels
         self.seg_head = Head(c, config.head_channels, 1, bias_init=-math.log((1 - SEG_PRIOR) / SEG_PRIOR))
         self.reg_head = Head(c, config.head_channels, 2)

@@ -1,4 +1,5 @@
 """`drone-agent export`: a POINet checkpoint -> ONNX (conv+BN fused), checked with onnxruntime.
+For a joint checkpoint (the shipped default) its POINet part is exported.
 
     drone-agent export --weights W.pt --out model.onnx [--size 960x544] [--no-check]
 
@@ -19,6 +20,7 @@ import numpy as np
 import torch
 
 from common.errors import ConfigError, WeightsError
+from drone_agent.perception.joint_pipeline import split_state_dict
 from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, build_detector, file_sha256, fuse_conv_bn, load_state, read_checkpoint
 
 
@@ -52,10 +54,13 @@ def export_onnx(weights: str | Path | None, out: Path, size_wh: tuple[int, int] 
                 opset: int = 17, check: bool = True) -> dict:
     """Write the ONNX model and its sidecar JSON; returns the sidecar dict (with "max_abs_diff")."""
     ckpt, path = read_checkpoint(weights)
-    if ckpt["model"] != "poinet":
-        raise WeightsError(f"expected a 'poinet' checkpoint to export, got {ckpt['model']!r}")
+    state = ckpt["state_dict"]
+    if ckpt["model"] == "joint":  # its detector part (ActivityNet runs per box, outside this graph)
+        state = split_state_dict(state, ("poinet", "activity"), str(path))["poinet"]
+    elif ckpt["model"] != "poinet":
+        raise WeightsError(f"expected a 'poinet' or 'joint' checkpoint to export, got {ckpt['model']!r}")
     model = build_detector("poinet", ckpt["config"])
-    load_state(model, ckpt["state_dict"], str(path))
+    load_state(model, state, str(path))
     model = fuse_conv_bn(model.eval())
     w, h = size_wh or parse_size("x".join(str(v) for v in ckpt["config"].get("input_wh", DEFAULT_INPUT_WH)))
     x = torch.rand(1, 3, h, w, generator=torch.Generator().manual_seed(0))
@@ -65,7 +70,7 @@ def export_onnx(weights: str | Path | None, out: Path, size_wh: tuple[int, int] 
         torch.onnx.export(model, (x,), str(out), dynamo=False, input_names=["image"],
                           output_names=list(OUTPUTS), opset_version=opset)
     sidecar = {
-        "model_id": f"poinet-w{ckpt['config'].get('width', '?')}-{file_sha256(path)[:8]}",
+        "model_id": f"{ckpt['model']}-w{ckpt['config'].get('width', '?')}-{file_sha256(path)[:8]}",
         "input_wh": [w, h], "input": "RGB [0, 1], (1, 3, H, W)", "outputs": list(OUTPUTS),
         "config": ckpt["config"], "source": str(path),
     }

@@ -338,7 +338,7 @@ def _opt(args, name: str, default):
     return default if v is None else v
 
 
-def poinet_det_loss(stride: int) -> DetLossFn:
+def poinet_det_loss(stride: int, seg_loss: str = "focal") -> DetLossFn:
     """The detector's losses (training/losses.py) on targets by training/targets.py."""
     from drone_agent.training.losses import poinet_loss
     from drone_agent.training.targets import encode_targets
@@ -348,7 +348,7 @@ def poinet_det_loss(stride: int) -> DetLossFn:
         maps = [encode_targets(b, (h, w), stride) for b in boxes_per_image]
         seg = torch.from_numpy(np.stack([m[0] for m in maps]))[:, None]
         reg = torch.from_numpy(np.stack([m[1] for m in maps]))
-        return poinet_loss(out, seg, reg)["loss"]
+        return poinet_loss(out, seg, reg, seg_loss=seg_loss)["loss"]
 
     return det_loss
 
@@ -440,7 +440,7 @@ def train_joint(args) -> int:
     loss_cfg = JointLossConfig(lambda_w=args.lambda_w)
     box_cfg = BoxConfig.from_dict(detector_config.get("box"))
     box_fn = lambda s, r: generate_boxes(s, r, box_cfg)  # noqa: E731
-    det_loss_fn = poinet_det_loss(model.poinet.config.stride)
+    det_loss_fn = poinet_det_loss(model.poinet.config.stride, _opt(args, "seg_loss", "focal"))
     opt = make_optimizer(model, args.lr, args.activity_lr)
     history: list[dict] = []
     epoch, first_batch, prev_wall = 0, 0, 0.0

@@ -1,4 +1,4 @@
-"""Detection losses of POINet: S by focal loss plus dice, R by L1 masked to the people."""
+"""Detection losses of POINet: S by focal loss or BCE, plus dice; R by L1 masked to the people."""
 
 from __future__ import annotations
 
@@ -19,6 +19,16 @@ def focal_loss(logits: Tensor, target: Tensor, alpha: float = FOCAL_ALPHA, gamma
     return (a_t * (1 - p_t) ** gamma * ce).sum() / target.sum().clamp(min=1.0)
 
 
+def bce_loss(logits: Tensor, target: Tensor) -> Tensor:
+    """Binary cross-entropy summed over cells and divided by the positive count (at least 1):
+    positives and negatives weigh about the same in total, and S stays calibrated (focal loss
+    with alpha 0.25 left S near 0.4 on people, under the 0.5 the box generator cuts at)."""
+    return F.binary_cross_entropy_with_logits(logits, target, reduction="sum") / target.sum().clamp(min=1.0)
+
+
+SEG_LOSSES = {"focal": focal_loss, "bce": bce_loss}
+
+
 def dice_loss(logits: Tensor, target: Tensor, eps: float = 1.0) -> Tensor:
     """1 - soft dice per image, averaged over the batch."""
     p = torch.sigmoid(logits).flatten(1)
@@ -33,13 +43,16 @@ def masked_l1(pred: Tensor, target: Tensor, mask: Tensor) -> Tensor:
     return (torch.abs(pred - target) * m).sum() / m.sum().clamp(min=1.0)
 
 
-def poinet_loss(outputs: dict[str, Tensor], seg: Tensor, reg: Tensor, reg_weight: float = 2.0) -> dict[str, Tensor]:
+def poinet_loss(outputs: dict[str, Tensor], seg: Tensor, reg: Tensor, reg_weight: float = 2.0,
+                seg_loss: str = "focal") -> dict[str, Tensor]:
     """{"loss", "seg", "dice", "reg"} for outputs of POINet and targets seg (B, 1, h, w), reg (B, 2, h, w)."""
     logits = outputs["seg_logits"]
     if logits.shape != seg.shape or outputs["reg"].shape != reg.shape:
         raise ValueError(f"expected targets of shapes {tuple(logits.shape)} / {tuple(outputs['reg'].shape)}, "
                          f"got {tuple(seg.shape)} / {tuple(reg.shape)}")
-    l_seg = focal_loss(logits, seg)
+    if seg_loss not in SEG_LOSSES:
+        raise ValueError(f"expected seg_loss in {tuple(SEG_LOSSES)}, got {seg_loss!r}")
+    l_seg = SEG_LOSSES[seg_loss](logits, seg)
     l_dice = dice_loss(logits, seg)
     l_reg = masked_l1(outputs["reg"], reg, seg)
     return {"loss": l_seg + l_dice + reg_weight * l_reg, "seg": l_seg, "dice": l_dice, "reg": l_reg}

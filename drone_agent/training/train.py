@@ -33,7 +33,7 @@ from drone_agent.perception.boxes import BoxConfig
 from drone_agent.perception.pipeline import (
     DEFAULT_INPUT_WH, Perception, build_detector, checkpoint_dict, load_state, read_checkpoint,
 )
-from drone_agent.perception.poinet import POINetConfig
+from drone_agent.perception.poinet import NECKS, POINetConfig
 from drone_agent.training.augment import AugmentConfig, random_crop_boxes
 from drone_agent.training.losses import poinet_loss
 from drone_agent.training.targets import encode_targets
@@ -65,6 +65,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=1, help="data loader worker processes (0 = in process)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--reg-weight", type=float, default=2.0, help="weight of the R loss")
+    p.add_argument("--seg-loss", choices=("focal", "bce"), default="focal", help="loss of S (plus dice)")
+    p.add_argument("--neck", choices=NECKS, default="fpn", help="POINet neck: top-down pass (fpn) or plain concatenation")
     p.add_argument("--val-data", default=None, help="data set for a quick det AP50 at each save (its test split)")
     p.add_argument("--val-frames", type=int, default=20, help="frames per validation video")
     p.add_argument("--save-every-min", type=float, default=5.0)
@@ -99,10 +101,10 @@ def poinet_encode(boxes_px: np.ndarray, map_hw: tuple[int, int], stride: int) ->
 
 def make_task(args) -> Task:
     if args.model == "poinet":
-        cfg = POINetConfig(width=args.width, stride=args.stride)
+        cfg = POINetConfig(width=args.width, stride=args.stride, neck=args.neck)
         config = {**cfg.to_dict(), "input_wh": list(DEFAULT_INPUT_WH), "box": BoxConfig().to_dict()}
-        rw = args.reg_weight
-        return Task("poinet", config, poinet_encode, lambda out, t: poinet_loss(out, t["seg"], t["reg"], rw))
+        rw, sl = args.reg_weight, args.seg_loss
+        return Task("poinet", config, poinet_encode, lambda out, t: poinet_loss(out, t["seg"], t["reg"], rw, sl))
     from drone_agent.training.baseline import DenseBaselineConfig, dense_encode, dense_loss
 
     cfg = DenseBaselineConfig(width=args.width, stride=args.stride)
@@ -312,7 +314,7 @@ def train_detector(args) -> int:
         return {
             "stage": "detector", "data": data_meta, "command": " ".join(["drone-agent"] + sys.argv[1:]),
             "steps": step, "epochs": round(step / steps_per_epoch, 3), "batch": args.batch, "crop": args.size,
-            "lr": args.lr, "warmup_steps": args.warmup_steps, "wall_s": round(wall, 1),
+            "lr": args.lr, "warmup_steps": args.warmup_steps, "seg_loss": args.seg_loss, "wall_s": round(wall, 1),
             "threads": args.threads, "torch": str(torch.__version__), "seed": args.seed,
             "saved_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }

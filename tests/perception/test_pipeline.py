@@ -138,3 +138,10 @@ def test_export_onnx_matches_torch(tmp_path, ckpt):
     assert side["input_wh"] == [96, 64] and side["max_abs_diff"] < 1e-3 and out.stat().st_size > 0
     assert cli_main(["export", "--weights", str(tmp_path / "none.pt"), "--out", str(out)]) == 2
     assert cli_main(["export", "--weights", str(ckpt), "--out", str(out), "--size", "big"]) == 2
+
+
+def test_export_of_the_shipped_joint_weights_takes_its_detector(tmp_path):
+    out = tmp_path / "d.onnx"
+    assert cli_main(["export", "--out", str(out), "--size", "128x96"]) == 0  # default weights: joint
+    side = json.loads((tmp_path / "d.onnx.json").read_text())
+    assert side["model_id"].startswith("joint-") and side["max_abs_diff"] < 1e-3

@@ -1,0 +1,116 @@
+"""Where does a POINet checkpoint lose its det AP50: S, R or the box generator?
+
+For frames of a test set, runs the network once and decodes boxes from four pairs of maps:
+ground-truth S and R (the ceiling of the box generator at this stride), predicted S with
+ground-truth R, ground-truth S with predicted R, and both predicted (what the detector does).
+Also prints the pixel-level quality of S (dice at 0.5, mean S on people / background).
+``--grid key=v1,v2 ...`` then scores every combination of those box-generator settings on the
+predicted maps (pick them on a validation set, never on the test set).
+
+    .venv/bin/python scripts/diag_detector.py --weights drone_agent/weights/poinet.pt --data data/test
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import itertools
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from drone_agent.data.okutama import DataSet  # noqa: E402
+from drone_agent.perception.boxes import generate_boxes, map_boxes_to_frame  # noqa: E402
+from drone_agent.perception.pipeline import Perception  # noqa: E402
+from drone_agent.training.evaluate import average_precision  # noqa: E402
+from drone_agent.training.targets import encode_targets  # noqa: E402
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--weights", required=True)
+    p.add_argument("--data", required=True)
+    p.add_argument("--frames", type=int, default=12, help="frames per video (spread over the video)")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--box", nargs="*", default=[], help="BoxConfig overrides key=value")
+    p.add_argument("--grid", nargs="*", default=[], help="BoxConfig values to search, key=v1,v2,...")
+    a = p.parse_args()
+    per = Perception.load(a.weights, threads=a.threads)
+    det = getattr(per, "detector", per)
+    cfg = det.box_cfg
+    for kv in a.box:
+        k, v = kv.split("=")
+        cfg = dataclasses.replace(cfg, **{k: _typed(cfg, k, v)})
+    ds = DataSet.open(a.data, split="test")
+    stride = det.stride
+    cached = []  # (image id, seg, reg, scale_xy, frame_wh) for the grid
+    rows = {k: ([], [], []) for k in ("gtS+gtR", "predS+gtR", "gtS+predR", "predS+predR")}
+    gt_img, gt_box = [], []
+    inter = union = s_pos = n_pos = s_neg = n_neg = 0.0
+    img_id = 0
+    for video in ds.videos:
+        n = len(video.frame_paths)
+        for f in np.linspace(0, n - 1, min(a.frames, n)).astype(int):
+            frame = cv2.imread(str(video.frame_paths[f]))
+            boxes = np.array([lb.xyxy for lb in video.labels.get(int(f), ()) if not lb.lost], np.float32).reshape(-1, 4)
+            x, scale_xy = det.prepare(frame)
+            with torch.inference_mode():
+                out = det.model(x)
+            seg = torch.sigmoid(out["seg_logits"][0, 0]).numpy()
+            reg = out["reg"][0].numpy()
+            bnet = boxes * np.array([scale_xy[0], scale_xy[1]] * 2, np.float32)
+            gseg, greg = encode_targets(bnet, seg.shape, stride)
+            pos = gseg > 0
+            s_pos += seg[pos].sum(); n_pos += pos.sum(); s_neg += seg[~pos].sum(); n_neg += (~pos).sum()
+            inter += ((seg >= 0.5) & pos).sum(); union += (seg >= 0.5).sum() + pos.sum()
+            for k, (sm, rm) in {"gtS+gtR": (gseg, greg), "predS+gtR": (seg, greg * (seg[None] > 0) + 0),
+                                "gtS+predR": (gseg, reg), "predS+predR": (seg, reg)}.items():
+                if k == "predS+gtR":  # ground-truth R where it is defined, else the network's
+                    rm = np.where(pos[None], greg, reg)
+                b, s = generate_boxes(sm, rm, cfg)
+                fb = map_boxes_to_frame(b, stride, scale_xy, (frame.shape[1], frame.shape[0]))
+                rows[k][0].extend([img_id] * len(fb)); rows[k][1].extend(fb.tolist()); rows[k][2].extend(s.tolist())
+            cached.append((img_id, seg, reg, scale_xy, (frame.shape[1], frame.shape[0])))
+            gt_img.extend([img_id] * len(boxes)); gt_box.extend(boxes.tolist())
+            img_id += 1
+    gh = np.array(gt_box)[:, 3] - np.array(gt_box)[:, 1]
+    print(f"{img_id} frames, {len(gt_box)} people (median height {np.median(gh):.1f} px); stride {stride}; box config {cfg}")
+    print(f"S: dice@0.5 {2 * inter / max(union, 1):.3f}, mean S on people {s_pos / max(n_pos, 1):.3f}, "
+          f"on background {s_neg / max(n_neg, 1):.4f}")
+    bands = {"all": None, "<16": (0, 16), "16-32": (16, 32), ">=32": (32, 1e9)}
+    print(f"{'maps':<14}" + "".join(f"{b:>8}" for b in bands) + "   n_det")
+    for k, (di, db, dsc) in rows.items():
+        aps = [average_precision(gt_img, gt_box, di, np.array(db).reshape(-1, 4), dsc, height_band_px=band).ap
+               for band in bands.values()]
+        print(f"{k:<14}" + "".join(f"{(v if v is not None else float('nan')):8.3f}" for v in aps) + f"   {len(di)}")
+    if a.grid:
+        keys = [kv.split("=")[0] for kv in a.grid]
+        values = [[_typed(cfg, k, v) for v in kv.split("=")[1].split(",")] for k, kv in zip(keys, a.grid)]
+        print("grid (predicted maps): " + " ".join(keys) + " -> AP50 all / <16 / 16-32 / >=32")
+        for combo in itertools.product(*values):
+            c = dataclasses.replace(cfg, **dict(zip(keys, combo)))
+            di, db, dsc = [], [], []
+            for i, seg, reg, scale_xy, wh in cached:
+                b, s = generate_boxes(seg, reg, c)
+                di.extend([i] * len(b)); db.extend(map_boxes_to_frame(b, stride, scale_xy, wh).tolist()); dsc.extend(s.tolist())
+            aps = [average_precision(gt_img, gt_box, di, np.array(db).reshape(-1, 4), dsc, height_band_px=band).ap
+                   for band in bands.values()]
+            print("  " + " ".join(f"{k}={v}" for k, v in zip(keys, combo)) + " -> "
+                  + " / ".join(f"{(v if v is not None else float('nan')):.3f}" for v in aps))
+    return 0
+
+
+def _typed(cfg, key: str, text: str):
+    cur = getattr(cfg, key)
+    if isinstance(cur, bool):
+        return text.lower() in ("1", "true")
+    return type(cur)(text)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
