@@ -5,7 +5,8 @@ ground-truth S and R (the ceiling of the box generator at this stride), predicte
 ground-truth R, ground-truth S with predicted R, and both predicted (what the detector does).
 Also prints the pixel-level quality of S (dice at 0.5, mean S on people / background).
 ``--grid key=v1,v2 ...`` then scores every combination of those box-generator settings on the
-predicted maps (pick them on a validation set, never on the test set).
+predicted maps (pick them on a validation set, never on the test set); ``--write OUT.pt`` then
+stores the best combination (highest AP50 over all people) as the checkpoint's box settings.
 
     .venv/bin/python scripts/diag_detector.py --weights drone_agent/weights/poinet.pt --data data/test
 """
@@ -26,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from drone_agent.data.okutama import DataSet  # noqa: E402
 from drone_agent.perception.boxes import generate_boxes, map_boxes_to_frame  # noqa: E402
-from drone_agent.perception.pipeline import Perception  # noqa: E402
+from drone_agent.perception.pipeline import Perception, read_checkpoint  # noqa: E402
 from drone_agent.training.evaluate import average_precision  # noqa: E402
 from drone_agent.training.targets import encode_targets  # noqa: E402
 
@@ -39,6 +40,7 @@ def main() -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--box", nargs="*", default=[], help="BoxConfig overrides key=value")
     p.add_argument("--grid", nargs="*", default=[], help="BoxConfig values to search, key=v1,v2,...")
+    p.add_argument("--write", default=None, help="copy of --weights with the best grid setting as its box config")
     a = p.parse_args()
     per = Perception.load(a.weights, threads=a.threads)
     det = getattr(per, "detector", per)
@@ -92,6 +94,7 @@ def main() -> int:
         keys = [kv.split("=")[0] for kv in a.grid]
         values = [[_typed(cfg, k, v) for v in kv.split("=")[1].split(",")] for k, kv in zip(keys, a.grid)]
         print("grid (predicted maps): " + " ".join(keys) + " -> AP50 all / <16 / 16-32 / >=32")
+        best = (-1.0, cfg)
         for combo in itertools.product(*values):
             c = dataclasses.replace(cfg, **dict(zip(keys, combo)))
             di, db, dsc = [], [], []
@@ -102,6 +105,15 @@ def main() -> int:
                    for band in bands.values()]
             print("  " + " ".join(f"{k}={v}" for k, v in zip(keys, combo)) + " -> "
                   + " / ".join(f"{(v if v is not None else float('nan')):.3f}" for v in aps))
+            if (aps[0] or 0.0) > best[0]:
+                best = (aps[0] or 0.0, c)
+        if a.write:
+            ckpt, _ = read_checkpoint(a.weights)
+            ckpt["config"]["box"] = best[1].to_dict()
+            ckpt.setdefault("meta", {})["box_tuned"] = {"data": str(Path(a.data).resolve()), "frames_per_video": a.frames,
+                                                        "grid": a.grid, "det_ap50": round(best[0], 4)}
+            torch.save(ckpt, a.write)
+            print(f"wrote {a.write} with box config {best[1]} (AP50 {best[0]:.3f} on {a.data})")
     return 0
 
 

@@ -33,6 +33,16 @@ Given S (probabilities) and R (r0, r1) at the map stride, in map cells:
    among boxes overlapping with IoU > ``dedup_iou`` the best scored stays. Known limit: where
    two people overlap, p1 of the one in front paired with p2 of the one behind can give an
    extra box over the overlap; the R misfit lowers its score but does not remove it.
+
+``decoder = "moments"`` is a second generator, not in the paper, for the blurred S a network
+trained for an hour on a CPU gives (its corners are rarely where Alg. 2 needs them): each
+connected component of S >= ``moment_threshold`` is one person, its box centred on the
+S-weighted mean of its cells with sides sqrt((``moment_k`` sigma)^2 + 1), sigma the S-weighted
+standard deviation (k = sqrt(12) = 3.46 is exact for a uniformly filled cell box; more where S
+falls off towards the edges), scored
+by the component's peak S. ``decoder = "both"`` pools the boxes of the two generators before
+the dedup (the corner pairs can split people whose blobs touch). "corners" (the paper) is the
+default and what checkpoints without a "decoder" entry use.
 """
 
 from __future__ import annotations
@@ -61,6 +71,9 @@ class BoxConfig:
     soft_mask: bool = True  # R' = S * R (the paper); False: R' = R on the cells with S >= seg_threshold
     reg_sigma: float = 0.15  # score *= exp(-rms^2 / 2 sigma^2), rms = R's misfit to the box (0: off)
     max_boxes: int = 200  # boxes entering the dedup (by score)
+    decoder: str = "corners"  # "corners" (Alg. 2), "moments" (components of S) or "both"
+    moment_threshold: float = 0.25  # S level that cuts the components of the moment decoder
+    moment_k: float = 3.8  # box side / S-weighted standard deviation of the component's cells
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -72,6 +85,7 @@ class BoxConfig:
         return cls(**{k: v for k, v in (d or {}).items() if k in names})
 
 
+DECODERS = ("corners", "moments", "both")
 _KERNEL_UP_LEFT = np.array([[0, 1], [1, 1]], np.uint8)  # anchor (1, 1): {p, left, up}
 _KERNEL_DOWN_RIGHT = np.array([[1, 1], [1, 0]], np.uint8)  # anchor (0, 0): {p, right, down}
 
@@ -201,6 +215,33 @@ def _refine(boxes: np.ndarray, e1: np.ndarray, e2: np.ndarray, iterations: int =
     return np.concatenate([c0, c1], axis=1)
 
 
+def moment_boxes(seg: np.ndarray, cfg: BoxConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes (N, 4) float64 in map cells and scores (N,): one per component of S >= moment_threshold
+    with at least ``min_component_cells`` cells, from the S-weighted moments of its cells."""
+    mask = (seg >= cfg.moment_threshold).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    if n <= 1:
+        return np.zeros((0, 4)), np.zeros((0,))
+    h, w = seg.shape
+    lab = labels.ravel()
+    wgt = seg.ravel().astype(np.float64) * (lab > 0)
+    xs = np.tile(np.arange(w) + 0.5, h)
+    ys = np.repeat(np.arange(h) + 0.5, w)
+    sw = np.maximum(np.bincount(lab, wgt, n), 1e-12)
+    mx, my = np.bincount(lab, wgt * xs, n) / sw, np.bincount(lab, wgt * ys, n) / sw
+    sx = np.sqrt(np.clip(np.bincount(lab, wgt * xs * xs, n) / sw - mx * mx, 0, None))
+    sy = np.sqrt(np.clip(np.bincount(lab, wgt * ys * ys, n) / sw - my * my, 0, None))
+    peak = np.zeros(n)
+    np.maximum.at(peak, lab, seg.ravel())
+    keep = stats[:, cv2.CC_STAT_AREA] >= cfg.min_component_cells
+    keep[0] = False
+    # n filled cells have variance (n^2 - 1) / 12: side = sqrt(k^2 var + 1) is exact for k = sqrt(12)
+    half_w = 0.5 * np.sqrt((cfg.moment_k * sx) ** 2 + 1.0)[keep]
+    half_h = 0.5 * np.sqrt((cfg.moment_k * sy) ** 2 + 1.0)[keep]
+    mx, my = mx[keep], my[keep]
+    return np.stack([mx - half_w, my - half_h, mx + half_w, my + half_h], axis=1), peak[keep]
+
+
 def generate_boxes(seg_prob: np.ndarray, reg: np.ndarray, cfg: BoxConfig = BoxConfig()) -> tuple[np.ndarray, np.ndarray]:
     """Boxes (N, 4) float32 in map cells (x0, y0, x1, y1) and scores (N,) float32."""
     seg = np.ascontiguousarray(seg_prob, np.float32)
@@ -210,6 +251,23 @@ def generate_boxes(seg_prob: np.ndarray, reg: np.ndarray, cfg: BoxConfig = BoxCo
     empty = (np.zeros((0, 4), np.float32), np.zeros((0,), np.float32))
     if seg.size == 0:
         return empty
+    if cfg.decoder not in DECODERS:
+        raise ValueError(f"expected decoder in {DECODERS}, got {cfg.decoder!r}")
+    if cfg.decoder == "moments":
+        boxes, scores = moment_boxes(seg, cfg)
+        return boxes.astype(np.float32), scores.astype(np.float32)
+    boxes, scores = _corner_boxes(seg, reg, cfg)
+    if cfg.decoder == "both":
+        mb, ms = moment_boxes(seg, cfg)
+        boxes, scores = np.concatenate([boxes, mb]), np.concatenate([scores, ms])
+        keep = _dedup(boxes, scores, cfg)
+        boxes, scores = boxes[keep], scores[keep]
+    return boxes.astype(np.float32), scores.astype(np.float32)
+
+
+def _corner_boxes(seg: np.ndarray, reg: np.ndarray, cfg: BoxConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's Alg. 2 (steps 1-7 of the module docstring): boxes (N, 4) and scores (N,) float64."""
+    empty = (np.zeros((0, 4)), np.zeros((0,)))
     mask = (seg >= cfg.seg_threshold).astype(np.uint8)
     n_labels, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     if n_labels <= 1:
@@ -269,7 +327,7 @@ def generate_boxes(seg_prob: np.ndarray, reg: np.ndarray, cfg: BoxConfig = BoxCo
         boxes = _plane_refine(boxes, reg, kept, cfg.plane_ridge)
     elif mode == "diagonal" and len(boxes):
         boxes = _refine(boxes, e1[keep][kept_idx], e2[keep][kept_idx])
-    return boxes.astype(np.float32), scores.astype(np.float32)
+    return boxes, scores.astype(np.float64)
 
 
 def _dedup(boxes: np.ndarray, scores: np.ndarray, cfg: BoxConfig) -> np.ndarray:

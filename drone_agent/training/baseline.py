@@ -12,7 +12,7 @@ sigmoid(objectness) * sigmoid(centerness).
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -22,7 +22,7 @@ from torch import Tensor, nn
 
 from drone_agent.perception.backbone import MobileNetV2Backbone
 from drone_agent.perception.boxes import BoxConfig
-from drone_agent.perception.poinet import IMAGENET_MEAN, IMAGENET_STD, SEG_PRIOR, Head, MultiScaleNeck
+from drone_agent.perception.poinet import IMAGENET_MEAN, IMAGENET_STD, SEG_PRIOR, Head, MultiScaleNeck, POINetConfig
 from drone_agent.training.losses import focal_loss
 
 SCORE_THRESHOLD = 0.05
@@ -31,23 +31,8 @@ TOP_K = 1000
 
 
 @dataclass(frozen=True, slots=True)
-class DenseBaselineConfig:
-    width: float = 0.5
-    stride: int = 4
-    lateral_channels: int = 16
-    head_channels: int = 32
-
-    @property
-    def feat_channels(self) -> int:
-        return 4 * self.lateral_channels
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "DenseBaselineConfig":
-        names = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in names})
+class DenseBaselineConfig(POINetConfig):
+    """The same backbone and neck settings as POINet (only the heads differ)."""
 
 
 class DenseBaseline(nn.Module):
@@ -55,7 +40,8 @@ class DenseBaseline(nn.Module):
         super().__init__()
         self.config = config
         self.backbone = MobileNetV2Backbone(config.width)
-        self.neck = MultiScaleNeck(self.backbone.channels, config.lateral_channels, config.stride)
+        self.neck = MultiScaleNeck(self.backbone.channels, config.lateral_channels, config.stride,
+                                   top_down=config.neck == "fpn")
         c = config.feat_channels
         self.cls_head = Head(c, config.head_channels, 2, bias_init=0.0)  # objectness, centerness
         nn.init.constant_(self.cls_head[-1].bias[0], -math.log((1 - SEG_PRIOR) / SEG_PRIOR))

@@ -107,7 +107,7 @@ def make_task(args) -> Task:
         return Task("poinet", config, poinet_encode, lambda out, t: poinet_loss(out, t["seg"], t["reg"], rw, sl))
     from drone_agent.training.baseline import DenseBaselineConfig, dense_encode, dense_loss
 
-    cfg = DenseBaselineConfig(width=args.width, stride=args.stride)
+    cfg = DenseBaselineConfig(width=args.width, stride=args.stride, neck=args.neck)
     config = {**cfg.to_dict(), "input_wh": list(DEFAULT_INPUT_WH), "box": BoxConfig().to_dict()}
     return Task("dense-baseline", config, dense_encode, dense_loss)
 

@@ -164,3 +164,29 @@ def test_map_boxes_to_frame(boxes_map, stride, scale_xy, frame_wh, expected):
 def test_map_boxes_to_frame_rejects_bad_scale():
     with pytest.raises(ValueError, match="scale"):
         map_boxes_to_frame(np.zeros((1, 4)), 4, (0.0, 1.0), (10, 10))
+
+
+def test_moment_decoder_recovers_filled_and_blurred_boxes():
+    import cv2
+
+    truth = np.array([[5, 4, 9, 16], [30, 10, 33, 13], [44, 20, 56, 25]], float)  # separated people
+    seg = np.zeros((H, W), np.float32)
+    for x0, y0, x1, y1 in truth.astype(int):
+        seg[y0:y1, x0:x1] = 0.9
+    exact = BoxConfig(decoder="moments", moment_k=float(np.sqrt(12.0)), moment_threshold=0.5)
+    boxes, scores = generate_boxes(seg, np.zeros((2, H, W), np.float32), exact)
+    order = np.argsort(boxes[:, 0])
+    np.testing.assert_allclose(boxes[order], truth, atol=1e-4)  # uniform box: side = sqrt(12) sigma
+    np.testing.assert_allclose(scores, 0.9, atol=1e-6)
+    blurred = cv2.GaussianBlur(seg, (0, 0), 0.8)  # how a trained network's S looks
+    boxes, _ = generate_boxes(blurred, np.zeros((2, H, W), np.float32), BoxConfig(decoder="moments"))
+    assert len(boxes) == 3 and iou(boxes, truth).max(axis=1).min() >= 0.6
+
+
+def test_pooled_decoders_and_a_bad_decoder_name():
+    seg, reg = encode_targets(np.array([[8, 8, 24, 48], [100, 40, 120, 72]], float), (H, W), 4)
+    corners, _ = generate_boxes(seg, reg, BoxConfig())
+    both, _ = generate_boxes(seg, reg, BoxConfig(decoder="both"))
+    assert len(corners) == len(both) == 2  # the moment boxes of the same people are deduplicated
+    with pytest.raises(ValueError, match="decoder"):
+        generate_boxes(seg, reg, BoxConfig(decoder="magic"))
