@@ -40,7 +40,8 @@ connected component of S >= ``moment_threshold`` is one person, its box centred 
 S-weighted mean of its cells with sides sqrt((``moment_k`` sigma)^2 + 1), sigma the S-weighted
 standard deviation (k = sqrt(12) = 3.46 is exact for a uniformly filled cell box; more where S
 falls off towards the edges), scored
-by the component's peak S. ``decoder = "both"`` pools the boxes of the two generators before
+by the component's peak S; with ``moment_split_dip`` > 0 a component with two S peaks and a dip
+between them is split (touching people). ``decoder = "both"`` pools the boxes of the two generators before
 the dedup (the corner pairs can split people whose blobs touch). "corners" (the paper) is the
 default and what checkpoints without a "decoder" entry use.
 """
@@ -74,6 +75,8 @@ class BoxConfig:
     decoder: str = "corners"  # "corners" (Alg. 2), "moments" (components of S) or "both"
     moment_threshold: float = 0.25  # S level that cuts the components of the moment decoder
     moment_k: float = 3.8  # box side / S-weighted standard deviation of the component's cells
+    moment_split_dip: float = 0.0  # > 0: split a component at S peaks with a dip below this x the lower peak between them
+    moment_peak_min: float = 0.4  # S of a peak that may start its own part
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -222,6 +225,11 @@ def moment_boxes(seg: np.ndarray, cfg: BoxConfig) -> tuple[np.ndarray, np.ndarra
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     if n <= 1:
         return np.zeros((0, 4)), np.zeros((0,))
+    keep = stats[:, cv2.CC_STAT_AREA] >= cfg.min_component_cells
+    keep[0] = False
+    if cfg.moment_split_dip > 0:
+        labels, n = _split_at_peaks(seg, labels, n, cfg)
+        keep = np.r_[keep, np.ones(n - len(keep), bool)]
     h, w = seg.shape
     lab = labels.ravel()
     wgt = seg.ravel().astype(np.float64) * (lab > 0)
@@ -233,13 +241,50 @@ def moment_boxes(seg: np.ndarray, cfg: BoxConfig) -> tuple[np.ndarray, np.ndarra
     sy = np.sqrt(np.clip(np.bincount(lab, wgt * ys * ys, n) / sw - my * my, 0, None))
     peak = np.zeros(n)
     np.maximum.at(peak, lab, seg.ravel())
-    keep = stats[:, cv2.CC_STAT_AREA] >= cfg.min_component_cells
-    keep[0] = False
     # n filled cells have variance (n^2 - 1) / 12: side = sqrt(k^2 var + 1) is exact for k = sqrt(12)
     half_w = 0.5 * np.sqrt((cfg.moment_k * sx) ** 2 + 1.0)[keep]
     half_h = 0.5 * np.sqrt((cfg.moment_k * sy) ** 2 + 1.0)[keep]
     mx, my = mx[keep], my[keep]
     return np.stack([mx - half_w, my - half_h, mx + half_w, my + half_h], axis=1), peak[keep]
+
+
+def _split_at_peaks(seg: np.ndarray, labels: np.ndarray, n: int, cfg: BoxConfig) -> tuple[np.ndarray, int]:
+    """Touching people make one component with two S peaks and a dip between them: from the
+    highest peak down, a peak starts a new part when S along the straight line to every part's
+    peak in its component falls below ``moment_split_dip`` x the lower of the two; each cell then
+    goes to its nearest part's peak. Returns (labels, label count). A loop over the peaks of
+    multi-peak components only (a few per frame)."""
+    peaks = (seg >= cv2.dilate(seg, np.ones((3, 3), np.uint8))) & (seg >= cfg.moment_peak_min) & (labels > 0)
+    py, px = np.nonzero(peaks)
+    comp = labels[py, px]
+    multi = np.nonzero(np.bincount(comp, minlength=n) >= 2)[0]
+    if len(multi) == 0:
+        return labels, n
+    labels = labels.copy()
+    for c in multi:
+        sel = np.nonzero(comp == c)[0]
+        sel = sel[np.argsort(-seg[py[sel], px[sel]], kind="stable")]
+        kept = [sel[0]]
+        for i in sel[1:]:
+            separated = True
+            for j in kept:
+                steps = int(max(abs(py[i] - py[j]), abs(px[i] - px[j]))) + 1
+                ly = np.rint(np.linspace(py[i], py[j], steps + 1)).astype(int)
+                lx = np.rint(np.linspace(px[i], px[j], steps + 1)).astype(int)
+                if seg[ly, lx].min() > cfg.moment_split_dip * min(seg[py[i], px[i]], seg[py[j], px[j]]):
+                    separated = False
+                    break
+            if separated:
+                kept.append(i)
+        if len(kept) < 2:
+            continue
+        ys, xs = np.nonzero(labels == c)
+        d2 = (ys[:, None] - py[kept][None]) ** 2 + (xs[:, None] - px[kept][None]) ** 2
+        part = d2.argmin(axis=1)
+        for k in range(1, len(kept)):
+            labels[ys[part == k], xs[part == k]] = n
+            n += 1
+    return labels, n
 
 
 def generate_boxes(seg_prob: np.ndarray, reg: np.ndarray, cfg: BoxConfig = BoxConfig()) -> tuple[np.ndarray, np.ndarray]:

@@ -190,3 +190,18 @@ def test_pooled_decoders_and_a_bad_decoder_name():
     assert len(corners) == len(both) == 2  # the moment boxes of the same people are deduplicated
     with pytest.raises(ValueError, match="decoder"):
         generate_boxes(seg, reg, BoxConfig(decoder="magic"))
+
+
+def test_moment_decoder_splits_touching_people_at_a_dip():
+    import cv2
+
+    truth = np.array([[10, 10, 14, 20], [15, 10, 19, 20]], float)  # side by side, one column apart
+    seg = np.zeros((H, W), np.float32)
+    for x0, y0, x1, y1 in truth.astype(int):
+        seg[y0:y1, x0:x1] = 1.0
+    seg = cv2.GaussianBlur(seg, (0, 0), 0.8)  # blurred like a network's S: the blobs touch
+    rz = np.zeros((2, H, W), np.float32)
+    joined, _ = generate_boxes(seg, rz, BoxConfig(decoder="moments"))
+    split, _ = generate_boxes(seg, rz, BoxConfig(decoder="moments", moment_split_dip=0.8))
+    assert len(joined) == 1 and len(split) == 2
+    assert iou(split, truth).max(axis=1).min() >= 0.6
