@@ -105,7 +105,9 @@ class TtyView:
         self.out.flush()
 
 
-class PlainView:
+class _EventView:
+    """A line per drone change and per new alert, and a summary every ``summary_every_s``."""
+
     def __init__(self, out: TextIO = sys.stdout, summary_every_s: float = 5.0):
         self.out, self.summary_every_s = out, summary_every_s
         self._events = _Events()
@@ -114,33 +116,36 @@ class PlainView:
     def update(self, snapshot: FleetSnapshot, stats: dict, alerts: Sequence[Alert], final: bool = False) -> None:
         new, changed = self._events.changes(snapshot, alerts, stats.get("alerts", 0))
         for u in changed:
-            self.out.write(f"uav {u.uav} {_uav_state(u)}\n")
+            self._uav(u, snapshot)
         for a in new:
-            self.out.write("ALERT" + alert_line(a) + "\n")
+            self._alert(a)
         now = time.monotonic()
         if final or now >= self._next:
             self._next = now + self.summary_every_s
-            self.out.write(render(snapshot, stats, ())[0] + "\n")
+            self._summary(snapshot, stats)
         self.out.flush()
 
 
-class JsonLogView:
-    def __init__(self, out: TextIO = sys.stdout, summary_every_s: float = 5.0):
-        self.out, self.summary_every_s = out, summary_every_s
-        self._events = _Events()
-        self._next = time.monotonic() + summary_every_s
+class PlainView(_EventView):
+    def _uav(self, u, snapshot: FleetSnapshot) -> None:
+        self.out.write(f"uav {u.uav} {_uav_state(u)}\n")
 
-    def update(self, snapshot: FleetSnapshot, stats: dict, alerts: Sequence[Alert], final: bool = False) -> None:
-        new, changed = self._events.changes(snapshot, alerts, stats.get("alerts", 0))
-        for u in changed:
-            self._write({"kind": "uav", "uav": u.uav, "alive": u.alive, "stamp_ms": snapshot.now_ms})
-        for a in new:
-            self._write(alert_json(a))
-        now = time.monotonic()
-        if final or now >= self._next:
-            self._next = now + self.summary_every_s
-            self._write({"kind": "stats", "stamp_ms": snapshot.now_ms, **stats})
-        self.out.flush()
+    def _alert(self, a: Alert) -> None:
+        self.out.write("ALERT" + alert_line(a) + "\n")
+
+    def _summary(self, snapshot: FleetSnapshot, stats: dict) -> None:
+        self.out.write(render(snapshot, stats, ())[0] + "\n")
+
+
+class JsonLogView(_EventView):
+    def _uav(self, u, snapshot: FleetSnapshot) -> None:
+        self._write({"kind": "uav", "uav": u.uav, "alive": u.alive, "stamp_ms": snapshot.now_ms})
+
+    def _alert(self, a: Alert) -> None:
+        self._write(alert_json(a))
+
+    def _summary(self, snapshot: FleetSnapshot, stats: dict) -> None:
+        self._write({"kind": "stats", "stamp_ms": snapshot.now_ms, **stats})
 
     def _write(self, obj: dict) -> None:
         self.out.write(json.dumps(obj, sort_keys=True) + "\n")
