@@ -440,7 +440,7 @@ def train_joint(args) -> int:
     loss_cfg = JointLossConfig(lambda_w=args.lambda_w)
     box_cfg = BoxConfig.from_dict(detector_config.get("box"))
     box_fn = lambda s, r: generate_boxes(s, r, box_cfg)  # noqa: E731
-    det_loss_fn = poinet_det_loss(model.poinet.config.stride, _opt(args, "seg_loss", "focal"))
+    det_loss_fn = poinet_det_loss(model.poinet.config.stride, _opt(args, "seg_loss", "bce"))
     opt = make_optimizer(model, args.lr, args.activity_lr)
     history: list[dict] = []
     epoch, first_batch, prev_wall = 0, 0, 0.0
