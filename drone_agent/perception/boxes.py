@@ -39,11 +39,10 @@ trained for an hour on a CPU gives (its corners are rarely where Alg. 2 needs th
 connected component of S >= ``moment_threshold`` is one person, its box centred on the
 S-weighted mean of its cells with sides sqrt((``moment_k`` sigma)^2 + 1), sigma the S-weighted
 standard deviation (k = sqrt(12) = 3.46 is exact for a uniformly filled cell box; more where S
-falls off towards the edges), scored
-by the component's peak S; with ``moment_split_dip`` > 0 a component with two S peaks and a dip
-between them is split (touching people). ``decoder = "both"`` pools the boxes of the two generators before
-the dedup (the corner pairs can split people whose blobs touch). "corners" (the paper) is the
-default and what checkpoints without a "decoder" entry use.
+falls off towards the edges), scored by the component's peak S. With ``moment_split_dip`` > 0 a
+component with two S peaks and a dip between them is split first (touching people).
+``decoder = "both"`` pools the boxes of the two generators before the dedup. "corners" (the
+paper) is the default and what checkpoints without a "decoder" entry use.
 """
 
 from __future__ import annotations
@@ -227,8 +226,8 @@ def moment_boxes(seg: np.ndarray, cfg: BoxConfig) -> tuple[np.ndarray, np.ndarra
         return np.zeros((0, 4)), np.zeros((0,))
     keep = stats[:, cv2.CC_STAT_AREA] >= cfg.min_component_cells
     keep[0] = False
-    if cfg.moment_split_dip > 0:
-        labels, n = _split_at_peaks(seg, labels, n, cfg)
+    if cfg.moment_split_dip > 0:  # only kept components are split; their parts are kept
+        labels, n = _split_at_peaks(seg, np.where(keep[labels], labels, 0), n, cfg)
         keep = np.r_[keep, np.ones(n - len(keep), bool)]
     h, w = seg.shape
     lab = labels.ravel()

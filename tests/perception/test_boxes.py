@@ -205,3 +205,13 @@ def test_moment_decoder_splits_touching_people_at_a_dip():
     split, _ = generate_boxes(seg, rz, BoxConfig(decoder="moments", moment_split_dip=0.8))
     assert len(joined) == 1 and len(split) == 2
     assert iou(split, truth).max(axis=1).min() >= 0.6
+
+
+def test_moment_decoder_drops_components_below_the_minimum_size_split_or_not():
+    seg = np.zeros((H, W), np.float32)
+    seg[5, 5] = 0.9  # a one-cell speck
+    seg[20:30, 20:24] = 0.9
+    for dip in (0.0, 0.6):
+        cfg = BoxConfig(decoder="moments", min_component_cells=3, moment_split_dip=dip)
+        boxes, _ = generate_boxes(seg, np.zeros((2, H, W), np.float32), cfg)
+        assert len(boxes) == 1 and boxes[0, 0] > 15
