@@ -70,10 +70,9 @@ def main() -> int:
             pos = gseg > 0
             s_pos += seg[pos].sum(); n_pos += pos.sum(); s_neg += seg[~pos].sum(); n_neg += (~pos).sum()
             inter += ((seg >= 0.5) & pos).sum(); union += (seg >= 0.5).sum() + pos.sum()
-            for k, (sm, rm) in {"gtS+gtR": (gseg, greg), "predS+gtR": (seg, greg * (seg[None] > 0) + 0),
+            mixed_r = np.where(pos[None], greg, reg)  # ground-truth R where it is defined, else the network's
+            for k, (sm, rm) in {"gtS+gtR": (gseg, greg), "predS+gtR": (seg, mixed_r),
                                 "gtS+predR": (gseg, reg), "predS+predR": (seg, reg)}.items():
-                if k == "predS+gtR":  # ground-truth R where it is defined, else the network's
-                    rm = np.where(pos[None], greg, reg)
                 b, s = generate_boxes(sm, rm, cfg)
                 fb = map_boxes_to_frame(b, stride, scale_xy, (frame.shape[1], frame.shape[0]))
                 rows[k][0].extend([img_id] * len(fb)); rows[k][1].extend(fb.tolist()); rows[k][2].extend(s.tolist())

@@ -4,11 +4,11 @@
 each backbone stage (strides 4, 8, 16, 32) goes through a 1x1 conv + BN + ReLU to
 ``lateral_channels`` channels, is resized to ``stride`` (bilinear up / average-pool down) and the
 four maps are concatenated: F_t has ``feat_channels = 4 * lateral_channels`` channels.
-``neck = "fpn"`` (the default for new training) first runs a top-down pass over the laterals, as
-in a feature pyramid: each level adds the upsampled coarser one and goes through a
-depthwise-separable 3x3 block, so the fine stride-4 map sees the deep features before the
-concatenation and S can be both sharp and informed. ``neck = "concat"`` is the plain
-concatenation (checkpoints without a "neck" entry). The heads
+``neck = "fpn"`` first runs a top-down pass over the laterals, as in a feature pyramid: each
+level adds the upsampled coarser one and goes through a depthwise-separable 3x3 block, so the
+fine stride-4 map sees the deep features before the concatenation. ``neck = "concat"`` is the
+plain concatenation: the default, what the shipped weights use (fpn scored lower in a 12-min
+trial, see the model card) and what checkpoints without a "neck" entry mean. The heads
 are depthwise-separable: 3x3 depthwise + 1x1 to ``head_channels`` + ReLU + 1x1 to the output
 (S: 1 channel of logits; R: 2 channels through a sigmoid, so r0, r1 lie in [0, 1]).
 """

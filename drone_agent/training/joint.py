@@ -338,7 +338,7 @@ def _opt(args, name: str, default):
     return default if v is None else v
 
 
-def poinet_det_loss(stride: int, seg_loss: str = "focal") -> DetLossFn:
+def poinet_det_loss(stride: int, seg_loss: str = "bce") -> DetLossFn:
     """The detector's losses (training/losses.py) on targets by training/targets.py."""
     from drone_agent.training.losses import poinet_loss
     from drone_agent.training.targets import encode_targets

@@ -44,7 +44,7 @@ def masked_l1(pred: Tensor, target: Tensor, mask: Tensor) -> Tensor:
 
 
 def poinet_loss(outputs: dict[str, Tensor], seg: Tensor, reg: Tensor, reg_weight: float = 2.0,
-                seg_loss: str = "focal") -> dict[str, Tensor]:
+                seg_loss: str = "bce") -> dict[str, Tensor]:
     """{"loss", "seg", "dice", "reg"} for outputs of POINet and targets seg (B, 1, h, w), reg (B, 2, h, w)."""
     logits = outputs["seg_logits"]
     if logits.shape != seg.shape or outputs["reg"].shape != reg.shape:

@@ -66,7 +66,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--reg-weight", type=float, default=2.0, help="weight of the R loss")
     p.add_argument("--seg-loss", choices=("focal", "bce"), default="bce", help="loss of S (plus dice); also the joint stage's")
-    p.add_argument("--neck", choices=NECKS, default="fpn", help="POINet neck: top-down pass (fpn) or plain concatenation")
+    p.add_argument("--neck", choices=NECKS, default="concat", help="POINet neck: plain concatenation (shipped) or a top-down pass first (fpn)")
     p.add_argument("--val-data", default=None, help="data set for a quick det AP50 at each save (its test split)")
     p.add_argument("--val-frames", type=int, default=20, help="frames per validation video")
     p.add_argument("--save-every-min", type=float, default=5.0)

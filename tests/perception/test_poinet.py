@@ -14,6 +14,8 @@ torch.set_num_threads(1)
         (POINetConfig(), (64, 96)),
         (POINetConfig(width=0.75, stride=8, lateral_channels=8), (96, 64)),
         (POINetConfig(width=1.0, stride=4, lateral_channels=8, head_channels=16), (32, 32)),
+        (POINetConfig(neck="fpn"), (64, 96)),
+        (POINetConfig(stride=8, lateral_channels=8, neck="fpn"), (96, 64)),
     ],
 )
 def test_output_shapes(cfg, hw):
@@ -42,3 +44,10 @@ def test_config_round_trip_and_bad_stride():
     assert cfg.feat_channels == 4 * cfg.lateral_channels
     with pytest.raises(ValueError, match="stride"):
         POINetConfig(stride=2)
+
+
+def test_fpn_neck_lets_the_coarse_levels_reach_the_fine_map_and_bad_neck():
+    net = POINet(POINetConfig(lateral_channels=4, head_channels=4, neck="fpn")).eval()
+    assert set(net.neck.smooth) == {"4", "8", "16"}  # one block per level below the coarsest
+    with pytest.raises(ValueError, match="neck"):
+        POINetConfig(neck="bifpn")

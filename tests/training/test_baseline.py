@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from drone_agent.perception.nms import iou_matrix
 from drone_agent.training.baseline import DenseBaseline, DenseBaselineConfig, decode_dense, dense_encode, dense_loss
 
 torch.set_num_threads(1)
@@ -30,15 +31,7 @@ def test_ideal_outputs_decode_to_the_boxes(boxes_px):
     found, scores = decode_dense(ideal_outputs(t))
     assert len(found) == len(boxes_px)
     if len(boxes_px):
-        b = boxes_px / 4.0
-        x0 = np.maximum(b[:, None, 0], found[None, :, 0])
-        y0 = np.maximum(b[:, None, 1], found[None, :, 1])
-        x1 = np.minimum(b[:, None, 2], found[None, :, 2])
-        y1 = np.minimum(b[:, None, 3], found[None, :, 3])
-        inter = np.clip(x1 - x0, 0, None) * np.clip(y1 - y0, 0, None)
-        area = lambda c: (c[:, 2] - c[:, 0]) * (c[:, 3] - c[:, 1])  # noqa: E731
-        iou = inter / (area(b)[:, None] + area(found)[None, :] - inter)
-        assert (iou.max(axis=1) >= 0.9).all()
+        assert (iou_matrix(boxes_px / 4.0, found).max(axis=1) >= 0.9).all()
 
 
 def test_forward_shapes_and_loss():
