@@ -11,7 +11,7 @@ import numpy as np
 @dataclass(frozen=True, slots=True)
 class AugmentConfig:
     crop_wh: tuple[int, int] = (384, 384)  # multiples of 32
-    scale_range: tuple[float, float] = (0.75, 1.35)
+    scale_range: tuple[float, float] = (0.75, 1.35)  # drawn log-uniformly (people appear larger / smaller)
     hflip_p: float = 0.5
     brightness: float = 0.25  # +- fraction
     contrast: float = 0.25
@@ -28,7 +28,8 @@ def random_crop_boxes(
     """Scaled, cropped (zero padded where the frame is smaller), maybe flipped and recoloured
     image of size cfg.crop_wh and the boxes in its pixels (cut ones clipped or dropped)."""
     boxes = np.asarray(boxes_px, np.float32).reshape(-1, 4).copy()
-    s = float(rng.uniform(*cfg.scale_range))
+    lo, hi = cfg.scale_range
+    s = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
     h, w = image.shape[:2]
     sw, sh = max(1, round(w * s)), max(1, round(h * s))
     img = cv2.resize(image, (sw, sh), interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)

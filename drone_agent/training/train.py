@@ -31,7 +31,7 @@ from common.errors import ConfigError, DataSetError, WeightsError
 from drone_agent.perception.backbone import load_imagenet_state_dict
 from drone_agent.perception.boxes import BoxConfig
 from drone_agent.perception.pipeline import (
-    DEFAULT_INPUT_WH, Perception, build_detector, checkpoint_dict, load_state, read_checkpoint,
+    DEFAULT_INPUT_WH, Perception, build_detector, checkpoint_dict, file_sha256, load_state, read_checkpoint,
 )
 from drone_agent.perception.poinet import NECKS, POINetConfig
 from drone_agent.training.augment import AugmentConfig, random_crop_boxes
@@ -51,6 +51,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--epochs", type=float, default=10.0, help="passes over the training frames (one random crop each)")
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--size", type=int, default=384, help="side of the square training crops (multiple of 32)")
+    p.add_argument("--scale-range", type=float, nargs=2, default=(0.75, 1.35), metavar=("LO", "HI"),
+                   help="detector stage: frames are rescaled by a factor drawn log-uniformly from [LO, HI] before cropping")
     p.add_argument("--width", type=float, default=0.5, help="MobileNetV2 width multiplier")
     p.add_argument("--stride", type=int, default=4, help="output stride of S and R")
     p.add_argument("--lr", type=float, default=1e-4, help="peak Adam learning rate (paper: 1e-4)")
@@ -113,6 +115,13 @@ def make_task(args) -> Task:
 
 
 # --------------------------------------------------------------------------- data
+
+
+def parse_scale_range(values) -> tuple[float, float]:
+    lo, hi = (float(v) for v in values)
+    if not 0.0 < lo <= hi:
+        raise ConfigError(f"expected a scale range 0 < LO <= HI, got {lo}, {hi}")
+    return lo, hi
 
 
 def training_samples(root: str | Path, split: str = "train") -> tuple[list[str], list[np.ndarray], dict]:
@@ -264,6 +273,7 @@ def train_detector(args) -> int:
     model = build_detector(task.kind, task.config)
     train_state: dict = {"step": 0, "epoch": 0, "curve": [], "wall_s": 0.0, "progress": 0.0}
     optimizer = torch.optim.Adam(model.parameters(), lr=args.lr, betas=(0.9, 0.999), eps=1e-8)
+    init_meta = None  # the checkpoint this run started from (--init): its training time adds to this run's
     if args.resume:
         if not out.is_file():
             raise WeightsError(f"expected a checkpoint to resume at {out}, got none")
@@ -273,6 +283,7 @@ def train_detector(args) -> int:
         task = Task(task.kind, ckpt["config"], task.encode, task.loss)
         model = build_detector(task.kind, task.config)
         load_state(model, ckpt["state_dict"], str(out))
+        init_meta = ckpt.get("meta", {}).get("init")
         optimizer = torch.optim.Adam(model.parameters(), lr=args.lr, betas=(0.9, 0.999), eps=1e-8)
         optimizer.load_state_dict(ckpt["train"]["optimizer"])
         train_state = {k: ckpt["train"][k] for k in ("step", "epoch", "curve", "wall_s", "progress")}
@@ -280,12 +291,13 @@ def train_detector(args) -> int:
     elif args.init:
         ckpt, path = read_checkpoint(args.init)
         load_state(model, ckpt["state_dict"], str(path))
+        init_meta = {"path": str(path), "sha256": file_sha256(path), **{k: ckpt.get("meta", {}).get(k) for k in ("steps", "wall_s")}}
     if args.backbone_weights and not args.resume:
         load_imagenet_state_dict(model.backbone, args.backbone_weights)
         log.info("backbone initialised from %s", args.backbone_weights)
 
     paths, boxes, data_meta = training_samples(args.data)
-    aug = AugmentConfig(crop_wh=(args.size, args.size))
+    aug = AugmentConfig(crop_wh=(args.size, args.size), scale_range=parse_scale_range(args.scale_range))
     stride = int(task.config["stride"])
     dataset = CropDataset(paths, boxes, task, aug, stride, args.seed)
     steps_per_epoch = max(1, len(dataset) // args.batch)
@@ -315,6 +327,7 @@ def train_detector(args) -> int:
             "stage": "detector", "data": data_meta, "command": " ".join(["drone-agent"] + sys.argv[1:]),
             "steps": step, "epochs": round(step / steps_per_epoch, 3), "batch": args.batch, "crop": args.size,
             "lr": args.lr, "warmup_steps": args.warmup_steps, "seg_loss": args.seg_loss, "wall_s": round(wall, 1),
+            "scale_range": list(aug.scale_range), "init": init_meta,
             "threads": args.threads, "torch": str(torch.__version__), "seed": args.seed,
             "saved_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }

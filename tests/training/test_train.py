@@ -120,3 +120,33 @@ def test_bad_arguments(tiny_data, tmp_path):
         _train(tiny_data, tmp_path / "x.pt", "--size", "50")
     with pytest.raises(WeightsError, match="resume"):
         _train(tiny_data, tmp_path / "none.pt", "--resume")
+
+
+def test_init_run_records_its_start_and_scale_range(tiny_data, tmp_path):
+    first = tmp_path / "first.pt"
+    assert _train(tiny_data, first, "--max-steps", "2") == 0
+    out = tmp_path / "ft.pt"
+    assert _train(tiny_data, out, "--max-steps", "2", "--init", str(first), "--scale-range", "0.8", "2.0") == 0
+    meta = read_checkpoint(out)[0]["meta"]
+    assert meta["scale_range"] == [0.8, 2.0]
+    assert meta["init"]["path"] == str(first.resolve()) and meta["init"]["steps"] == 2 and meta["init"]["wall_s"] > 0
+    assert _train(tiny_data, out, "--max-steps", "3", "--resume") == 0
+    assert read_checkpoint(out)[0]["meta"]["init"]["sha256"] == meta["init"]["sha256"]  # carried through resumes
+    with pytest.raises(ConfigError, match="scale range"):
+        _train(tiny_data, tmp_path / "x.pt", "--scale-range", "2.0", "1.0")
+
+
+def test_scale_jitter_is_log_uniform_in_range():
+    from drone_agent.training.augment import AugmentConfig, random_crop_boxes
+
+    cfg = AugmentConfig(crop_wh=(224, 224), scale_range=(0.5, 2.0), hflip_p=0.0, focus_p=0.0)  # holds the whole frame
+    image = np.zeros((100, 100, 3), np.uint8)
+    box = np.array([[40.0, 40.0, 60.0, 60.0]])  # 20 px: its side after scaling is 20 x the factor
+    rng = np.random.default_rng(0)
+    sides = []
+    for _ in range(400):
+        _, out = random_crop_boxes(image, box, rng, cfg)
+        sides.append((out[0, 3] - out[0, 1]) / 20.0)
+    s = np.log(np.asarray(sides))
+    assert np.log(0.5) - 0.02 <= s.min() and s.max() <= np.log(2.0) + 0.02
+    assert abs(np.median(s)) < 0.2  # log-uniform: the median factor is about 1, not 1.25
