@@ -137,11 +137,20 @@ class ActivityNet(nn.Module):
 
     def encode(self, features: Tensor, xyxy: Tensor, batch_idx: Tensor, prev_xyxy: Tensor | None = None) -> Tensor:
         """Per-box inputs (N, D) of the BNLSTM from F_t (B, C, h, w) and boxes in input pixels."""
+        return self.encode_crops(self.crop(features, xyxy, batch_idx), xyxy, prev_xyxy)
+
+    def crop(self, features: Tensor, xyxy: Tensor, batch_idx: Tensor) -> Tensor:
+        """(N, C [+ 1 attention], M, M): the crops of F_t around the expanded square boxes."""
         cfg = self.config
         square = expand_square(xyxy, cfg.alpha_e)
         x = crop_features(features, square, batch_idx, cfg.stride, cfg.crop_size)
         if cfg.attention:
             x = torch.cat([x, attention_map(xyxy.to(x.dtype), square.to(x.dtype), cfg.crop_size, cfg.sigma_scale)], dim=1)
+        return x
+
+    def encode_crops(self, x: Tensor, xyxy: Tensor, prev_xyxy: Tensor | None = None) -> Tensor:
+        """BNLSTM inputs (N, D) from ``crop``'s output and the boxes (previous box: no motion if None)."""
+        cfg = self.config
         z = self.encoder(x) if len(x) else x.new_zeros((0, self.lstm.input_size - (MOTION_DIMS if cfg.motion else 0)))
         if cfg.motion:
             prev = xyxy if prev_xyxy is None else prev_xyxy

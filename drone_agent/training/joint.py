@@ -254,7 +254,7 @@ def joint_checkpoint(model: JointModel, detector_config: dict, runtime: RuntimeC
     return checkpoint_dict("joint", config, state, meta)
 
 
-def save_loss_curve(history: list[dict], path) -> None:
+def save_loss_curve(history: list[dict], path, title: str = "Joint training (POINet + ActivityNet)") -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -274,7 +274,7 @@ def save_loss_curve(history: list[dict], path) -> None:
         ax.axvline(thawed[0], color="grey", ls="--", lw=1, label="detector unfrozen")
     ax.set_xlabel("step")
     ax.set_ylabel("loss (running mean of 20 steps)")
-    ax.set_title("Joint training (POINet + ActivityNet)")
+    ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
@@ -310,6 +310,8 @@ def add_joint_arguments(parser: argparse.ArgumentParser) -> None:
     _add(parser, "--train-bn", action="store_true", help="joint: update POINet's BN statistics (default: frozen, weights trained)")
     _add(parser, "--frozen-frac", type=float, default=0.0,
          help="joint: first fraction of the run (of the time budget, else of the steps) with POINet frozen (action-head warm-up)")
+    _add(parser, "--chunk", type=int, default=24, help="activity: frames per video chunk of box sequences (a new tracker / jitter each)")
+    _add(parser, "--max-frames", type=int, default=None, help="activity: use at most the first N frames of each video")
     _add(parser, "--max-clips", type=int, default=None, help="joint: use at most N training clips (evenly spaced)")
     _add(parser, "--seed", type=int, default=0)
     _add(parser, "--threads", type=int, default=2, help="torch CPU threads")

@@ -46,7 +46,8 @@ MODELS = ("poinet", "dense-baseline")
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, help="data set directory (Okutama-Action layout); its train split is used")
     p.add_argument("--out", required=True, help="checkpoint to write (W.pt)")
-    p.add_argument("--stage", choices=("detector", "joint"), default="detector")
+    p.add_argument("--stage", choices=("detector", "activity", "joint"), default="detector",
+                   help="detector: POINet alone; activity: ActivityNet on a frozen --init detector (fast warm-up); joint: both together")
     p.add_argument("--model", choices=MODELS, default="poinet", help="detector stage: POINet or the dense-proposal baseline")
     p.add_argument("--epochs", type=float, default=10.0, help="passes over the training frames (one random crop each)")
     p.add_argument("--batch", type=int, default=8)
@@ -257,6 +258,10 @@ def main(args) -> int:
         from drone_agent.training.joint import train_joint
 
         return int(train_joint(args) or 0)
+    if args.stage == "activity":
+        from drone_agent.training.activity_stage import train_activity
+
+        return int(train_activity(args) or 0)
     return train_detector(args)
 
 

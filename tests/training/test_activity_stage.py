@@ -1,0 +1,97 @@
+import numpy as np
+import pytest
+import torch
+
+from common.errors import ConfigError
+from drone_agent.perception.activity import ActivityConfig, ActivityNet
+from drone_agent.training.activity_stage import ActivityCache, sample_windows, train_activity, window_loss
+from drone_agent.training.joint import JointLossConfig
+from tests.training.test_joint import _args, _tiny_dataset, _tiny_detector_checkpoint
+
+torch.set_num_threads(1)
+
+
+def _cache(seq_lens, channels=3, m=4, seed=0):
+    rng = np.random.default_rng(seed)
+    n = int(sum(seq_lens))
+    xyxy = np.tile([10.0, 10.0, 20.0, 30.0], (n, 1)).astype(np.float32) + rng.normal(0, 1, (n, 4)).astype(np.float32)
+    lens = np.asarray(seq_lens, np.int64)
+    return ActivityCache(
+        crops=torch.from_numpy(rng.normal(0, 1, (n, channels, m, m))).half(),
+        xyxy=torch.from_numpy(xyxy), prev=torch.from_numpy(xyxy - 1.0),
+        conf=torch.from_numpy((rng.random(n) > 0.5).astype(np.float32)),
+        primary=torch.from_numpy(rng.integers(-1, 5, n)), secondary=torch.from_numpy(rng.integers(-1, 8, n)),
+        seq_start=np.concatenate([[0], np.cumsum(lens)[:-1]]), seq_len=lens,
+    )
+
+
+def test_windows_stay_inside_one_sequence_longest_first():
+    cache = _cache([2, 10, 1, 5])
+    idx = sample_windows(cache, 200, 4, np.random.default_rng(1))
+    assert idx.shape == (200, 4)
+    lens = (idx >= 0).sum(1)
+    assert (np.diff(lens) <= 0).all() and set(lens.tolist()) <= {1, 2, 4}
+    seq_of = np.repeat(np.arange(4), cache.seq_len)
+    for row, n in zip(idx, lens):
+        live = row[:n]
+        assert (np.diff(live) == 1).all() and len(set(seq_of[live].tolist())) == 1
+    starts_in_long = {int(r[0]) for r in idx if seq_of[r[0]] == 1}
+    assert starts_in_long == set(range(2, 9))  # all 7 windows of the 10-step sequence are drawn
+
+
+def test_window_loss_learns_a_separable_action():
+    """Primary = 1 where the crop's mean is positive, 0 where negative: the loss must fall."""
+    torch.manual_seed(0)
+    cache = _cache([6] * 40, channels=3, m=4)
+    sign = cache.crops.float().mean((1, 2, 3)) > 0
+    cache = ActivityCache(**{**cache.__dict__, "primary": sign.long(), "conf": sign.float()})
+    net = ActivityNet(ActivityConfig(feat_channels=3, crop_size=4, attention=False, hidden=8, enc_channels=4, max_steps=4))
+    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+    rng = np.random.default_rng(0)
+    losses = []
+    for _ in range(60):
+        loss, parts = window_loss(net, cache, sample_windows(cache, 32, 4, rng), JointLossConfig())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(parts["primary"])
+    assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:5])
+
+
+def test_train_activity_writes_a_joint_checkpoint_that_runs(tmp_path):
+    from drone_agent.perception.joint_pipeline import JointPerception
+    from drone_agent.perception.pipeline import Perception, read_checkpoint
+
+    _tiny_dataset(tmp_path / "d")
+    _tiny_detector_checkpoint(tmp_path / "det.pt")
+    args = _args(tmp_path, chunk=4, batch=4)
+    args.out, args.max_steps = str(tmp_path / "act.pt"), 3
+    assert train_activity(args) == 0
+    ckpt, _ = read_checkpoint(tmp_path / "act.pt")
+    det = torch.load(tmp_path / "det.pt", weights_only=True)["state_dict"]
+    assert all(torch.equal(ckpt["state_dict"]["poinet." + k], v) for k, v in det.items())  # POINet untouched
+    meta = ckpt["meta"]
+    assert meta["stage"] == "activity" and meta["steps"] == 3 and meta["observations"] > 0 and meta["frames"] == 8
+    assert (tmp_path / "act_curve.png").is_file()
+    p = Perception.load(tmp_path / "act.pt", threads=1)
+    assert isinstance(p, JointPerception)
+    assert p(np.zeros((64, 96, 3), np.uint8)).primary_p is not None
+    args.init = str(tmp_path / "act.pt")  # a joint checkpoint can start the joint stage
+    from drone_agent.training.joint import train_joint
+
+    args.out = str(tmp_path / "joint.pt")
+    args.max_steps = 1
+    assert train_joint(args) == 0
+
+
+def test_train_activity_bad_arguments(tmp_path):
+    _tiny_dataset(tmp_path / "d")
+    _tiny_detector_checkpoint(tmp_path / "det.pt")
+    with pytest.raises(ConfigError, match="resume"):
+        train_activity(_args(tmp_path, resume=True))
+    with pytest.raises(ConfigError, match="time-budget"):
+        train_activity(_args(tmp_path))
+    args = _args(tmp_path, chunk=1)
+    args.max_steps = 1
+    with pytest.raises(ConfigError, match="chunk"):
+        train_activity(args)
