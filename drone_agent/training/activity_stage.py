@@ -212,8 +212,9 @@ def train_activity(args) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     dataset = DataSet.open(args.data, split="train")
+    max_frames = getattr(args, "max_frames", None)
     cache = build_cache(model, BoxConfig.from_dict(detector_config.get("box")), input_wh, dataset, int(args.chunk), loss_cfg,
-                        args.seed, threads, getattr(args, "max_frames", None), not getattr(args, "no_progress", False))
+                        args.seed, threads, max_frames, not getattr(args, "no_progress", False))
     cache_s = time.time() - t0
     log.info("activity cache: %d observations in %d sequences (%.0f MB) in %.0f s",
              len(cache), len(cache.seq_len), cache.crops.numel() * 2 / 1e6, cache_s)
@@ -227,7 +228,8 @@ def train_activity(args) -> int:
     meta = {
         "stage": "activity", "command": " ".join(["drone-agent"] + sys.argv[1:]),
         "init": str(args.init), "init_sha8": file_sha256(init_path)[:8], "data": str(Path(args.data).resolve()),
-        "frames": int(sum(len(v.frame_paths) for v in dataset.videos)), "chunk": int(args.chunk),
+        "frames": int(sum(len(v.frame_paths) if max_frames is None else min(max_frames, len(v.frame_paths)) for v in dataset.videos)),
+        "chunk": int(args.chunk),
         "observations": len(cache), "sequences": len(cache.seq_len), "clip_len": length, "batch": batch,
         "lr": lr, "lambda_w": args.lambda_w, "seed": args.seed, "threads": threads, "torch": str(torch.__version__),
         "cache_s": round(cache_s, 1),

@@ -95,3 +95,17 @@ def test_train_activity_bad_arguments(tmp_path):
     args.max_steps = 1
     with pytest.raises(ConfigError, match="chunk"):
         train_activity(args)
+
+
+def test_activity_stage_from_the_command_line(tmp_path):
+    from drone_agent.cli import main as cli_main
+    from drone_agent.perception.pipeline import read_checkpoint
+
+    _tiny_dataset(tmp_path / "d")
+    _tiny_detector_checkpoint(tmp_path / "det.pt")
+    out = tmp_path / "a.pt"
+    assert cli_main(["train", "--stage", "activity", "--data", str(tmp_path / "d"), "--out", str(out), "--init",
+                     str(tmp_path / "det.pt"), "--max-steps", "2", "--batch", "4", "--chunk", "4", "--max-frames", "6",
+                     "--clip-len", "3", "--hidden", "8", "--enc-channels", "4", "--threads", "1", "--no-progress"]) == 0
+    meta = read_checkpoint(out)[0]["meta"]
+    assert meta["steps"] == 2 and meta["frames"] == 6 and meta["clip_len"] == 3
