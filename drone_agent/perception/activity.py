@@ -46,6 +46,7 @@ class ActivityConfig:
     hidden: int = 64
     max_steps: int = 8                              # per-step BN statistics (clamped past it)
     motion: bool = True                             # feed the box displacement to the BNLSTM
+    dropout: float = 0.0                            # training: dropout on the encoded crop (against memorising appearance)
     ego_motion: bool = True                         # ... minus the global image shift (camera motion)
     n_primary: int = len(PRIMARY)
     n_secondary: int = len(SECONDARY_WITH_NONE)
@@ -55,6 +56,8 @@ class ActivityConfig:
             raise ConfigError(f"expected feat_channels >= 1 and an even crop_size >= 2, got {self.feat_channels}, {self.crop_size}")
         if self.alpha_e < 1.0:
             raise ConfigError(f"expected alpha_e >= 1, got {self.alpha_e}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ConfigError(f"expected dropout in [0, 1), got {self.dropout}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -128,7 +131,7 @@ class ActivityNet(nn.Module):
         self.config = config
         c_in = config.feat_channels + (1 if config.attention else 0)
         e = config.enc_channels
-        self.encoder = nn.Sequential(_conv_bn(c_in, e, 1), _conv_bn(e, e, 2), nn.Flatten())
+        self.encoder = nn.Sequential(_conv_bn(c_in, e, 1), _conv_bn(e, e, 2), nn.Flatten(), nn.Dropout(config.dropout))
         enc_dims = e * (config.crop_size // 2) ** 2
         self.lstm = BNLSTMCell(enc_dims + (MOTION_DIMS if config.motion else 0), config.hidden, config.max_steps)
         self.primary_head = nn.Linear(config.hidden, config.n_primary)

@@ -23,7 +23,7 @@ import logging
 import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -42,12 +42,14 @@ from drone_agent.training.joint import (
 
 log = logging.getLogger(__name__)
 
+VAL_WINDOWS = 4096  # fixed validation windows (one draw per run)
+
 
 @dataclass(frozen=True)
 class ActivityCache:
     """Flat observations of box sequences, ordered by sequence then time."""
 
-    crops: Tensor      # (N, C', M, M) float16: ActivityNet.crop output
+    crops: Tensor      # (N, C + 1, M, M) float16: ActivityNet.crop with the attention channel (last)
     xyxy: Tensor       # (N, 4) float32, input pixels
     prev: Tensor       # (N, 4) float32: the sequence's previous box moved by the image shift (= xyxy at its start)
     conf: Tensor       # (N,) float32 confidence target
@@ -84,6 +86,7 @@ def build_cache(model: JointModel, box_cfg, input_wh, dataset, chunk: int, loss_
     if chunk < 2:
         raise ConfigError(f"expected --chunk >= 2 frames, got {chunk}")
     det = Perception(copy.deepcopy(model.poinet), "poinet", "cache", box_cfg, input_wh, threads)
+    cropper = ActivityNet(replace(model.activity.config, attention=True))  # no weights: crops + attention channel
     stride = det.stride
     ego = model.activity.config.motion and model.activity.config.ego_motion
     obs: dict[tuple, list] = {}  # sequence key -> [(crop, xyxy, prev, conf, pri, sec), ...]
@@ -114,7 +117,7 @@ def build_cache(model: JointModel, box_cfg, input_wh, dataset, chunk: int, loss_
                     prev_box.update(zip(keys, xyxy))
                     box_t = torch.from_numpy(xyxy.astype(np.float32))
                     with torch.inference_mode():
-                        crops = model.activity.crop(raw.features, box_t, torch.from_numpy(bidx)).half()
+                        crops = cropper.crop(raw.features, box_t, torch.from_numpy(bidx)).half()
                     conf, pri, sec = match_targets(xyxy, bidx, [truth[t]], loss_cfg.match_iou)
                     for i, k in enumerate(keys):
                         obs.setdefault((v, c0, k), []).append((crops[i], xyxy[i], prev[i], conf[i], pri[i], sec[i]))
@@ -132,6 +135,24 @@ def build_cache(model: JointModel, box_cfg, input_wh, dataset, chunk: int, loss_
         secondary=torch.from_numpy(np.array([r[5] for r in rows], np.int64)),
         seq_start=np.concatenate([[0], np.cumsum(lens)[:-1]]), seq_len=lens,
     )
+
+
+def cached(path: Path | None, key: dict, build) -> ActivityCache:
+    """The cache at ``path`` if it was built for ``key``, else ``build()`` (saved there when a path
+    is given). A file built for another key is an error, not silently replaced."""
+    if path is not None and path.is_file():
+        d = torch.load(path, weights_only=False)
+        if d.get("key") != key:
+            raise ConfigError(f"expected the activity cache {path} to be built for {key}, got {d.get('key')}: remove it or name another")
+        log.info("activity cache: loaded %s", path)
+        return ActivityCache(**d["cache"])
+    cache = build()
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        torch.save({"key": key, "cache": asdict(cache)}, tmp)
+        tmp.replace(path)
+    return cache
 
 
 def sample_windows(cache: ActivityCache, batch: int, length: int, rng: np.random.Generator) -> np.ndarray:
@@ -162,7 +183,8 @@ def window_loss(net: ActivityNet, cache: ActivityCache, idx: np.ndarray, cfg: Jo
         ii = torch.from_numpy(idx[:n, t])
         box = cache.xyxy[ii]
         prev = box if t == 0 else cache.prev[ii]  # a window starts like a new track: no motion yet
-        z = net.encode_crops(cache.crops[ii].float(), box, prev)
+        x = cache.crops[ii].float()
+        z = net.encode_crops(x if net.config.attention else x[:, :-1], box, prev)
         hn, cn, out = net.step(z, h[:n], c[:n], torch.full((n,), t, dtype=torch.long))
         h, c = torch.cat([hn, h[n:]]), torch.cat([cn, c[n:]])
         sums["conf"] = sums["conf"] + F.binary_cross_entropy_with_logits(out["conf"], cache.conf[ii], reduction="sum")
@@ -213,14 +235,28 @@ def train_activity(args) -> int:
     t0 = time.time()
     dataset = DataSet.open(args.data, split="train")
     max_frames = getattr(args, "max_frames", None)
-    cache = build_cache(model, BoxConfig.from_dict(detector_config.get("box")), input_wh, dataset, int(args.chunk), loss_cfg,
-                        args.seed, threads, max_frames, not getattr(args, "no_progress", False))
+    box_cfg = BoxConfig.from_dict(detector_config.get("box"))
+    progress = not getattr(args, "no_progress", False)
+    a = model.activity.config
+    key = {"init_sha256": file_sha256(init_path), "chunk": int(args.chunk), "seed": args.seed, "max_frames": max_frames,
+           "crop_size": a.crop_size, "alpha_e": a.alpha_e, "sigma_scale": list(a.sigma_scale), "stride": a.stride}
+    cache_path = Path(args.cache) if getattr(args, "cache", None) else None
+    cache = cached(cache_path, {**key, "data": str(Path(args.data).resolve())}, lambda: build_cache(
+        model, box_cfg, input_wh, dataset, int(args.chunk), loss_cfg, args.seed, threads, max_frames, progress))
+    val = None
+    if getattr(args, "val_data", None):
+        val_path = None if cache_path is None else cache_path.with_name(cache_path.stem + ".val" + cache_path.suffix)
+        val_set = DataSet.open(args.val_data, split="test")
+        val = cached(val_path, {**key, "data": str(Path(args.val_data).resolve())}, lambda: build_cache(
+            model, box_cfg, input_wh, val_set, int(args.chunk), loss_cfg, args.seed, threads, max_frames, progress))
+        val_idx = sample_windows(val, VAL_WINDOWS, length, np.random.default_rng([args.seed, 1]))
     cache_s = time.time() - t0
     log.info("activity cache: %d observations in %d sequences (%.0f MB) in %.0f s",
              len(cache), len(cache.seq_len), cache.crops.numel() * 2 / 1e6, cache_s)
 
     lr = args.activity_lr if args.activity_lr is not None else args.lr
-    opt = torch.optim.Adam(net.parameters(), lr=lr, betas=(0.9, 0.999), eps=1e-8)
+    weight_decay = float(getattr(args, "weight_decay", 0.0) or 0.0)
+    opt = torch.optim.Adam(net.parameters(), lr=lr, betas=(0.9, 0.999), eps=1e-8, weight_decay=weight_decay)
     rng = np.random.default_rng(args.seed)
     history: list[dict] = []
     net.train()
@@ -232,8 +268,23 @@ def train_activity(args) -> int:
         "chunk": int(args.chunk),
         "observations": len(cache), "sequences": len(cache.seq_len), "clip_len": length, "batch": batch,
         "lr": lr, "lambda_w": args.lambda_w, "seed": args.seed, "threads": threads, "torch": str(torch.__version__),
-        "cache_s": round(cache_s, 1),
+        "cache_s": round(cache_s, 1), "dropout": net.config.dropout, "weight_decay": weight_decay,
+        "val_data": None if val is None else str(Path(args.val_data).resolve()),
     }
+    best = {"loss": math.inf, "step": 0, "state": None}
+    val_every = int(getattr(args, "val_every", 500) or 500)
+
+    def validate() -> None:
+        net.eval()
+        with torch.no_grad():
+            _, vp = window_loss(net, val, val_idx, loss_cfg)
+        net.train()
+        history[-1].update(val_loss=vp["loss"], val_primary=vp["primary"], val_secondary=vp["secondary"], val_conf=vp["conf"])
+        log.info("step %d validation loss %.4f primary %.4f secondary %.4f conf %.4f",
+                 len(history), vp["loss"], vp["primary"], vp["secondary"], vp["conf"])
+        if vp["loss"] < best["loss"]:
+            best.update(loss=vp["loss"], step=len(history), state=copy.deepcopy(net.state_dict()))
+
     while True:
         frac = (time.time() - t_train) / budget_s if budget_s else len(history) / max_steps
         step_lr = lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))  # cosine to 5 %
@@ -249,10 +300,19 @@ def train_activity(args) -> int:
             recent = history[-200:]
             log.info("step %d %s", len(history), " ".join(
                 f"{k} {np.mean([h[k] for h in recent]):.4f}" for k in ("loss", "primary", "secondary", "conf")))
-        if (max_steps is not None and len(history) >= max_steps) or (budget_s is not None and time.time() - t_train >= budget_s):
+        done = (max_steps is not None and len(history) >= max_steps) or (budget_s is not None and time.time() - t_train >= budget_s)
+        if val is not None and (done or len(history) % val_every == 0):
+            validate()
+        if done:
             break
     net.eval()
+    if best["state"] is not None:  # the step of lowest validation loss ships
+        net.load_state_dict(best["state"])
+        log.info("kept step %d of %d (lowest validation loss %.4f)", best["step"], len(history), best["loss"])
     meta.update(steps=len(history), wall_s=round(time.time() - t0, 1), final_loss=history[-1]["loss"],
+                best_step=best["step"] or len(history), best_val_loss=None if val is None else best["loss"],
+                val_curve=[{k: h[k] for k in ("step", "val_loss", "val_primary", "val_secondary", "val_conf")}
+                           for h in history if "val_loss" in h],
                 saved_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
     torch.save(joint_checkpoint(model, detector_config, RuntimeConfig(tracker=TrackerConfig()), meta), out)
     save_loss_curve(history, out.with_name(out.stem + "_curve.png"), "ActivityNet pre-training (POINet frozen)")

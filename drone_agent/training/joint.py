@@ -312,6 +312,10 @@ def add_joint_arguments(parser: argparse.ArgumentParser) -> None:
          help="joint: first fraction of the run (of the time budget, else of the steps) with POINet frozen (action-head warm-up)")
     _add(parser, "--chunk", type=int, default=24, help="activity: frames per video chunk of box sequences (a new tracker / jitter each)")
     _add(parser, "--max-frames", type=int, default=None, help="activity: use at most the first N frames of each video")
+    _add(parser, "--cache", default=None, help="activity: file of the crop cache (built and saved if missing, reused if built for the same detector / data / settings)")
+    _add(parser, "--val-every", type=int, default=500, help="activity: steps between validation losses (with --val-data; the best step ships)")
+    _add(parser, "--dropout", type=float, default=0.0, help="ActivityNet: dropout on the encoded crop in training")
+    _add(parser, "--weight-decay", type=float, default=0.0, help="activity: Adam weight decay of ActivityNet")
     _add(parser, "--max-clips", type=int, default=None, help="joint: use at most N training clips (evenly spaced)")
     _add(parser, "--seed", type=int, default=0)
     _add(parser, "--threads", type=int, default=2, help="torch CPU threads")
@@ -378,7 +382,7 @@ def _build_model(args, init: dict) -> tuple[JointModel, dict]:
             feat_channels=poinet.config.feat_channels, stride=poinet.config.stride, crop_size=args.crop_size,
             alpha_e=args.expand, attention=not args.no_attention, motion=not args.no_motion,
             ego_motion=not args.no_ego_motion, hidden=args.hidden,
-            enc_channels=args.enc_channels, max_steps=args.clip_len,
+            enc_channels=args.enc_channels, max_steps=args.clip_len, dropout=float(getattr(args, "dropout", 0.0) or 0.0),
         ))
     return JointModel(poinet, activity), detector_config
 

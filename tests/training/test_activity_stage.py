@@ -42,8 +42,8 @@ def test_windows_stay_inside_one_sequence_longest_first():
 def test_window_loss_learns_a_separable_action():
     """Primary = 1 where the crop's mean is positive, 0 where negative: the loss must fall."""
     torch.manual_seed(0)
-    cache = _cache([6] * 40, channels=3, m=4)
-    sign = cache.crops.float().mean((1, 2, 3)) > 0
+    cache = _cache([6] * 40, channels=4, m=4)  # 3 feature channels + the attention channel (unused here)
+    sign = cache.crops[:, :3].float().mean((1, 2, 3)) > 0
     cache = ActivityCache(**{**cache.__dict__, "primary": sign.long(), "conf": sign.float()})
     net = ActivityNet(ActivityConfig(feat_channels=3, crop_size=4, attention=False, hidden=8, enc_channels=4, max_steps=4))
     opt = torch.optim.Adam(net.parameters(), lr=1e-2)
