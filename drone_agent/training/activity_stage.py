@@ -86,7 +86,7 @@ def build_cache(model: JointModel, box_cfg, input_wh, dataset, chunk: int, loss_
     if chunk < 2:
         raise ConfigError(f"expected --chunk >= 2 frames, got {chunk}")
     det = Perception(copy.deepcopy(model.poinet), "poinet", "cache", box_cfg, input_wh, threads)
-    cropper = ActivityNet(replace(model.activity.config, attention=True))  # no weights: crops + attention channel
+    cropper = ActivityNet(replace(model.activity.config, attention=True))  # only its crop(): weights unused
     stride = det.stride
     ego = model.activity.config.motion and model.activity.config.ego_motion
     obs: dict[tuple, list] = {}  # sequence key -> [(crop, xyxy, prev, conf, pri, sec), ...]
