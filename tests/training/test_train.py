@@ -149,4 +149,4 @@ def test_scale_jitter_is_log_uniform_in_range():
         sides.append((out[0, 3] - out[0, 1]) / 20.0)
     s = np.log(np.asarray(sides))
     assert np.log(0.5) - 0.02 <= s.min() and s.max() <= np.log(2.0) + 0.02
-    assert abs(np.median(s)) < 0.2  # log-uniform: the median factor is about 1, not 1.25
+    assert abs(np.median(s)) < 0.1  # log-uniform: the median factor is about 1 (uniform would give 1.25, log 0.22)
