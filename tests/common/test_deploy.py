@@ -44,21 +44,31 @@ def test_acl_example_enforces_roles(tmp_path: Path) -> None:
             sub = gs.declare_subscriber("fleet/**", lambda s: got.put((str(s.key_expr), s.payload.to_bytes())))
 
             def delivered(session, key: str, payload: bytes, timeout_s: float = 10) -> bool:
-                """Put, then a sentinel on an allowed key: was ``key`` seen before the sentinel?"""
+                """Was a put on ``key`` delivered? Sentinels on an allowed key bracket it.
+
+                The first sentinel waits until the route to the subscriber exists (a put sent before
+                the router's declaration reaches the client is dropped, and would read as denied);
+                the second marks the point by which the put must have arrived.
+                """
                 deadline = time.monotonic() + timeout_s
-                sentinel = (keys.status_key(session_uav[id(session)]), b"sentinel-" + payload)
+                status = keys.status_key(session_uav[id(session)])
+
+                def until_seen(sentinel: tuple[str, bytes]) -> list:
+                    before = []
+                    while time.monotonic() < deadline:
+                        session.put(*sentinel)
+                        try:
+                            item = got.get(timeout=0.2)
+                        except queue.Empty:
+                            continue
+                        if item == sentinel:
+                            return before
+                        before.append(item)
+                    raise AssertionError("no sentinel came through: the allowed path is broken")
+
+                until_seen((status, b"ready-" + payload))
                 session.put(key, payload)
-                seen = False
-                while time.monotonic() < deadline:
-                    session.put(*sentinel)
-                    try:
-                        item = got.get(timeout=0.2)
-                    except queue.Empty:
-                        continue
-                    seen |= item == (key, payload)
-                    if item == sentinel:
-                        return seen
-                raise AssertionError("no sentinel came through: the allowed path is broken")
+                return (key, payload) in until_seen((status, b"sentinel-" + payload))
 
             session_uav = {id(uav1): "uav-01", id(uav2): "uav-02"}
             assert delivered(uav1, keys.report_key("uav-01"), b"r1")
