@@ -47,6 +47,8 @@ class ActivityConfig:
     max_steps: int = 8                              # per-step BN statistics (clamped past it)
     motion: bool = True                             # feed the box displacement to the BNLSTM
     dropout: float = 0.0                            # training: dropout on the encoded crop (against memorising appearance)
+    embed_dims: int = 0                             # > 0: the encoded crop goes through Linear + ReLU to this many dims
+    context: bool = False                           # feed log(box height / median candidate-box height of the frame)
     ego_motion: bool = True                         # ... minus the global image shift (camera motion)
     n_primary: int = len(PRIMARY)
     n_secondary: int = len(SECONDARY_WITH_NONE)
@@ -58,6 +60,8 @@ class ActivityConfig:
             raise ConfigError(f"expected alpha_e >= 1, got {self.alpha_e}")
         if not 0.0 <= self.dropout < 1.0:
             raise ConfigError(f"expected dropout in [0, 1), got {self.dropout}")
+        if self.embed_dims < 0:
+            raise ConfigError(f"expected embed_dims >= 0, got {self.embed_dims}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -85,6 +89,21 @@ def motion_features(xyxy: Tensor, prev_xyxy: Tensor) -> Tensor:
     dy = ((xyxy[:, 1] + xyxy[:, 3]) - (prev_xyxy[:, 1] + prev_xyxy[:, 3])) * 0.5 / s_prev
     feats = torch.stack([dx, dy, torch.log(w / h), torch.log(torch.maximum(w, h) / s_prev)], dim=1)
     return feats * feats.new_tensor(MOTION_SCALE)
+
+
+def frame_context(xyxy: np.ndarray) -> float:
+    """The frame's scale for ``ActivityConfig.context``: the median height of its candidate boxes
+    (input pixels; 0 without boxes). A sitting or lying person is short against the people
+    around them, whatever the drone's height."""
+    boxes = np.asarray(xyxy, np.float64).reshape(-1, 4)
+    return float(np.median(boxes[:, 3] - boxes[:, 1])) if len(boxes) else 0.0
+
+
+def context_features(xyxy: Tensor, ctx_h: Tensor) -> Tensor:
+    """(N, 1) log(box height / frame context height); 0 where the context is unknown (<= 0)."""
+    h = (xyxy[:, 3] - xyxy[:, 1]).clamp(min=1.0)
+    ref = torch.where(ctx_h > 0, ctx_h, h).clamp(min=1.0)
+    return torch.log(h / ref)[:, None]
 
 
 class GlobalShift:
@@ -131,16 +150,23 @@ class ActivityNet(nn.Module):
         self.config = config
         c_in = config.feat_channels + (1 if config.attention else 0)
         e = config.enc_channels
-        self.encoder = nn.Sequential(_conv_bn(c_in, e, 1), _conv_bn(e, e, 2), nn.Flatten(), nn.Dropout(config.dropout))
         enc_dims = e * (config.crop_size // 2) ** 2
-        self.lstm = BNLSTMCell(enc_dims + (MOTION_DIMS if config.motion else 0), config.hidden, config.max_steps)
+        layers = [_conv_bn(c_in, e, 1), _conv_bn(e, e, 2), nn.Flatten(), nn.Dropout(config.dropout)]
+        if config.embed_dims:
+            layers += [nn.Linear(enc_dims, config.embed_dims), nn.ReLU(inplace=True)]
+            enc_dims = config.embed_dims
+        self.encoder = nn.Sequential(*layers)
+        self.enc_dims = enc_dims
+        extra = (MOTION_DIMS if config.motion else 0) + (1 if config.context else 0)
+        self.lstm = BNLSTMCell(enc_dims + extra, config.hidden, config.max_steps)
         self.primary_head = nn.Linear(config.hidden, config.n_primary)
         self.secondary_head = nn.Linear(config.hidden, config.n_secondary)
         self.conf_head = nn.Linear(config.hidden, 1)
 
-    def encode(self, features: Tensor, xyxy: Tensor, batch_idx: Tensor, prev_xyxy: Tensor | None = None) -> Tensor:
+    def encode(self, features: Tensor, xyxy: Tensor, batch_idx: Tensor, prev_xyxy: Tensor | None = None,
+               ctx_h: Tensor | None = None) -> Tensor:
         """Per-box inputs (N, D) of the BNLSTM from F_t (B, C, h, w) and boxes in input pixels."""
-        return self.encode_crops(self.crop(features, xyxy, batch_idx), xyxy, prev_xyxy)
+        return self.encode_crops(self.crop(features, xyxy, batch_idx), xyxy, prev_xyxy, ctx_h)
 
     def crop(self, features: Tensor, xyxy: Tensor, batch_idx: Tensor) -> Tensor:
         """(N, C [+ 1 attention], M, M): the crops of F_t around the expanded square boxes."""
@@ -151,14 +177,19 @@ class ActivityNet(nn.Module):
             x = torch.cat([x, attention_map(xyxy.to(x.dtype), square.to(x.dtype), cfg.crop_size, cfg.sigma_scale)], dim=1)
         return x
 
-    def encode_crops(self, x: Tensor, xyxy: Tensor, prev_xyxy: Tensor | None = None) -> Tensor:
-        """BNLSTM inputs (N, D) from ``crop``'s output and the boxes (previous box: no motion if None)."""
+    def encode_crops(self, x: Tensor, xyxy: Tensor, prev_xyxy: Tensor | None = None, ctx_h: Tensor | None = None) -> Tensor:
+        """BNLSTM inputs (N, D) from ``crop``'s output and the boxes (previous box: no motion if None;
+        ctx_h (N,): each box's ``frame_context``, unknown if None)."""
         cfg = self.config
-        z = self.encoder(x) if len(x) else x.new_zeros((0, self.lstm.input_size - (MOTION_DIMS if cfg.motion else 0)))
+        z = self.encoder(x) if len(x) else x.new_zeros((0, self.enc_dims))
+        parts = [z]
+        box = xyxy.to(z.dtype)
         if cfg.motion:
             prev = xyxy if prev_xyxy is None else prev_xyxy
-            z = torch.cat([z, motion_features(xyxy.to(z.dtype), prev.to(z.dtype))], dim=1)
-        return z
+            parts.append(motion_features(box, prev.to(z.dtype)))
+        if cfg.context:
+            parts.append(context_features(box, z.new_zeros(len(box)) if ctx_h is None else ctx_h.to(z.dtype)))
+        return torch.cat(parts, dim=1) if len(parts) > 1 else z
 
     def step(self, z: Tensor, h: Tensor, c: Tensor, step: Tensor) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
         """One BNLSTM step for N tracks -> (h', c', {"primary", "secondary", "conf"} logits)."""
@@ -240,7 +271,8 @@ class ActivityRuntime:
         prev = np.stack([self.last_xyxy.get(k, b) for k, b in zip(keys, boxes.astype(np.float64))])
         self.last_xyxy.update(zip(keys, boxes.astype(np.float64)))
         box_t = torch.from_numpy(boxes)
-        zin = self.net.encode(features, box_t, torch.zeros(len(boxes), dtype=torch.long), torch.from_numpy(prev.astype(np.float32)))
+        ctx = torch.full((len(boxes),), frame_context(boxes)) if self.net.config.context else None
+        zin = self.net.encode(features, box_t, torch.zeros(len(boxes), dtype=torch.long), torch.from_numpy(prev.astype(np.float32)), ctx)
         h, c, step = self.states.gather(keys, zin)
         h, c, out = self.net.step(zin, h, c, step)
         self.states.scatter(keys, h, c, step)

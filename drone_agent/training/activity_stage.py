@@ -32,7 +32,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from common.errors import ConfigError, WeightsError
-from drone_agent.perception.activity import ActivityNet, GlobalShift, RuntimeConfig
+from drone_agent.perception.activity import ActivityNet, GlobalShift, RuntimeConfig, frame_context
 from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, Perception, file_sha256, network_size, read_checkpoint
 from drone_agent.perception.tracking import TrackerConfig
 from drone_agent.training.clips import FrameTruth
@@ -52,6 +52,7 @@ class ActivityCache:
     crops: Tensor      # (N, C + 1, M, M) float16: ActivityNet.crop with the attention channel (last)
     xyxy: Tensor       # (N, 4) float32, input pixels
     prev: Tensor       # (N, 4) float32: the sequence's previous box moved by the image shift (= xyxy at its start)
+    ctx_h: Tensor      # (N,) float32: activity.frame_context of the detector's boxes in the observation's frame
     conf: Tensor       # (N,) float32 confidence target
     primary: Tensor    # (N,) int64, -1 = no target
     secondary: Tensor  # (N,) int64, -1 = no target
@@ -89,7 +90,7 @@ def build_cache(model: JointModel, box_cfg, input_wh, dataset, chunk: int, loss_
     cropper = ActivityNet(replace(model.activity.config, attention=True))  # only its crop(): weights unused
     stride = det.stride
     ego = model.activity.config.motion and model.activity.config.ego_motion
-    obs: dict[tuple, list] = {}  # sequence key -> [(crop, xyxy, prev, conf, pri, sec), ...]
+    obs: dict[tuple, list] = {}  # sequence key -> [(crop, xyxy, prev, ctx_h, conf, pri, sec), ...]
     videos = list(dataset.videos)
     counts = [len(v.frame_paths) if max_frames is None else min(max_frames, len(v.frame_paths)) for v in videos]
     with tqdm(total=sum(counts), desc="activity cache", unit="frame", disable=not progress, mininterval=5.0) as bar:
@@ -119,8 +120,9 @@ def build_cache(model: JointModel, box_cfg, input_wh, dataset, chunk: int, loss_
                     with torch.inference_mode():
                         crops = cropper.crop(raw.features, box_t, torch.from_numpy(bidx)).half()
                     conf, pri, sec = match_targets(xyxy, bidx, [truth[t]], loss_cfg.match_iou)
+                    ctx_h = frame_context(pred[0])
                     for i, k in enumerate(keys):
-                        obs.setdefault((v, c0, k), []).append((crops[i], xyxy[i], prev[i], conf[i], pri[i], sec[i]))
+                        obs.setdefault((v, c0, k), []).append((crops[i], xyxy[i], prev[i], ctx_h, conf[i], pri[i], sec[i]))
     if not obs:
         raise ConfigError("expected boxes to train ActivityNet on, got none (no people and no detections)")
     seqs_list = list(obs.values())
@@ -130,9 +132,10 @@ def build_cache(model: JointModel, box_cfg, input_wh, dataset, chunk: int, loss_
         crops=torch.stack([r[0] for r in rows]),
         xyxy=torch.from_numpy(np.array([r[1] for r in rows], np.float32)),
         prev=torch.from_numpy(np.array([r[2] for r in rows], np.float32)),
-        conf=torch.from_numpy(np.array([r[3] for r in rows], np.float32)),
-        primary=torch.from_numpy(np.array([r[4] for r in rows], np.int64)),
-        secondary=torch.from_numpy(np.array([r[5] for r in rows], np.int64)),
+        ctx_h=torch.from_numpy(np.array([r[3] for r in rows], np.float32)),
+        conf=torch.from_numpy(np.array([r[4] for r in rows], np.float32)),
+        primary=torch.from_numpy(np.array([r[5] for r in rows], np.int64)),
+        secondary=torch.from_numpy(np.array([r[6] for r in rows], np.int64)),
         seq_start=np.concatenate([[0], np.cumsum(lens)[:-1]]), seq_len=lens,
     )
 
@@ -184,7 +187,7 @@ def window_loss(net: ActivityNet, cache: ActivityCache, idx: np.ndarray, cfg: Jo
         box = cache.xyxy[ii]
         prev = box if t == 0 else cache.prev[ii]  # a window starts like a new track: no motion yet
         x = cache.crops[ii].float()
-        z = net.encode_crops(x if net.config.attention else x[:, :-1], box, prev)
+        z = net.encode_crops(x if net.config.attention else x[:, :-1], box, prev, cache.ctx_h[ii])
         hn, cn, out = net.step(z, h[:n], c[:n], torch.full((n,), t, dtype=torch.long))
         h, c = torch.cat([hn, h[n:]]), torch.cat([cn, c[n:]])
         sums["conf"] = sums["conf"] + F.binary_cross_entropy_with_logits(out["conf"], cache.conf[ii], reduction="sum")
@@ -238,7 +241,7 @@ def train_activity(args) -> int:
     box_cfg = BoxConfig.from_dict(detector_config.get("box"))
     progress = not getattr(args, "no_progress", False)
     a = model.activity.config
-    key = {"init_sha256": file_sha256(init_path), "chunk": int(args.chunk), "seed": args.seed, "max_frames": max_frames,
+    key = {"format": 2, "init_sha256": file_sha256(init_path), "chunk": int(args.chunk), "seed": args.seed, "max_frames": max_frames,
            "crop_size": a.crop_size, "alpha_e": a.alpha_e, "sigma_scale": list(a.sigma_scale), "stride": a.stride}
     cache_path = Path(args.cache) if getattr(args, "cache", None) else None
     cache = cached(cache_path, {**key, "data": str(Path(args.data).resolve())}, lambda: build_cache(

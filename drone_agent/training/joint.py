@@ -36,7 +36,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from common.errors import ConfigError, WeightsError
-from drone_agent.perception.activity import ActivityConfig, ActivityNet, GlobalShift, RuntimeConfig
+from drone_agent.perception.activity import ActivityConfig, ActivityNet, GlobalShift, RuntimeConfig, frame_context
 from drone_agent.perception.bnlstm import TrackStates
 from drone_agent.perception.joint_pipeline import runtime_config_to_dict, split_state_dict
 from drone_agent.perception.nms import iou_matrix
@@ -213,7 +213,10 @@ def joint_loss(
         prev = np.stack([prev_box.get(k, box) for k, box in zip(keys, xyxy)])
         prev_box.update(zip(keys, xyxy))
         box_t = torch.from_numpy(xyxy.astype(np.float32))
-        z = model.activity.encode(out["features"], box_t, torch.from_numpy(bidx), torch.from_numpy(prev.astype(np.float32)))
+        ctx = None
+        if model.activity.config.context:
+            ctx = torch.tensor([frame_context(p[0]) for p in predicted], dtype=torch.float32)[torch.from_numpy(bidx)]
+        z = model.activity.encode(out["features"], box_t, torch.from_numpy(bidx), torch.from_numpy(prev.astype(np.float32)), ctx)
         h, c, step = states.gather(keys, z)
         h, c, heads = model.activity.step(z, h, c, step)
         states.scatter(keys, h, c, step)
@@ -315,6 +318,9 @@ def add_joint_arguments(parser: argparse.ArgumentParser) -> None:
     _add(parser, "--cache", default=None, help="activity: file of the crop cache (built and saved if missing, reused if built for the same detector / data / settings)")
     _add(parser, "--val-every", type=int, default=500, help="activity: steps between validation losses (with --val-data; the best step ships)")
     _add(parser, "--dropout", type=float, default=0.0, help="ActivityNet: dropout on the encoded crop in training")
+    _add(parser, "--embed-dims", type=int, default=0, help="ActivityNet: Linear + ReLU bottleneck of the encoded crop to N dims (0: none)")
+    _add(parser, "--context", action="store_true",
+         help="ActivityNet: also feed log(box height / the frame's median candidate-box height) to the BNLSTM")
     _add(parser, "--weight-decay", type=float, default=0.0, help="activity: Adam weight decay of ActivityNet")
     _add(parser, "--max-clips", type=int, default=None, help="joint: use at most N training clips (evenly spaced)")
     _add(parser, "--seed", type=int, default=0)
@@ -383,6 +389,7 @@ def _build_model(args, init: dict) -> tuple[JointModel, dict]:
             alpha_e=args.expand, attention=not args.no_attention, motion=not args.no_motion,
             ego_motion=not args.no_ego_motion, hidden=args.hidden,
             enc_channels=args.enc_channels, max_steps=args.clip_len, dropout=float(getattr(args, "dropout", 0.0) or 0.0),
+            embed_dims=int(getattr(args, "embed_dims", 0) or 0), context=bool(getattr(args, "context", False)),
         ))
     return JointModel(poinet, activity), detector_config
 

@@ -18,7 +18,7 @@ def _cache(seq_lens, channels=3, m=4, seed=0):
     lens = np.asarray(seq_lens, np.int64)
     return ActivityCache(
         crops=torch.from_numpy(rng.normal(0, 1, (n, channels, m, m))).half(),
-        xyxy=torch.from_numpy(xyxy), prev=torch.from_numpy(xyxy - 1.0),
+        xyxy=torch.from_numpy(xyxy), prev=torch.from_numpy(xyxy - 1.0), ctx_h=torch.full((n,), 20.0),
         conf=torch.from_numpy((rng.random(n) > 0.5).astype(np.float32)),
         primary=torch.from_numpy(rng.integers(-1, 5, n)), secondary=torch.from_numpy(rng.integers(-1, 8, n)),
         seq_start=np.concatenate([[0], np.cumsum(lens)[:-1]]), seq_len=lens,
@@ -56,6 +56,38 @@ def test_window_loss_learns_a_separable_action():
         opt.step()
         losses.append(parts["primary"])
     assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:5])
+
+
+def test_context_feature_carries_height_against_the_frame():
+    """Primary = 1 where the box is short against its frame's context height; the crops are blank
+    and the boxes' motion and aspect (all that ActivityNet sees of them without the context) are
+    the same for both."""
+    torch.manual_seed(0)
+    rng = np.random.default_rng(2)
+    cache = _cache([6] * 60, channels=4, m=4)
+    n = len(cache)
+    ctx = np.repeat(rng.uniform(10, 40, 60), 6).astype(np.float32)
+    short = np.repeat(rng.random(60) < 0.5, 6)
+    h = np.where(short, 0.6, 1.0) * ctx
+    xyxy = np.stack([np.full(n, 10.0), np.full(n, 10.0), 10.0 + 0.4 * h, 10.0 + h], 1).astype(np.float32)
+    cache = ActivityCache(**{**cache.__dict__, "crops": torch.zeros_like(cache.crops), "xyxy": torch.from_numpy(xyxy), "prev": torch.from_numpy(xyxy),
+                             "ctx_h": torch.from_numpy(ctx), "primary": torch.from_numpy(short.astype(np.int64))})
+    finals = {}
+    for context in (False, True):
+        torch.manual_seed(0)
+        net = ActivityNet(ActivityConfig(feat_channels=3, crop_size=4, hidden=8, enc_channels=4, max_steps=4,
+                                         embed_dims=4, context=context))
+        opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+        rng_w = np.random.default_rng(0)
+        losses = []
+        for _ in range(80):
+            loss, parts = window_loss(net, cache, sample_windows(cache, 32, 4, rng_w), JointLossConfig())
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(parts["primary"])
+        finals[context] = np.mean(losses[-10:])
+    assert finals[True] < 0.3 and finals[True] < 0.5 * finals[False]
 
 
 def test_train_activity_writes_a_joint_checkpoint_that_runs(tmp_path):
