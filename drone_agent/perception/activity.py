@@ -204,6 +204,11 @@ class RuntimeConfig:
     nms_iou: float = 0.5        # confidence NMS after the heads
     min_conf: float = 0.01      # boxes below this confidence are dropped
     max_boxes: int = 64         # candidate boxes fed to the tracker per frame (by detector score)
+    det_weight: float = 0.0     # reported conf = head conf ** (1 - w) * detector score ** w
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.det_weight <= 1.0:
+            raise ConfigError(f"expected det_weight in [0, 1], got {self.det_weight}")
 
 
 @dataclass(frozen=True)
@@ -211,7 +216,7 @@ class FrameActions:
     """ActivityRuntime output for one frame, rows = kept boxes (input pixels)."""
 
     xyxy: np.ndarray          # (K, 4) float32
-    conf: np.ndarray          # (K,) float32 sigmoid of the confidence head
+    conf: np.ndarray          # (K,) float32 sigmoid of the confidence head (blended with the detector score: det_weight)
     track: np.ndarray         # (K,) int64, -1 while tentative
     primary_p: np.ndarray     # (K, n_primary) float32
     secondary_p: np.ndarray   # (K, n_secondary) float32
@@ -277,6 +282,9 @@ class ActivityRuntime:
         h, c, out = self.net.step(zin, h, c, step)
         self.states.scatter(keys, h, c, step)
         conf = torch.sigmoid(out["conf"]).numpy()
+        w = self.config.det_weight
+        if w:
+            conf = conf ** (1.0 - w) * np.clip(scores, 0.0, 1.0) ** w
         keep = nms(boxes, conf, self.config.nms_iou, self.config.min_conf)
         return FrameActions(
             xyxy=boxes[keep],

@@ -39,7 +39,7 @@ def runtime_config_to_dict(cfg: RuntimeConfig) -> dict:
     t = cfg.tracker
     return {
         "tracker": {"iou_gate": t.iou_gate, "min_hits": t.min_hits, "max_misses": t.max_misses, "velocity_gain": t.velocity_gain},
-        "nms_iou": cfg.nms_iou, "min_conf": cfg.min_conf, "max_boxes": cfg.max_boxes,
+        "nms_iou": cfg.nms_iou, "min_conf": cfg.min_conf, "max_boxes": cfg.max_boxes, "det_weight": cfg.det_weight,
     }
 
 

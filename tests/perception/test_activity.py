@@ -92,6 +92,17 @@ def test_runtime_tracks_states_and_nms():
     assert len(rt.states) == 0
 
 
+def test_runtime_blends_the_detector_score_into_conf():
+    feats = torch.randn(1, 4, 32, 32)
+    boxes = np.array([[20.0, 20.0, 30.0, 40.0], [80.0, 80.0, 90.0, 100.0]])
+    scores = np.array([0.9, 0.2])
+    head = _runtime()(feats, boxes, scores).conf
+    np.testing.assert_allclose(_runtime(det_weight=1.0)(feats, boxes, scores).conf, scores, rtol=1e-6)
+    np.testing.assert_allclose(_runtime(det_weight=0.5)(feats, boxes, scores).conf, np.sqrt(head * scores), rtol=1e-5)
+    with pytest.raises(ConfigError):
+        RuntimeConfig(det_weight=1.5)
+
+
 def test_runtime_caps_candidates_checks_lengths_and_restores_threads():
     rt = _runtime(max_boxes=2)
     feats = torch.randn(1, 4, 32, 32)
