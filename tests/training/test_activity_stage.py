@@ -39,6 +39,20 @@ def test_windows_stay_inside_one_sequence_longest_first():
     assert starts_in_long == set(range(2, 9))  # all 7 windows of the 10-step sequence are drawn
 
 
+def _primary_losses(net, cache, steps):
+    """Adam steps on windows of the cache; the primary-action loss of each."""
+    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+    rng = np.random.default_rng(0)
+    losses = []
+    for _ in range(steps):
+        loss, parts = window_loss(net, cache, sample_windows(cache, 32, 4, rng), JointLossConfig())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(parts["primary"])
+    return losses
+
+
 def test_window_loss_learns_a_separable_action():
     """Primary = 1 where the crop's mean is positive, 0 where negative: the loss must fall."""
     torch.manual_seed(0)
@@ -46,15 +60,7 @@ def test_window_loss_learns_a_separable_action():
     sign = cache.crops[:, :3].float().mean((1, 2, 3)) > 0
     cache = ActivityCache(**{**cache.__dict__, "primary": sign.long(), "conf": sign.float()})
     net = ActivityNet(ActivityConfig(feat_channels=3, crop_size=4, attention=False, hidden=8, enc_channels=4, max_steps=4))
-    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
-    rng = np.random.default_rng(0)
-    losses = []
-    for _ in range(60):
-        loss, parts = window_loss(net, cache, sample_windows(cache, 32, 4, rng), JointLossConfig())
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(parts["primary"])
+    losses = _primary_losses(net, cache, 60)
     assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:5])
 
 
@@ -70,23 +76,15 @@ def test_context_feature_carries_height_against_the_frame():
     short = np.repeat(rng.random(60) < 0.5, 6)
     h = np.where(short, 0.6, 1.0) * ctx
     xyxy = np.stack([np.full(n, 10.0), np.full(n, 10.0), 10.0 + 0.4 * h, 10.0 + h], 1).astype(np.float32)
-    cache = ActivityCache(**{**cache.__dict__, "crops": torch.zeros_like(cache.crops), "xyxy": torch.from_numpy(xyxy), "prev": torch.from_numpy(xyxy),
-                             "ctx_h": torch.from_numpy(ctx), "primary": torch.from_numpy(short.astype(np.int64))})
+    cache = ActivityCache(**{**cache.__dict__, "crops": torch.zeros_like(cache.crops), "xyxy": torch.from_numpy(xyxy),
+                             "prev": torch.from_numpy(xyxy), "ctx_h": torch.from_numpy(ctx),
+                             "primary": torch.from_numpy(short.astype(np.int64))})
     finals = {}
     for context in (False, True):
         torch.manual_seed(0)
         net = ActivityNet(ActivityConfig(feat_channels=3, crop_size=4, hidden=8, enc_channels=4, max_steps=4,
                                          embed_dims=4, context=context))
-        opt = torch.optim.Adam(net.parameters(), lr=1e-2)
-        rng_w = np.random.default_rng(0)
-        losses = []
-        for _ in range(80):
-            loss, parts = window_loss(net, cache, sample_windows(cache, 32, 4, rng_w), JointLossConfig())
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            losses.append(parts["primary"])
-        finals[context] = np.mean(losses[-10:])
+        finals[context] = np.mean(_primary_losses(net, cache, 80)[-10:])
     assert finals[True] < 0.3 and finals[True] < 0.5 * finals[False]
 
 
