@@ -266,12 +266,17 @@ def save_loss_curve(history: list[dict], path, title: str = "Joint training (POI
     ax = fig.add_subplot(1, 1, 1)
     steps = [h["step"] for h in history]
     for key in ("loss", "det", "action", "conf"):
-        vals = np.array([h[key] for h in history], np.float64)
+        vals = np.array([h.get(key, 0.0) for h in history], np.float64)
+        if not vals.any():  # e.g. "det" of the activity stage (POINet frozen)
+            continue
         if len(vals) >= 20:  # running mean over 20 steps
             vals = np.convolve(vals, np.ones(20) / 20, mode="valid")
             ax.plot(steps[19:], vals, label=key)
         else:
             ax.plot(steps, vals, label=key)
+    val = [(h["step"], h["val_loss"]) for h in history if "val_loss" in h]
+    if val:
+        ax.plot(*zip(*val), "o-", color="black", ms=3, label="validation loss")
     thawed = [h["step"] for h in history if not h.get("frozen", 0)]
     if thawed and any(h.get("frozen", 0) for h in history):
         ax.axvline(thawed[0], color="grey", ls="--", lw=1, label="detector unfrozen")
