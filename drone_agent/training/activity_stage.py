@@ -32,9 +32,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from common.errors import ConfigError, WeightsError
-from drone_agent.perception.activity import ActivityNet, GlobalShift, RuntimeConfig, frame_context
+from drone_agent.perception.activity import ActivityNet, GlobalShift, frame_context
+from drone_agent.perception.joint_pipeline import runtime_config_from_dict
 from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, Perception, file_sha256, network_size, read_checkpoint
-from drone_agent.perception.tracking import TrackerConfig
 from drone_agent.training.clips import FrameTruth
 from drone_agent.training.joint import (
     ClipSequences, JointLossConfig, JointModel, _build_model, _opt, joint_checkpoint, match_targets, save_loss_curve,
@@ -317,7 +317,8 @@ def train_activity(args) -> int:
                 val_curve=[{k: h[k] for k in ("step", "val_loss", "val_primary", "val_secondary", "val_conf")}
                            for h in history if "val_loss" in h],
                 saved_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
-    torch.save(joint_checkpoint(model, detector_config, RuntimeConfig(tracker=TrackerConfig()), meta), out)
+    runtime = runtime_config_from_dict(init["config"].get("runtime"))  # a joint --init keeps its tuned settings
+    torch.save(joint_checkpoint(model, detector_config, runtime, meta), out)
     save_loss_curve(history, out.with_name(out.stem + "_curve.png"), "ActivityNet pre-training (POINet frozen)")
     print(f"wrote {out} ({len(history)} steps, {time.time() - t0:.0f} s, of which the cache {cache_s:.0f} s)")
     return 0

@@ -38,7 +38,7 @@ from torch import Tensor, nn
 from common.errors import ConfigError, WeightsError
 from drone_agent.perception.activity import ActivityConfig, ActivityNet, GlobalShift, RuntimeConfig, frame_context
 from drone_agent.perception.bnlstm import TrackStates
-from drone_agent.perception.joint_pipeline import runtime_config_to_dict, split_state_dict
+from drone_agent.perception.joint_pipeline import runtime_config_from_dict, runtime_config_to_dict, split_state_dict
 from drone_agent.perception.nms import iou_matrix
 from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, checkpoint_dict, file_sha256, load_state, read_checkpoint
 from drone_agent.perception.tracking import Tracker, TrackerConfig
@@ -481,7 +481,7 @@ def train_joint(args) -> int:
         "batch": batch, "lr": args.lr, "activity_lr": args.activity_lr, "lambda_w": args.lambda_w,
         "train_bn": bool(args.train_bn), "frozen_frac": float(getattr(args, "frozen_frac", 0.0) or 0.0), "seed": args.seed, "threads": torch.get_num_threads(), "torch": str(torch.__version__),
     }
-    runtime = RuntimeConfig(tracker=TrackerConfig())
+    runtime = runtime_config_from_dict(init["config"].get("runtime"))  # a joint --init keeps its tuned settings
     t_start = time.time()
     last_save = t_start
     skipped = 0

@@ -106,12 +106,16 @@ def test_train_activity_writes_a_joint_checkpoint_that_runs(tmp_path):
     p = Perception.load(tmp_path / "act.pt", threads=1)
     assert isinstance(p, JointPerception)
     assert p(np.zeros((64, 96, 3), np.uint8)).primary_p is not None
-    args.init = str(tmp_path / "act.pt")  # a joint checkpoint can start the joint stage
+    ckpt = read_checkpoint(tmp_path / "act.pt")[0]
+    ckpt["config"]["runtime"]["det_weight"] = 0.3  # as scripts/tune_runtime.py --write leaves it
+    torch.save(ckpt, tmp_path / "tuned.pt")
+    args.init = str(tmp_path / "tuned.pt")  # a joint checkpoint can start the joint stage
     from drone_agent.training.joint import train_joint
 
     args.out = str(tmp_path / "joint.pt")
     args.max_steps = 1
     assert train_joint(args) == 0
+    assert read_checkpoint(tmp_path / "joint.pt")[0]["config"]["runtime"]["det_weight"] == 0.3  # kept from --init
 
 
 def test_train_activity_bad_arguments(tmp_path):
