@@ -1,7 +1,8 @@
 """ActivityNet (DESIGN §4): per-person actions over time and a "real person" confidence.
 
 For every box: crop F_t to M x M around the expanded square box, concatenate the attention
-channel, encode with two small convolutions, add the box's motion since the previous frame
+channel, encode with two small convolutions (optionally narrowed by a Linear bottleneck,
+``ActivityConfig.embed_dims``), add the box's motion since the previous frame
 (optional, see ``ActivityConfig.motion``; with ``ego_motion`` the camera's own motion, the
 global image shift between the two frames by phase correlation, is taken out of it: in image
 space the drone's drift is as fast as a walking person), step the track's BNLSTM, and read three heads:
