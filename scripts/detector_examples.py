@@ -36,6 +36,8 @@ def main() -> int:
         videos = [v for v in videos if v.name in a.videos]
     else:
         videos = sorted(videos, key=lambda v: -sum(not lb.lost for lb in v.labels.get(a.frame, ())))[:4]
+    if not videos:
+        raise SystemExit(f"detector_examples: no test video in {a.data} has a frame {a.frame}" + (f" among {a.videos}" if a.videos else ""))
     per = Perception.load(a.weights, threads=2)
     tiles = []
     for v in videos:
