@@ -32,8 +32,8 @@ def random_crop_boxes(
     s = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
     h, w = image.shape[:2]
     sw, sh = max(1, round(w * s)), max(1, round(h * s))
-    img = cv2.resize(image, (sw, sh), interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
-    boxes *= np.array([sw / w, sh / h, sw / w, sh / h], np.float32)
+    sx, sy = sw / w, sh / h
+    boxes *= np.array([sx, sy, sx, sy], np.float32)
     cw, ch = cfg.crop_wh
     ox = int(rng.integers(0, max(sw - cw, 0) + 1))
     oy = int(rng.integers(0, max(sh - ch, 0) + 1))
@@ -42,13 +42,15 @@ def random_crop_boxes(
         cx, cy = (b[0] + b[2]) / 2, (b[1] + b[3]) / 2
         ox = int(np.clip(cx - rng.uniform(0.15, 0.85) * cw, 0, max(sw - cw, 0)))
         oy = int(np.clip(cy - rng.uniform(0.15, 0.85) * ch, 0, max(sh - ch, 0)))
+    # only the crop is resampled (the scaled frame is never built): output pixel (u, v) comes from
+    # the scaled frame's (ox + u, oy + v); beyond the scaled frame's edge the crop stays zero
+    vis_w, vis_h = min(cw, sw - ox), min(ch, sh - oy)
+    m = np.array([[sx, 0.0, (sx - 1) / 2 - ox], [0.0, sy, (sy - 1) / 2 - oy]])  # pixel-centre aligned, as cv2.resize
     out = np.zeros((ch, cw, 3), np.uint8)
-    part = img[oy:oy + ch, ox:ox + cw]
-    out[: part.shape[0], : part.shape[1]] = part
+    out[:vis_h, :vis_w] = cv2.warpAffine(image, m, (vis_w, vis_h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     boxes -= np.array([ox, oy, ox, oy], np.float32)
     area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
     clipped = boxes.copy()
-    vis_w, vis_h = min(cw, part.shape[1]), min(ch, part.shape[0])
     clipped[:, [0, 2]] = np.clip(clipped[:, [0, 2]], 0, vis_w)
     clipped[:, [1, 3]] = np.clip(clipped[:, [1, 3]], 0, vis_h)
     cw_b, ch_b = clipped[:, 2] - clipped[:, 0], clipped[:, 3] - clipped[:, 1]

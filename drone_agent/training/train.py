@@ -67,6 +67,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=2, help="torch threads of the training process")
     p.add_argument("--workers", type=int, default=1, help="data loader worker processes (0 = in process)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ema", type=float, default=0.0,
+                   help="detector stage: decay of an exponential moving average of the weights, which is what the "
+                        "checkpoint holds and validation scores (0 = off; e.g. 0.999)")
     p.add_argument("--reg-weight", type=float, default=2.0, help="weight of the R loss")
     p.add_argument("--seg-loss", choices=("focal", "bce"), default="bce", help="loss of S (plus dice); also the joint stage's")
     p.add_argument("--neck", choices=NECKS, default="concat", help="POINet neck: plain concatenation (shipped) or a top-down pass first (fpn)")
@@ -178,6 +181,25 @@ def _worker_init(_: int) -> None:
 # --------------------------------------------------------------------------- schedule, curve, checkpoint
 
 
+class WeightAverage:
+    """An exponential moving average of a model's weights (and BN statistics): what a short run
+    ships, as it is less noisy than the last step's weights. The decay ramps up as
+    (1 + step) / (10 + step) so the early average does not hold the random init for long."""
+
+    def __init__(self, model: nn.Module, decay: float):
+        self.decay = decay
+        self.model = copy.deepcopy(model).requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self, model: nn.Module, step: int) -> None:
+        d = min(self.decay, (1 + step) / (10 + step))
+        for avg, cur in zip(self.model.state_dict().values(), model.state_dict().values()):
+            if avg.dtype.is_floating_point:
+                avg.mul_(d).add_(cur, alpha=1 - d)
+            else:
+                avg.copy_(cur)
+
+
 def lr_at(progress: float, step: int, base_lr: float, warmup_steps: int, min_frac: float) -> float:
     """Linear warm-up from 0.1 x base over warmup_steps, then cosine to min_frac x base at progress 1."""
     if step < warmup_steps:
@@ -287,7 +309,7 @@ def train_detector(args) -> int:
             raise WeightsError(f"expected a {task.kind} checkpoint with training state at {out}, got {ckpt['model']}")
         task = Task(task.kind, ckpt["config"], task.encode, task.loss)
         model = build_detector(task.kind, task.config)
-        load_state(model, ckpt["state_dict"], str(out))
+        load_state(model, ckpt["train"].get("raw_state_dict", ckpt["state_dict"]), str(out))
         init_meta = ckpt.get("meta", {}).get("init")
         optimizer = torch.optim.Adam(model.parameters(), lr=args.lr, betas=(0.9, 0.999), eps=1e-8)
         optimizer.load_state_dict(ckpt["train"]["optimizer"])
@@ -300,6 +322,14 @@ def train_detector(args) -> int:
     if args.backbone_weights and not args.resume:
         load_imagenet_state_dict(model.backbone, args.backbone_weights)
         log.info("backbone initialised from %s", args.backbone_weights)
+
+    if not 0.0 <= args.ema < 1.0:
+        raise ConfigError(f"expected --ema in [0, 1), got {args.ema}")
+    model.to(memory_format=torch.channels_last)  # NHWC: about 1.3x faster steps on CPU
+    averaged = WeightAverage(model, args.ema) if args.ema > 0 else None
+    if averaged is not None and args.resume:
+        load_state(averaged.model, ckpt["state_dict"], str(out))
+    net_out = averaged.model if averaged is not None else model  # what is validated and saved
 
     paths, boxes, data_meta = training_samples(args.data)
     aug = AugmentConfig(crop_wh=(args.size, args.size), scale_range=parse_scale_range(args.scale_range))
@@ -318,7 +348,7 @@ def train_detector(args) -> int:
     last_save = t_start
     step = int(train_state["step"])
     curve: list = list(train_state["curve"])
-    ema: dict[str, float] = {}
+    ema: dict[str, float] = {}  # smoothed losses for the log and the curve
 
     def progress_now() -> float:
         p = step / max(total_steps, 1)
@@ -332,6 +362,7 @@ def train_detector(args) -> int:
             "stage": "detector", "data": data_meta, "command": " ".join(["drone-agent"] + sys.argv[1:]),
             "steps": step, "epochs": round(step / steps_per_epoch, 3), "batch": args.batch, "crop": args.size,
             "lr": args.lr, "warmup_steps": args.warmup_steps, "seg_loss": args.seg_loss, "wall_s": round(wall, 1),
+            "ema": args.ema,
             "scale_range": list(aug.scale_range), "init": init_meta,
             "threads": args.threads, "torch": str(torch.__version__), "seed": args.seed,
             "saved_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -341,13 +372,15 @@ def train_detector(args) -> int:
         nonlocal last_save
         point = curve[-1] if curve else None
         if args.val_data and point is not None:
-            val = quick_validation(model, task, args.val_data, args.val_frames)
+            val = quick_validation(net_out, task, args.val_data, args.val_frames)
             point["val_ap50"] = val["det_ap50"]
             log.info("step %d validation %s", step, val)
             model.train()
         state = {"optimizer": optimizer.state_dict(), "step": step, "epoch": epoch, "curve": curve,
                  "wall_s": prev_wall + time.time() - t_start, "progress": progress_now()}
-        save_checkpoint(out, task, model, meta_now(), state)
+        if averaged is not None:
+            state["raw_state_dict"] = model.state_dict()
+        save_checkpoint(out, task, net_out, meta_now(), state)
         plot_curve(curve, curve_png_path(out), f"{task.kind} w{task.config.get('width')} ({'final' if final else 'running'})")
         last_save = time.time()
         log.info("saved %s at step %d", out, step)
@@ -371,11 +404,13 @@ def train_detector(args) -> int:
             lr = lr_at(progress_now(), step, args.lr, args.warmup_steps, args.min_lr_frac)
             for g in optimizer.param_groups:
                 g["lr"] = lr
-            losses = task.loss(model(x), targets)
+            losses = task.loss(model(x.contiguous(memory_format=torch.channels_last)), targets)
             optimizer.zero_grad(set_to_none=True)
             losses["loss"].backward()
             optimizer.step()
             step += 1
+            if averaged is not None:
+                averaged.update(model, step)
             for k, v in losses.items():
                 v = float(v.detach())
                 ema[k] = v if k not in ema else 0.9 * ema[k] + 0.1 * v

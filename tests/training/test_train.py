@@ -150,3 +150,55 @@ def test_scale_jitter_is_log_uniform_in_range():
     s = np.log(np.asarray(sides))
     assert np.log(0.5) - 0.02 <= s.min() and s.max() <= np.log(2.0) + 0.02
     assert abs(np.median(s)) < 0.1  # log-uniform: the median factor is about 1 (uniform would give 1.25, log 0.22)
+
+
+def test_crop_is_the_scaled_frame_cut_where_the_boxes_say():
+    """The crop is resampled from the frame directly; it must match resizing the whole frame, then
+    cutting, and the boxes must follow it. A frame painted with one grey level per box checks both."""
+    import cv2
+
+    from drone_agent.training.augment import AugmentConfig, random_crop_boxes
+
+    cfg = AugmentConfig(crop_wh=(96, 96), scale_range=(0.6, 2.0), hflip_p=0.0, brightness=0, contrast=0,
+                        saturation=0, blur_p=0.0, focus_p=1.0)
+    image = np.full((120, 160, 3), 20, np.uint8)
+    boxes = np.array([[30, 20, 70, 90], [100, 40, 150, 110]], np.float32)
+    for (x0, y0, x1, y1), v in zip(boxes.astype(int), (120, 240)):
+        image[y0:y1, x0:x1] = v
+    for seed in range(30):
+        crop, out = random_crop_boxes(image, boxes, np.random.default_rng(seed), cfg)
+        assert crop.shape == (96, 96, 3) and len(out) >= 1
+        for b in out:
+            x0, y0, x1, y1 = b
+            inner = crop[int(np.ceil(y0)) + 2:int(y1) - 2, int(np.ceil(x0)) + 2:int(x1) - 2, 0]
+            if inner.size:  # a box's inside holds its own grey level
+                assert np.ptp(inner) == 0 and inner[0, 0] in (120, 240)
+        s = float(np.exp(np.random.default_rng(seed).uniform(np.log(0.6), np.log(2.0))))
+        ref = cv2.resize(image, (round(160 * s), round(120 * s)), interpolation=cv2.INTER_LINEAR)
+        # find where the crop sits in the reference: the top-left corner of its content
+        hits = [(oy, ox) for oy in range(max(ref.shape[0] - 96, 0) + 1) for ox in range(max(ref.shape[1] - 96, 0) + 1)
+                if np.abs(ref[oy:oy + 96, ox:ox + 96].astype(int) - crop[:ref.shape[0] - oy, :ref.shape[1] - ox].astype(int)).max() <= 2]
+        assert hits, f"seed {seed}: the crop is no cut of the scaled frame"
+
+
+def test_weight_average_is_what_the_checkpoint_holds_and_resume_keeps_both(tiny_data, tmp_path):
+    from drone_agent.training.train import WeightAverage
+
+    net = torch.nn.Linear(2, 1)
+    avg = WeightAverage(net, decay=0.5)
+    with torch.no_grad():
+        net.weight.fill_(1.0)
+    before = avg.model.weight.clone()
+    avg.update(net, step=100)  # decay min(0.5, 101 / 110) = 0.5
+    assert torch.allclose(avg.model.weight, 0.5 * before + 0.5)
+    out = tmp_path / "ema.pt"
+    assert _train(tiny_data, out, "--max-steps", "3", "--lr", "1e-2", "--ema", "0.9") == 0
+    ckpt, _ = read_checkpoint(out)
+    raw = ckpt["train"]["raw_state_dict"]
+    key = "seg_head.2.weight"
+    assert ckpt["meta"]["ema"] == 0.9 and not torch.equal(raw[key], ckpt["state_dict"][key])
+    assert _train(tiny_data, out, "--max-steps", "4", "--resume", "--lr", "1e-2", "--ema", "0.9") == 0
+    resumed, _ = read_checkpoint(out)
+    assert resumed["meta"]["steps"] == 4 and not torch.equal(resumed["state_dict"][key], ckpt["state_dict"][key])
+    with pytest.raises(ConfigError, match="--ema"):
+        _train(tiny_data, tmp_path / "x.pt", "--ema", "1.0")
