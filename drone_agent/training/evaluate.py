@@ -313,6 +313,18 @@ def detection_ap(gt: GroundTruth, pred: Predictions, **kw) -> dict[str, APResult
     }
 
 
+def detection_ap_by_primary(gt: GroundTruth, pred: Predictions, **kw) -> dict[str, APResult]:
+    """Person-box AP over the people of each primary action, the others ignored (a detection on
+    them is neither a hit nor a false positive): which actions the detector finds. An action AP
+    cannot exceed its people's detection AP by much, so this says whether an action is lost by
+    the detector or by the action head."""
+    return {
+        name: average_precision(gt.image, gt.xyxy, pred.image, pred.xyxy, pred.conf, gt_crowd=gt.crowd,
+                                gt_ignore=gt.primary != c, **kw)
+        for c, name in enumerate(PRIMARY)
+    }
+
+
 def action_ap(gt: GroundTruth, pred: Predictions, **kw) -> tuple[dict[str, APResult], dict[str, APResult]] | None:
     """Per-class AP of (box, action) detections: (primary {class: AP}, secondary {class: AP}).
 
@@ -438,6 +450,7 @@ def score(gt: GroundTruth, pred: Predictions) -> dict:
         "tracking": None if tracks is None else {
             k: getattr(tracks, k) for k in ("frames", "gt_boxes", "matches", "misses", "false_positives", "id_switches")
         },
+        "det_ap50_by_primary": {c: r.ap for c, r in detection_ap_by_primary(gt, pred).items()},
         "n_gt": {"all": det["all"].n_gt, **{band: det[band].n_gt for band in HEIGHT_BANDS_PX}},
         "n_pred": int(len(pred.conf)),
         "pr_curves": {"recall": RECALL_THRESHOLDS.tolist(), "det": {k: r.precision_101.tolist() for k, r in det.items()}},
