@@ -313,16 +313,16 @@ def detection_ap(gt: GroundTruth, pred: Predictions, **kw) -> dict[str, APResult
     }
 
 
-def detection_ap_by_primary(gt: GroundTruth, pred: Predictions, **kw) -> dict[str, APResult]:
-    """Person-box AP over the people of each primary action, the others ignored (a detection on
-    them is neither a hit nor a false positive): which actions the detector finds. An action AP
-    cannot exceed its people's detection AP by much, so this says whether an action is lost by
-    the detector or by the action head."""
-    return {
-        name: average_precision(gt.image, gt.xyxy, pred.image, pred.xyxy, pred.conf, gt_crowd=gt.crowd,
-                                gt_ignore=gt.primary != c, **kw)
-        for c, name in enumerate(PRIMARY)
-    }
+def detection_recall_by_primary(gt: GroundTruth, pred: Predictions, **kw) -> dict[str, float | None]:
+    """Per primary action, the fraction of its people that some detection finds (IoU 0.5, any
+    score, the AP matching rules; None: no such people). An action's AP is bounded by it, so it
+    says whether the detector or the action head loses an action."""
+    out = {}
+    for c, name in enumerate(PRIMARY):
+        r = average_precision(gt.image, gt.xyxy, pred.image, pred.xyxy, pred.conf, gt_crowd=gt.crowd,
+                              gt_ignore=gt.primary != c, **kw)
+        out[name] = r.tp / r.n_gt if r.n_gt else None
+    return out
 
 
 def action_ap(gt: GroundTruth, pred: Predictions, **kw) -> tuple[dict[str, APResult], dict[str, APResult]] | None:
@@ -450,7 +450,7 @@ def score(gt: GroundTruth, pred: Predictions) -> dict:
         "tracking": None if tracks is None else {
             k: getattr(tracks, k) for k in ("frames", "gt_boxes", "matches", "misses", "false_positives", "id_switches")
         },
-        "det_ap50_by_primary": {c: r.ap for c, r in detection_ap_by_primary(gt, pred).items()},
+        "det_recall_by_primary": detection_recall_by_primary(gt, pred),
         "n_gt": {"all": det["all"].n_gt, **{band: det[band].n_gt for band in HEIGHT_BANDS_PX}},
         "n_pred": int(len(pred.conf)),
         "pr_curves": {"recall": RECALL_THRESHOLDS.tolist(), "det": {k: r.precision_101.tolist() for k, r in det.items()}},

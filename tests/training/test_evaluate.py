@@ -177,19 +177,17 @@ def test_action_ap_hand_made():
     assert no_head["primary_map"] is None and no_head["secondary_map"] is None and no_head["det_ap50"] == pytest.approx(1.0)
 
 
-def test_detection_ap_by_primary_action():
+def test_detection_recall_by_primary_action():
     walking, sitting = PRIMARY.index("Walking"), PRIMARY.index("Sitting")
     other = [100.0, 100.0, 110.0, 130.0]
-    # image 0: A walks (found), image 1: B sits (missed), a false positive far from everyone in image 1
-    gt = GroundTruth.build([0, 1], [0, 1], [BOX, other], primary=[walking, sitting])
+    # image 0: A walks (found) and C walks (missed); image 1: B sits (missed); a far false positive
+    gt = GroundTruth.build([0, 1], [0, 0, 1], [BOX, [200.0, 0.0, 210.0, 20.0], other], primary=[walking, walking, sitting])
     far = [300.0, 300.0, 310.0, 330.0]
     pred = Predictions(np.array([0, 1]), np.array([BOX, far], float), np.array([0.9, 0.8]), np.full(2, -1), None, None)
-    res = score(gt, pred)["det_ap50_by_primary"]
-    assert res["Walking"] == pytest.approx(1.0)  # the far false positive ranks below A's hit
-    assert res["Sitting"] == pytest.approx(0.0)  # A's box is ignored for Sitting, not a false positive
-    assert res["Standing"] is None
-    found_b = Predictions(np.array([0, 1]), np.array([BOX, other], float), np.array([0.9, 0.8]), np.full(2, -1), None, None)
-    assert score(gt, found_b)["det_ap50_by_primary"]["Sitting"] == pytest.approx(1.0)
+    res = score(gt, pred)["det_recall_by_primary"]
+    assert res["Walking"] == pytest.approx(0.5) and res["Sitting"] == pytest.approx(0.0) and res["Standing"] is None
+    found_b = Predictions(np.array([0, 1]), np.array([BOX, other], float), np.array([0.9, 0.01]), np.full(2, -1), None, None)
+    assert score(gt, found_b)["det_recall_by_primary"]["Sitting"] == pytest.approx(1.0)  # any score counts
 
 
 def test_score_on_empty_everything():
