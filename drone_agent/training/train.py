@@ -182,9 +182,10 @@ def _worker_init(_: int) -> None:
 
 
 class WeightAverage:
-    """An exponential moving average of a model's weights (and BN statistics): what a short run
-    ships, as it is less noisy than the last step's weights. The decay ramps up as
-    (1 + step) / (10 + step) so the early average does not hold the random init for long."""
+    """An exponential moving average of a model's weights: what a short run ships, as it is less
+    noisy than the last step's weights. The decay ramps up as (1 + step) / (10 + step) so the
+    early average does not hold the random init for long. BN statistics are averaged too, but
+    they must be recomputed for the averaged weights before use (``recalibrate_bn``)."""
 
     def __init__(self, model: nn.Module, decay: float):
         self.decay = decay
@@ -198,6 +199,35 @@ class WeightAverage:
                 avg.mul_(d).add_(cur, alpha=1 - d)
             else:
                 avg.copy_(cur)
+
+
+BN_CALIBRATION_BATCHES = 100  # batches of training crops that set an averaged model's BN statistics
+
+
+def calibration_batches(dataset: "CropDataset", n_batches: int, batch: int, seed: int):
+    """``n_batches`` input batches of random training crops (the same ones for the same seed and epoch)."""
+    rng = np.random.default_rng((seed, 7919))
+    for _ in range(n_batches):
+        yield torch.stack([dataset[int(i)][0] for i in rng.integers(0, len(dataset), batch)])
+
+
+@torch.no_grad()
+def recalibrate_bn(model: nn.Module, batches) -> None:
+    """Recompute every BatchNorm's running statistics as the plain average over ``batches`` in
+    training mode. An average of weights does not fit the average of the BN statistics (early in
+    a run the two differ enough to halve S), so an averaged model needs its own."""
+    bns = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    momenta = [m.momentum for m in bns]
+    was_training = model.training
+    for m in bns:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative average
+    model.train()
+    for x in batches:
+        model(x.contiguous(memory_format=torch.channels_last))
+    for m, momentum in zip(bns, momenta):
+        m.momentum = momentum
+    model.train(was_training)
 
 
 def lr_at(progress: float, step: int, base_lr: float, warmup_steps: int, min_frac: float) -> float:
@@ -362,7 +392,7 @@ def train_detector(args) -> int:
             "stage": "detector", "data": data_meta, "command": " ".join(["drone-agent"] + sys.argv[1:]),
             "steps": step, "epochs": round(step / steps_per_epoch, 3), "batch": args.batch, "crop": args.size,
             "lr": args.lr, "warmup_steps": args.warmup_steps, "seg_loss": args.seg_loss, "wall_s": round(wall, 1),
-            "ema": args.ema,
+            "ema": args.ema, "bn_calibration_batches": BN_CALIBRATION_BATCHES if args.ema > 0 else 0,
             "scale_range": list(aug.scale_range), "init": init_meta,
             "threads": args.threads, "torch": str(torch.__version__), "seed": args.seed,
             "saved_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -371,6 +401,8 @@ def train_detector(args) -> int:
     def save(final: bool) -> None:
         nonlocal last_save
         point = curve[-1] if curve else None
+        if averaged is not None:
+            recalibrate_bn(averaged.model, calibration_batches(dataset, BN_CALIBRATION_BATCHES, args.batch, args.seed))
         if args.val_data and point is not None:
             val = quick_validation(net_out, task, args.val_data, args.val_frames)
             point["val_ap50"] = val["det_ap50"]

@@ -202,3 +202,16 @@ def test_weight_average_is_what_the_checkpoint_holds_and_resume_keeps_both(tiny_
     assert resumed["meta"]["steps"] == 4 and not torch.equal(resumed["state_dict"][key], ckpt["state_dict"][key])
     with pytest.raises(ConfigError, match="--ema"):
         _train(tiny_data, tmp_path / "x.pt", "--ema", "1.0")
+
+
+def test_recalibrate_bn_sets_the_plain_average_over_the_batches():
+    from drone_agent.training.train import recalibrate_bn
+
+    net = torch.nn.Sequential(torch.nn.Conv2d(3, 2, 1), torch.nn.BatchNorm2d(2)).eval()
+    net[1].running_mean.fill_(5.0)  # stale statistics, as an average of weights leaves them
+    batches = [torch.randn(4, 3, 8, 8) + k for k in range(3)]
+    recalibrate_bn(net, batches)
+    with torch.no_grad():
+        means = torch.stack([net[0](x).mean(dim=(0, 2, 3)) for x in batches])
+    assert torch.allclose(net[1].running_mean, means.mean(0), atol=1e-5)
+    assert not net.training and net[1].momentum == 0.1  # left as it was found
