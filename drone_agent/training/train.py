@@ -322,6 +322,8 @@ def train_detector(args) -> int:
         raise ConfigError(f"expected --size a multiple of 32 and >= 64, got {args.size}")
     if args.batch < 1 or args.epochs <= 0:
         raise ConfigError(f"expected --batch >= 1 and --epochs > 0, got {args.batch} and {args.epochs}")
+    if not 0.0 <= args.ema < 1.0:
+        raise ConfigError(f"expected --ema in [0, 1), got {args.ema}")
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     out = Path(args.out)
@@ -353,8 +355,6 @@ def train_detector(args) -> int:
         load_imagenet_state_dict(model.backbone, args.backbone_weights)
         log.info("backbone initialised from %s", args.backbone_weights)
 
-    if not 0.0 <= args.ema < 1.0:
-        raise ConfigError(f"expected --ema in [0, 1), got {args.ema}")
     model.to(memory_format=torch.channels_last)  # NHWC: about 1.3x faster steps on CPU
     averaged = WeightAverage(model, args.ema) if args.ema > 0 else None
     if averaged is not None and args.resume:
@@ -378,7 +378,7 @@ def train_detector(args) -> int:
     last_save = t_start
     step = int(train_state["step"])
     curve: list = list(train_state["curve"])
-    ema: dict[str, float] = {}  # smoothed losses for the log and the curve
+    smoothed: dict[str, float] = {}  # running means of the losses, for the log and the curve
 
     def progress_now() -> float:
         p = step / max(total_steps, 1)
@@ -445,14 +445,14 @@ def train_detector(args) -> int:
                 averaged.update(model, step)
             for k, v in losses.items():
                 v = float(v.detach())
-                ema[k] = v if k not in ema else 0.9 * ema[k] + 0.1 * v
+                smoothed[k] = v if k not in smoothed else 0.9 * smoothed[k] + 0.1 * v
             bar.update(1)
             if step % args.log_every == 0:
                 curve.append({"step": step, "epoch": round(step / steps_per_epoch, 3), "lr": lr,
-                              "wall_s": round(prev_wall + time.time() - t_start, 1), **{k: round(v, 5) for k, v in ema.items()}})
-                bar.set_postfix({k: f"{v:.3f}" for k, v in ema.items()})
+                              "wall_s": round(prev_wall + time.time() - t_start, 1), **{k: round(v, 5) for k, v in smoothed.items()}})
+                bar.set_postfix({k: f"{v:.3f}" for k, v in smoothed.items()})
                 if args.no_progress or not sys.stderr.isatty():
-                    log.info("step %d/%d lr %.2e %s", step, total_steps, lr, " ".join(f"{k} {v:.4f}" for k, v in ema.items()))
+                    log.info("step %d/%d lr %.2e %s", step, total_steps, lr, " ".join(f"{k} {v:.4f}" for k, v in smoothed.items()))
             out_of_time = budget_s is not None and time.time() - t_start >= budget_s
             if step >= total_steps or out_of_time:
                 stop = True
@@ -464,7 +464,7 @@ def train_detector(args) -> int:
     bar.close()
     if not curve or curve[-1]["step"] != step:
         curve.append({"step": step, "epoch": round(step / steps_per_epoch, 3),
-                      "wall_s": round(prev_wall + time.time() - t_start, 1), **{k: round(v, 5) for k, v in ema.items()}})
+                      "wall_s": round(prev_wall + time.time() - t_start, 1), **{k: round(v, 5) for k, v in smoothed.items()}})
     save(final=True)
     print(f"wrote {out} ({step} steps, {step / steps_per_epoch:.2f} epochs, {prev_wall + time.time() - t_start:.0f} s)")
     return 0
