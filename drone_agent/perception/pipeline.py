@@ -25,6 +25,7 @@ from common.actions import PRIMARY, SECONDARY_WITH_NONE
 from common.errors import WeightsError
 from drone_agent.perception.boxes import BoxConfig, generate_boxes, map_boxes_to_frame
 from drone_agent.perception.poinet import POINet, POINetConfig
+from drone_agent.perception.refine import refine_boxes
 from drone_agent.perception.types import Detections
 
 log = logging.getLogger(__name__)
@@ -192,6 +193,8 @@ class Perception:
             seg = torch.sigmoid(out["seg_logits"][0, 0]).numpy()
             reg = out["reg"][0].numpy()
             boxes_map, scores = generate_boxes(seg, reg, self.box_cfg)
+            if getattr(self.model, "box_refiner", None) is not None:
+                boxes_map = refine_boxes(self.model.box_refiner, out, x, boxes_map, self.stride)
             features = out["features"]
         h, w = frame_bgr.shape[:2]
         return RawDetections(boxes_map, scores, features, self.stride, scale_xy, (w, h))

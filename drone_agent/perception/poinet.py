@@ -11,6 +11,8 @@ plain concatenation: the default, what the shipped weights use (fpn scored lower
 trial, see the model card) and what checkpoints without a "neck" entry mean. The heads
 are depthwise-separable: 3x3 depthwise + 1x1 to ``head_channels`` + ReLU + 1x1 to the output
 (S: 1 channel of logits; R: 2 channels through a sigmoid, so r0, r1 lie in [0, 1]).
+``box_refiner = True`` adds ``BoxRefiner`` (refine.py), which corrects each decoded box from
+crops of F_t, S and the input image; ``Perception`` runs it after the box generator.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from drone_agent.perception.backbone import STRIDES, MobileNetV2Backbone
+from drone_agent.perception.refine import BoxRefiner
 
 SEG_PRIOR = 0.01  # initial foreground probability of the S head (focal-loss style bias)
 # ImageNet normalisation, applied inside the model so callers pass RGB in [0, 1]
@@ -38,6 +41,7 @@ class POINetConfig:
     lateral_channels: int = 16  # channels each backbone stage contributes to F_t
     head_channels: int = 32  # hidden channels of the S and R heads
     neck: str = "concat"  # "concat" or "fpn" (top-down pass before the concatenation)
+    box_refiner: bool = False  # a second look at each decoded box (perception/refine.py; not in the paper)
 
     @property
     def feat_channels(self) -> int:  # channels of F_t
@@ -119,6 +123,8 @@ class POINet(nn.Module):
         c = config.feat_channels
         self.seg_head = Head(c, config.head_channels, 1, bias_init=-math.log((1 - SEG_PRIOR) / SEG_PRIOR))
         self.reg_head = Head(c, config.head_channels, 2)
+        # used after the box generator (Perception), not in forward: it needs the boxes
+        self.box_refiner = BoxRefiner(c) if config.box_refiner else None
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 

@@ -74,6 +74,8 @@ def export_onnx(weights: str | Path | None, out: Path, size_wh: tuple[int, int] 
         "input_wh": [w, h], "input": "RGB [0, 1], (1, 3, H, W)", "outputs": list(OUTPUTS),
         "config": ckpt["config"], "source": str(path),
     }
+    if ckpt["config"].get("box_refiner"):  # it runs per box after the box generator, outside this graph
+        sidecar["box_refiner"] = "not exported: boxes from this graph are the box generator's, unrefined"
     if check:
         import onnxruntime as ort
 

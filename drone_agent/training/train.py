@@ -46,8 +46,9 @@ MODELS = ("poinet", "dense-baseline")
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, help="data set directory (Okutama-Action layout); its train split is used")
     p.add_argument("--out", required=True, help="checkpoint to write (W.pt)")
-    p.add_argument("--stage", choices=("detector", "activity", "joint"), default="detector",
-                   help="detector: POINet alone; activity: ActivityNet on a frozen --init detector (fast warm-up); joint: both together")
+    p.add_argument("--stage", choices=("detector", "activity", "joint", "box-refiner"), default="detector",
+                   help="detector: POINet alone; activity: ActivityNet on a frozen --init detector (fast warm-up); joint: both "
+                        "together; box-refiner: POINet's box refiner on a frozen --init (poinet or joint) checkpoint")
     p.add_argument("--model", choices=MODELS, default="poinet", help="detector stage: POINet or the dense-proposal baseline")
     p.add_argument("--epochs", type=float, default=10.0, help="passes over the training frames (one random crop each)")
     p.add_argument("--batch", type=int, default=8)
@@ -310,6 +311,10 @@ def main(args) -> int:
         from drone_agent.training.joint import train_joint
 
         return int(train_joint(args) or 0)
+    if args.stage == "box-refiner":
+        from drone_agent.training.box_refiner import train_box_refiner
+
+        return train_box_refiner(args)
     if args.stage == "activity":
         from drone_agent.training.activity_stage import train_activity
 

@@ -215,3 +215,20 @@ def test_recalibrate_bn_sets_the_plain_average_over_the_batches():
         means = torch.stack([net[0](x).mean(dim=(0, 2, 3)) for x in batches])
     assert torch.allclose(net[1].running_mean, means.mean(0), atol=1e-5)
     assert not net.training and net[1].momentum == 0.1  # left as it was found
+
+
+def test_box_refiner_stage_keeps_the_rest_of_the_checkpoint(tiny_data, tmp_path):
+    det = tmp_path / "det.pt"
+    assert _train(tiny_data, det, "--max-steps", "2") == 0
+    out = tmp_path / "ref.pt"
+    assert _train(tiny_data, out, "--stage", "box-refiner", "--init", str(det), "--max-steps", "3", "--max-frames", "4") == 0
+    before, after = read_checkpoint(det)[0], read_checkpoint(out)[0]
+    assert after["config"]["box_refiner"] is True and after["meta"]["box_refiner"]["steps"] == 3
+    assert after["meta"]["box_refiner"]["examples"] >= 3  # a jittered copy of every person at least
+    for k, v in before["state_dict"].items():  # the detector is frozen
+        assert torch.equal(v, after["state_dict"][k]), k
+    assert any(k.startswith("box_refiner.") for k in after["state_dict"])
+    det_out = Perception.load(out, threads=1)(np.zeros((64, 96, 3), np.uint8))
+    assert det_out.xyxy.shape[1] == 4
+    with pytest.raises(ConfigError, match="--init"):
+        _train(tiny_data, tmp_path / "x.pt", "--stage", "box-refiner")

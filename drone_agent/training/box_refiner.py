@@ -1,0 +1,166 @@
+"""`drone-agent train --stage box-refiner --init W.pt`: POINet's box refiner on a frozen detector.
+
+1. The frozen detector of --init (a poinet or joint checkpoint) runs on ``--max-frames`` training
+   frames spread over the set, at the inference size, and decodes its boxes with the
+   checkpoint's box settings. Each box that overlaps a person (IoU >= 0.2) becomes an example,
+   and so does one jittered copy of every person's true box (people the decoder missed or merged
+   still teach the refiner). The refiner's inputs (crops of F_t, S and the image) are kept.
+2. The refiner (``perception/refine.py``) trains on them: smooth L1 on the box corrections,
+   Adam at ``--lr``, batches of ``--batch``, cosine decay over ``--time-budget-min`` (or
+   ``--epochs`` passes). Everything else in the checkpoint stays as it was, a joint model's
+   ActivityNet included.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from common.errors import ConfigError, WeightsError
+from drone_agent.perception.boxes import BoxConfig, generate_boxes
+from drone_agent.perception.joint_pipeline import split_state_dict
+from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, Perception, file_sha256, read_checkpoint
+from drone_agent.perception.poinet import POINet, POINetConfig
+from drone_agent.perception.refine import target_deltas
+
+log = logging.getLogger(__name__)
+
+MATCH_IOU = 0.2
+JITTER_SHIFT = 0.15  # of the box size
+JITTER_LOG_SCALE = 0.3
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    ix = np.clip(np.minimum(a[:, None, 2], b[None, :, 2]) - np.maximum(a[:, None, 0], b[None, :, 0]), 0, None)
+    iy = np.clip(np.minimum(a[:, None, 3], b[None, :, 3]) - np.maximum(a[:, None, 1], b[None, :, 1]), 0, None)
+    inter = ix * iy
+    area = lambda x: (x[:, 2] - x[:, 0]) * (x[:, 3] - x[:, 1])  # noqa: E731
+    return inter / np.maximum(area(a)[:, None] + area(b)[None, :] - inter, 1e-9)
+
+
+def _jitter(boxes: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    wh = boxes[:, 2:] - boxes[:, :2]
+    c = (boxes[:, :2] + boxes[:, 2:]) / 2 + rng.uniform(-JITTER_SHIFT, JITTER_SHIFT, wh.shape) * wh
+    wh = wh * np.exp(rng.uniform(-JITTER_LOG_SCALE, JITTER_LOG_SCALE, wh.shape))
+    return np.concatenate([c - wh / 2, c + wh / 2], axis=1)
+
+
+def collect_examples(per: Perception, paths: list[str], boxes: list[np.ndarray], frames: int, seed: int):
+    """(map crops, image crops, log sizes, target deltas) over ``frames`` frames spread over the set."""
+    refiner = per.model.box_refiner
+    rng = np.random.default_rng(seed)
+    maps, imgs, sizes, targets = [], [], [], []
+    for i in np.linspace(0, len(paths) - 1, min(frames, len(paths))).astype(int):
+        frame = cv2.imread(paths[i], cv2.IMREAD_COLOR)
+        if frame is None or len(boxes[i]) == 0:
+            continue
+        x, scale_xy = per.prepare(frame)
+        with torch.no_grad():
+            out = per.model(x)
+        seg = torch.sigmoid(out["seg_logits"][0, 0]).numpy()
+        found, _ = generate_boxes(seg, out["reg"][0].numpy(), per.box_cfg)
+        truth = boxes[i] * np.array([scale_xy[0], scale_xy[1]] * 2, np.float32)
+        props = found.astype(np.float64) * per.stride
+        pair_truth = np.zeros((0, 4))
+        if len(props):
+            iou = _iou(props, truth)
+            best = iou.argmax(axis=1)
+            ok = iou[np.arange(len(props)), best] >= MATCH_IOU
+            props, pair_truth = props[ok], truth[best[ok]]
+        props = np.concatenate([props, _jitter(truth.astype(np.float64), rng)])
+        pair_truth = np.concatenate([pair_truth, truth])
+        b = torch.as_tensor(props, dtype=torch.float32)
+        with torch.no_grad():
+            m, im, lw, sq = refiner.inputs(out["features"], torch.sigmoid(out["seg_logits"]), x, b,
+                                           torch.zeros(len(b), dtype=torch.int64), per.stride)
+        maps.append(m.half())
+        imgs.append(im.half())
+        sizes.append(lw)
+        targets.append(target_deltas(b, sq, torch.as_tensor(pair_truth, dtype=torch.float32)))
+    if not maps:
+        raise ConfigError("expected training frames with people for --stage box-refiner, got none")
+    return torch.cat(maps), torch.cat(imgs), torch.cat(sizes), torch.cat(targets)
+
+
+def train_box_refiner(args) -> int:
+    from drone_agent.training.train import lr_at, training_samples
+
+    if not args.init:
+        raise ConfigError("expected --init W.pt (a poinet or joint checkpoint) for --stage box-refiner, got none")
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    ckpt, path = read_checkpoint(args.init)
+    if ckpt["model"] not in ("poinet", "joint"):
+        raise WeightsError(f"expected a poinet or joint checkpoint for --stage box-refiner in {path}, got {ckpt['model']!r}")
+    parts = split_state_dict(ckpt["state_dict"], ("poinet", "activity"), str(path)) if ckpt["model"] == "joint" else None
+    det_state = parts["poinet"] if parts else ckpt["state_dict"]
+    config = {**ckpt["config"], "box_refiner": True}
+    net = POINet(POINetConfig.from_dict(config))
+    det_state = {k: v for k, v in det_state.items() if not k.startswith("box_refiner.")}  # a refiner is retrained
+    missing, unexpected = net.load_state_dict(det_state, strict=False)
+    if unexpected or any(not k.startswith("box_refiner.") for k in missing):
+        raise WeightsError(f"expected the weights of a POINet in {path}, got missing {missing[:4]}, unexpected {unexpected[:4]}")
+    refiner = net.box_refiner
+    box_cfg = BoxConfig.from_dict(config.get("box"))
+    per = Perception(net, "poinet", "box-refiner-training", box_cfg, tuple(config.get("input_wh", DEFAULT_INPUT_WH)),
+                     threads=args.threads, optimise=False)
+
+    t0 = time.time()
+    paths, boxes, data_meta = training_samples(args.data)
+    frames = args.max_frames if args.max_frames is not None else 1500
+    maps, imgs, sizes, targets = collect_examples(per, paths, boxes, frames, args.seed)
+    collect_s = time.time() - t0
+    n = len(targets)
+    log.info("box refiner: %d examples from %d frames in %.0f s", n, min(frames, len(paths)), collect_s)
+
+    refiner.train()
+    optimizer = torch.optim.Adam(refiner.parameters(), lr=args.lr, betas=(0.9, 0.999), eps=1e-8, weight_decay=1e-5)
+    steps_per_epoch = max(1, n // args.batch)
+    total = args.max_steps if args.max_steps is not None else int(math.ceil(args.epochs * steps_per_epoch))
+    budget_s = None if args.time_budget_min is None else 60.0 * args.time_budget_min
+    gen = torch.Generator().manual_seed(args.seed)
+    t1, step, smoothed, curve = time.time(), 0, None, []
+    while step < total and (budget_s is None or time.time() - t1 < budget_s):
+        for idx in torch.randperm(n, generator=gen).split(args.batch):
+            if len(idx) < args.batch or step >= total or (budget_s is not None and time.time() - t1 >= budget_s):
+                break
+            progress = step / total if budget_s is None else max(step / total, (time.time() - t1) / budget_s)
+            for g in optimizer.param_groups:
+                g["lr"] = lr_at(progress, step, args.lr, args.warmup_steps, args.min_lr_frac)
+            pred = refiner(maps[idx].float(), imgs[idx].float(), sizes[idx])
+            loss = F.smooth_l1_loss(pred, targets[idx], beta=0.05)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            step += 1
+            v = float(loss.detach())
+            smoothed = v if smoothed is None else 0.98 * smoothed + 0.02 * v
+            if step % args.log_every == 0:
+                curve.append({"step": step, "wall_s": round(time.time() - t1, 1), "loss": round(smoothed, 5)})
+                log.info("step %d/%d smooth L1 %.4f", step, total, smoothed)
+    train_s = time.time() - t1
+    state = {k: v.contiguous() for k, v in net.state_dict().items()}
+    if parts is not None:
+        state = {**{f"poinet.{k}": v for k, v in state.items()}, **{f"activity.{k}": v for k, v in parts["activity"].items()}}
+    meta = {
+        **ckpt.get("meta", {}),
+        "box_refiner": {
+            "command": " ".join(["drone-agent"] + sys.argv[1:]), "data": data_meta, "frames": min(frames, len(paths)),
+            "examples": n, "steps": step, "collect_s": round(collect_s, 1), "train_s": round(train_s, 1),
+            "batch": args.batch, "lr": args.lr, "init": {"path": str(path), "sha256": file_sha256(path)}, "curve": curve,
+            "saved_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        },
+    }
+    out = {**{k: v for k, v in ckpt.items() if k != "train"}, "config": config, "state_dict": state, "meta": meta}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    torch.save(out, args.out)
+    print(f"wrote {args.out} (box refiner: {n} examples, {step} steps, {collect_s + train_s:.0f} s; the rest of {path} unchanged)")
+    return 0
