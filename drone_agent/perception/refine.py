@@ -10,6 +10,7 @@ log width and height ratios. It changes the boxes, never the scores or the set o
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -70,8 +71,6 @@ def target_deltas(boxes_px: Tensor, squares: Tensor, truth_px: Tensor) -> Tensor
 @torch.no_grad()
 def refine_boxes(refiner: BoxRefiner, out: dict[str, Tensor], image: Tensor, boxes_map, stride: int):
     """Refined boxes (N, 4) in map cells (numpy float32) for one image's boxes in map cells."""
-    import numpy as np
-
     if len(boxes_map) == 0:
         return boxes_map
     b = torch.as_tensor(np.asarray(boxes_map, np.float32)) * stride

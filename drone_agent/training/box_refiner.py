@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 
 from common.errors import ConfigError, WeightsError
-from drone_agent.perception.boxes import BoxConfig, generate_boxes
+from drone_agent.perception.boxes import BoxConfig, _iou_matrix, generate_boxes
 from drone_agent.perception.joint_pipeline import split_state_dict
 from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, Perception, file_sha256, read_checkpoint
 from drone_agent.perception.poinet import POINet, POINetConfig
@@ -36,14 +36,6 @@ log = logging.getLogger(__name__)
 MATCH_IOU = 0.2
 JITTER_SHIFT = 0.15  # of the box size
 JITTER_LOG_SCALE = 0.3
-
-
-def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    ix = np.clip(np.minimum(a[:, None, 2], b[None, :, 2]) - np.maximum(a[:, None, 0], b[None, :, 0]), 0, None)
-    iy = np.clip(np.minimum(a[:, None, 3], b[None, :, 3]) - np.maximum(a[:, None, 1], b[None, :, 1]), 0, None)
-    inter = ix * iy
-    area = lambda x: (x[:, 2] - x[:, 0]) * (x[:, 3] - x[:, 1])  # noqa: E731
-    return inter / np.maximum(area(a)[:, None] + area(b)[None, :] - inter, 1e-9)
 
 
 def _jitter(boxes: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -71,7 +63,7 @@ def collect_examples(per: Perception, paths: list[str], boxes: list[np.ndarray],
         props = found.astype(np.float64) * per.stride
         pair_truth = np.zeros((0, 4))
         if len(props):
-            iou = _iou(props, truth)
+            iou = _iou_matrix(props, truth.astype(np.float64))[0]
             best = iou.argmax(axis=1)
             ok = iou[np.arange(len(props)), best] >= MATCH_IOU
             props, pair_truth = props[ok], truth[best[ok]]
