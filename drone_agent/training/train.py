@@ -396,7 +396,7 @@ def train_detector(args) -> int:
         return {
             "stage": "detector", "data": data_meta, "command": " ".join(["drone-agent"] + sys.argv[1:]),
             "steps": step, "epochs": round(step / steps_per_epoch, 3), "batch": args.batch, "crop": args.size,
-            "lr": args.lr, "warmup_steps": args.warmup_steps, "seg_loss": args.seg_loss, "wall_s": round(wall, 1),
+            "lr": args.lr, "warmup_steps": args.warmup_steps, "seg_loss": args.seg_loss, "wall_s": round(wall, 3),
             "ema": args.ema, "bn_calibration_batches": BN_CALIBRATION_BATCHES if args.ema > 0 else 0,
             "scale_range": list(aug.scale_range), "init": init_meta,
             "threads": args.threads, "torch": str(torch.__version__), "seed": args.seed,

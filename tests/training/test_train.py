@@ -129,7 +129,8 @@ def test_init_run_records_its_start_and_scale_range(tiny_data, tmp_path):
     assert _train(tiny_data, out, "--max-steps", "2", "--init", str(first), "--scale-range", "0.8", "2.0") == 0
     meta = read_checkpoint(out)[0]["meta"]
     assert meta["scale_range"] == [0.8, 2.0]
-    assert meta["init"]["path"] == str(first.resolve()) and meta["init"]["steps"] == 2 and meta["init"]["wall_s"] > 0
+    assert meta["init"]["path"] == str(first.resolve()) and meta["init"]["steps"] == 2
+    assert meta["init"]["wall_s"] == read_checkpoint(first)[0]["meta"]["wall_s"]  # the start's own training time
     assert _train(tiny_data, out, "--max-steps", "3", "--resume") == 0
     assert read_checkpoint(out)[0]["meta"]["init"]["sha256"] == meta["init"]["sha256"]  # carried through resumes
     with pytest.raises(ConfigError, match="scale range"):
