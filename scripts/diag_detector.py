@@ -7,6 +7,9 @@ Also prints the pixel-level quality of S (dice at 0.5, mean S on people / backgr
 ``--grid key=v1,v2 ...`` then scores every combination of those box-generator settings on the
 predicted maps (pick them on a validation set, never on the test set); ``--write OUT.pt`` then
 stores the best combination (highest AP50 over all people) as the checkpoint's box settings.
+With a box refiner in the checkpoint, a row "+refiner" scores the refined predicted boxes, and
+the mean IoU of the boxes that overlap a person (IoU >= 0.2) is printed before and after refining
+(``--split train`` on the training set shows whether the refiner memorised it).
 
     .venv/bin/python scripts/diag_detector.py --weights drone_agent/weights/poinet.pt --data data/test
 """
@@ -26,8 +29,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from drone_agent.data.okutama import DataSet  # noqa: E402
-from drone_agent.perception.boxes import generate_boxes, map_boxes_to_frame  # noqa: E402
+from drone_agent.perception.boxes import _iou_matrix, generate_boxes, map_boxes_to_frame  # noqa: E402
 from drone_agent.perception.pipeline import Perception, read_checkpoint  # noqa: E402
+from drone_agent.perception.refine import refine_boxes  # noqa: E402
 from drone_agent.training.evaluate import average_precision  # noqa: E402
 from drone_agent.training.targets import encode_targets  # noqa: E402
 
@@ -38,6 +42,8 @@ def main() -> int:
     p.add_argument("--data", required=True)
     p.add_argument("--frames", type=int, default=12, help="frames per video (spread over the video)")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--split", default="test", choices=("train", "test", "all"))
+    p.add_argument("--videos", type=int, default=None, help="only the first N videos of the split")
     p.add_argument("--box", nargs="*", default=[], help="BoxConfig overrides key=value")
     p.add_argument("--grid", nargs="*", default=[], help="BoxConfig values to search, key=v1,v2,...")
     p.add_argument("--write", default=None, help="copy of --weights with the best grid setting as its box config")
@@ -48,14 +54,17 @@ def main() -> int:
     for kv in a.box:
         k, v = kv.split("=")
         cfg = dataclasses.replace(cfg, **{k: _typed(cfg, k, v)})
-    ds = DataSet.open(a.data, split="test")
+    ds = DataSet.open(a.data, split=a.split)
     stride = det.stride
+    refiner = getattr(det.model, "box_refiner", None)
+    iou_before, iou_after = [], []
     cached = []  # (image id, seg, reg, scale_xy, frame_wh) for the grid
-    rows = {k: ([], [], []) for k in ("gtS+gtR", "predS+gtR", "gtS+predR", "predS+predR")}
+    rows = {k: ([], [], []) for k in ("gtS+gtR", "predS+gtR", "gtS+predR", "predS+predR")
+            + (("+refiner",) if refiner is not None else ())}
     gt_img, gt_box = [], []
     inter = union = s_pos = n_pos = s_neg = n_neg = 0.0
     img_id = 0
-    for video in ds.videos:
+    for video in ds.videos[: a.videos]:
         n = len(video.frame_paths)
         for f in np.linspace(0, n - 1, min(a.frames, n)).astype(int):
             frame = cv2.imread(str(video.frame_paths[f]))
@@ -71,9 +80,16 @@ def main() -> int:
             s_pos += seg[pos].sum(); n_pos += pos.sum(); s_neg += seg[~pos].sum(); n_neg += (~pos).sum()
             inter += ((seg >= 0.5) & pos).sum(); union += (seg >= 0.5).sum() + pos.sum()
             mixed_r = np.where(pos[None], greg, reg)  # ground-truth R where it is defined, else the network's
-            for k, (sm, rm) in {"gtS+gtR": (gseg, greg), "predS+gtR": (seg, mixed_r),
-                                "gtS+predR": (gseg, reg), "predS+predR": (seg, reg)}.items():
-                b, s = generate_boxes(sm, rm, cfg)
+            decoded = {k: generate_boxes(sm, rm, cfg) for k, (sm, rm) in {
+                "gtS+gtR": (gseg, greg), "predS+gtR": (seg, mixed_r), "gtS+predR": (gseg, reg), "predS+predR": (seg, reg)}.items()}
+            if refiner is not None:
+                b, s = decoded["predS+predR"]
+                decoded["+refiner"] = (refine_boxes(refiner, out["features"], seg, x, b, stride), s)
+                if len(b) and len(bnet):
+                    iou_before += _iou_matrix(b.astype(np.float64) * stride, bnet.astype(np.float64))[0].max(axis=1).tolist()
+                    iou_after += _iou_matrix(decoded["+refiner"][0].astype(np.float64) * stride,
+                                             bnet.astype(np.float64))[0].max(axis=1).tolist()
+            for k, (b, s) in decoded.items():
                 fb = map_boxes_to_frame(b, stride, scale_xy, (frame.shape[1], frame.shape[0]))
                 rows[k][0].extend([img_id] * len(fb)); rows[k][1].extend(fb.tolist()); rows[k][2].extend(s.tolist())
             cached.append((img_id, seg, reg, scale_xy, (frame.shape[1], frame.shape[0])))
@@ -89,6 +105,11 @@ def main() -> int:
         aps = [average_precision(gt_img, gt_box, di, np.array(db).reshape(-1, 4), dsc, height_band_px=band).ap
                for band in bands.values()]
         print(f"{k:<14}" + "".join(f"{(v if v is not None else float('nan')):8.3f}" for v in aps) + f"   {len(di)}")
+    if iou_before:
+        b, r = np.array(iou_before), np.array(iou_after)
+        m = b >= 0.2
+        print(f"refiner: {m.sum()} boxes at IoU >= 0.2 with a person: mean IoU {b[m].mean():.3f} -> {r[m].mean():.3f}, "
+              f"share at IoU >= 0.5 {np.mean(b[m] >= 0.5):.3f} -> {np.mean(r[m] >= 0.5):.3f}")
     if a.grid:
         keys = [kv.split("=")[0] for kv in a.grid]
         values = [[_typed(cfg, k, v) for v in kv.split("=")[1].split(",")] for k, kv in zip(keys, a.grid)]

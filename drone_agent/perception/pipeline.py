@@ -194,7 +194,7 @@ class Perception:
             reg = out["reg"][0].numpy()
             boxes_map, scores = generate_boxes(seg, reg, self.box_cfg)
             if getattr(self.model, "box_refiner", None) is not None:
-                boxes_map = refine_boxes(self.model.box_refiner, out, x, boxes_map, self.stride)
+                boxes_map = refine_boxes(self.model.box_refiner, out["features"], seg, x, boxes_map, self.stride)
             features = out["features"]
         h, w = frame_bgr.shape[:2]
         return RawDetections(boxes_map, scores, features, self.stride, scale_xy, (w, h))

@@ -69,12 +69,14 @@ def target_deltas(boxes_px: Tensor, squares: Tensor, truth_px: Tensor) -> Tensor
 
 
 @torch.no_grad()
-def refine_boxes(refiner: BoxRefiner, out: dict[str, Tensor], image: Tensor, boxes_map, stride: int):
-    """Refined boxes (N, 4) in map cells (numpy float32) for one image's boxes in map cells."""
+def refine_boxes(refiner: BoxRefiner, features: Tensor, seg_prob: np.ndarray, image: Tensor, boxes_map, stride: int):
+    """Refined boxes (N, 4) in map cells (numpy float32) for one image's boxes in map cells;
+    features (1, C, h, w), seg_prob (h, w) (S as the box generator saw it), image (1, 3, H, W)."""
     if len(boxes_map) == 0:
         return boxes_map
     b = torch.as_tensor(np.asarray(boxes_map, np.float32)) * stride
     idx = torch.zeros(len(b), dtype=torch.int64)
-    maps, img, log_wh, sq = refiner.inputs(out["features"], torch.sigmoid(out["seg_logits"]), image, b, idx, stride)
+    seg = torch.from_numpy(np.ascontiguousarray(seg_prob, np.float32))[None, None]
+    maps, img, log_wh, sq = refiner.inputs(features, seg, image, b, idx, stride)
     refined = apply_deltas(b, sq, refiner(maps, img, log_wh))
     return (refined / stride).numpy().astype(np.float32)

@@ -57,8 +57,8 @@ def collect_examples(per: Perception, paths: list[str], boxes: list[np.ndarray],
         x, scale_xy = per.prepare(frame)
         with torch.no_grad():
             out = per.model(x)
-        seg = torch.sigmoid(out["seg_logits"][0, 0]).numpy()
-        found, _ = generate_boxes(seg, out["reg"][0].numpy(), per.box_cfg)
+        seg = torch.sigmoid(out["seg_logits"])
+        found, _ = generate_boxes(seg[0, 0].numpy(), out["reg"][0].numpy(), per.box_cfg)
         truth = boxes[i] * np.array([scale_xy[0], scale_xy[1]] * 2, np.float32)
         props = found.astype(np.float64) * per.stride
         pair_truth = np.zeros((0, 4))
@@ -71,7 +71,7 @@ def collect_examples(per: Perception, paths: list[str], boxes: list[np.ndarray],
         pair_truth = np.concatenate([pair_truth, truth])
         b = torch.as_tensor(props, dtype=torch.float32)
         with torch.no_grad():
-            m, im, lw, sq = refiner.inputs(out["features"], torch.sigmoid(out["seg_logits"]), x, b,
+            m, im, lw, sq = refiner.inputs(out["features"], seg, x, b,
                                            torch.zeros(len(b), dtype=torch.int64), per.stride)
         maps.append(m.half())
         imgs.append(im.half())
@@ -115,14 +115,15 @@ def train_box_refiner(args) -> int:
 
     refiner.train()
     optimizer = torch.optim.Adam(refiner.parameters(), lr=args.lr, betas=(0.9, 0.999), eps=1e-8, weight_decay=1e-5)
-    steps_per_epoch = max(1, n // args.batch)
+    batch = min(args.batch, n)  # a full batch every step, even from few examples
+    steps_per_epoch = max(1, n // batch)
     total = args.max_steps if args.max_steps is not None else int(math.ceil(args.epochs * steps_per_epoch))
     budget_s = None if args.time_budget_min is None else 60.0 * args.time_budget_min
     gen = torch.Generator().manual_seed(args.seed)
     t1, step, smoothed, curve = time.time(), 0, None, []
     while step < total and (budget_s is None or time.time() - t1 < budget_s):
-        for idx in torch.randperm(n, generator=gen).split(args.batch):
-            if len(idx) < args.batch or step >= total or (budget_s is not None and time.time() - t1 >= budget_s):
+        for idx in torch.randperm(n, generator=gen).split(batch):
+            if len(idx) < batch or step >= total or (budget_s is not None and time.time() - t1 >= budget_s):
                 break
             progress = step / total if budget_s is None else max(step / total, (time.time() - t1) / budget_s)
             for g in optimizer.param_groups:
@@ -147,7 +148,7 @@ def train_box_refiner(args) -> int:
         "box_refiner": {
             "command": " ".join(["drone-agent"] + sys.argv[1:]), "data": data_meta, "frames": min(frames, len(paths)),
             "examples": n, "steps": step, "collect_s": round(collect_s, 1), "train_s": round(train_s, 1),
-            "batch": args.batch, "lr": args.lr, "init": {"path": str(path), "sha256": file_sha256(path)}, "curve": curve,
+            "batch": batch, "lr": args.lr, "init": {"path": str(path), "sha256": file_sha256(path)}, "curve": curve,
             "saved_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         },
     }

@@ -191,11 +191,13 @@ class WeightAverage:
     def __init__(self, model: nn.Module, decay: float):
         self.decay = decay
         self.model = copy.deepcopy(model).requires_grad_(False)
+        # (average, current) tensor pairs, bound once: loading and BN resets work in place
+        self._pairs = list(zip(self.model.state_dict().values(), model.state_dict().values()))
 
     @torch.no_grad()
-    def update(self, model: nn.Module, step: int) -> None:
+    def update(self, step: int) -> None:
         d = min(self.decay, (1 + step) / (10 + step))
-        for avg, cur in zip(self.model.state_dict().values(), model.state_dict().values()):
+        for avg, cur in self._pairs:
             if avg.dtype.is_floating_point:
                 avg.mul_(d).add_(cur, alpha=1 - d)
             else:
@@ -447,7 +449,7 @@ def train_detector(args) -> int:
             optimizer.step()
             step += 1
             if averaged is not None:
-                averaged.update(model, step)
+                averaged.update(step)
             for k, v in losses.items():
                 v = float(v.detach())
                 smoothed[k] = v if k not in smoothed else 0.9 * smoothed[k] + 0.1 * v

@@ -26,5 +26,5 @@ def test_a_fresh_refiner_leaves_boxes_alone():
     with torch.no_grad():
         out = net(x)
     boxes = np.array([[2.0, 3.0, 6.0, 9.0], [10.0, 1.0, 12.5, 4.0]], np.float32)
-    assert np.allclose(refine_boxes(net.box_refiner, out, x, boxes, 4), boxes, atol=1e-5)
+    assert np.allclose(refine_boxes(net.box_refiner, out["features"], torch.sigmoid(out["seg_logits"])[0, 0].numpy(), x, boxes, 4), boxes, atol=1e-5)
     assert isinstance(net.box_refiner, BoxRefiner) and POINet(POINetConfig()).box_refiner is None

@@ -190,7 +190,7 @@ def test_weight_average_is_what_the_checkpoint_holds_and_resume_keeps_both(tiny_
     with torch.no_grad():
         net.weight.fill_(1.0)
     before = avg.model.weight.clone()
-    avg.update(net, step=100)  # decay min(0.5, 101 / 110) = 0.5
+    avg.update(step=100)  # decay min(0.5, 101 / 110) = 0.5
     assert torch.allclose(avg.model.weight, 0.5 * before + 0.5)
     out = tmp_path / "ema.pt"
     assert _train(tiny_data, out, "--max-steps", "3", "--lr", "1e-2", "--ema", "0.9") == 0
