@@ -7,9 +7,12 @@ Also prints the pixel-level quality of S (dice at 0.5, mean S on people / backgr
 ``--grid key=v1,v2 ...`` then scores every combination of those box-generator settings on the
 predicted maps (pick them on a validation set, never on the test set); ``--write OUT.pt`` then
 stores the best combination (highest AP50 over all people) as the checkpoint's box settings.
-With a box refiner in the checkpoint, a row "+refiner" scores the refined predicted boxes, and
-the mean IoU of the boxes that overlap a person (IoU >= 0.2) is printed before and after refining
-(``--split train`` on the training set shows whether the refiner memorised it).
+With a box refiner in the checkpoint, a row "+refiner" scores the refined predicted boxes (with
+the checkpoint's refiner settings: passes, score head, NMS), and the mean IoU of the boxes that
+overlap a person (IoU >= 0.2) is printed before and after refining (``--split train`` on the
+training set shows whether the refiner memorised it). ``--refiner-grid key=v1,v2 ...`` scores
+combinations of the refiner's POINetConfig settings (refiner_passes, refiner_score_weight,
+refiner_nms_iou) the same way; with ``--write`` the best goes into the written checkpoint too.
 
     .venv/bin/python scripts/diag_detector.py --weights drone_agent/weights/poinet.pt --data data/test
 """
@@ -31,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from drone_agent.data.okutama import DataSet  # noqa: E402
 from drone_agent.perception.boxes import _iou_matrix, generate_boxes, map_boxes_to_frame  # noqa: E402
 from drone_agent.perception.pipeline import Perception, read_checkpoint  # noqa: E402
-from drone_agent.perception.refine import refine_boxes  # noqa: E402
+from drone_agent.perception.refine import refine_boxes, second_look  # noqa: E402
 from drone_agent.training.evaluate import average_precision  # noqa: E402
 from drone_agent.training.targets import encode_targets  # noqa: E402
 
@@ -46,6 +49,7 @@ def main() -> int:
     p.add_argument("--videos", type=int, default=None, help="only the first N videos of the split")
     p.add_argument("--box", nargs="*", default=[], help="BoxConfig overrides key=value")
     p.add_argument("--grid", nargs="*", default=[], help="BoxConfig values to search, key=v1,v2,...")
+    p.add_argument("--refiner-grid", nargs="*", default=[], help="refiner settings to search, key=v1,v2,...")
     p.add_argument("--write", default=None, help="copy of --weights with the best grid setting as its box config")
     a = p.parse_args()
     per = Perception.load(a.weights, threads=a.threads)
@@ -84,15 +88,16 @@ def main() -> int:
                 "gtS+gtR": (gseg, greg), "predS+gtR": (seg, mixed_r), "gtS+predR": (gseg, reg), "predS+predR": (seg, reg)}.items()}
             if refiner is not None:
                 b, s = decoded["predS+predR"]
-                decoded["+refiner"] = (refine_boxes(refiner, out["features"], seg, x, b, stride), s)
+                decoded["+refiner"] = second_look(refiner, det.model.config, out["features"], seg, x, b, s, stride)
                 if len(b) and len(bnet):
                     iou_before += _iou_matrix(b.astype(np.float64) * stride, bnet.astype(np.float64))[0].max(axis=1).tolist()
-                    iou_after += _iou_matrix(decoded["+refiner"][0].astype(np.float64) * stride,
-                                             bnet.astype(np.float64))[0].max(axis=1).tolist()
+                    refined, _ = refine_boxes(refiner, out["features"], seg, x, b, stride, det.model.config.refiner_passes)
+                    iou_after += _iou_matrix(refined.astype(np.float64) * stride, bnet.astype(np.float64))[0].max(axis=1).tolist()
             for k, (b, s) in decoded.items():
                 fb = map_boxes_to_frame(b, stride, scale_xy, (frame.shape[1], frame.shape[0]))
                 rows[k][0].extend([img_id] * len(fb)); rows[k][1].extend(fb.tolist()); rows[k][2].extend(s.tolist())
-            cached.append((img_id, seg, reg, scale_xy, (frame.shape[1], frame.shape[0])))
+            cached.append((img_id, seg, reg, scale_xy, (frame.shape[1], frame.shape[0]),
+                           (out["features"], x, *decoded["predS+predR"]) if a.refiner_grid else None))
             gt_img.extend([img_id] * len(boxes)); gt_box.extend(boxes.tolist())
             img_id += 1
     gh = np.array(gt_box)[:, 3] - np.array(gt_box)[:, 1]
@@ -118,7 +123,7 @@ def main() -> int:
         for combo in itertools.product(*values):
             c = dataclasses.replace(cfg, **dict(zip(keys, combo)))
             di, db, dsc = [], [], []
-            for i, seg, reg, scale_xy, wh in cached:
+            for i, seg, reg, scale_xy, wh, _ in cached:
                 b, s = generate_boxes(seg, reg, c)
                 di.extend([i] * len(b)); db.extend(map_boxes_to_frame(b, stride, scale_xy, wh).tolist()); dsc.extend(s.tolist())
             aps = [average_precision(gt_img, gt_box, di, np.array(db).reshape(-1, 4), dsc, height_band_px=band).ap
@@ -134,6 +139,30 @@ def main() -> int:
                                                         "grid": a.grid, "det_ap50": round(best[0], 4)}
             torch.save(ckpt, a.write)
             print(f"wrote {a.write} with box config {best[1]} (AP50 {best[0]:.3f} on {a.data})")
+    if a.refiner_grid and refiner is not None:
+        keys = [kv.split("=")[0] for kv in a.refiner_grid]
+        values = [[_typed(det.model.config, k, v) for v in kv.split("=")[1].split(",")] for k, kv in zip(keys, a.refiner_grid)]
+        print("refiner grid: " + " ".join(keys) + " -> AP50 all / <16 / 16-32 / >=32")
+        best = (-1.0, None)
+        for combo in itertools.product(*values):
+            c = dataclasses.replace(det.model.config, **dict(zip(keys, combo)))
+            di, db, dsc = [], [], []
+            for i, seg, _, scale_xy, wh, (features, x, b, s) in cached:
+                rb, rs = second_look(refiner, c, features, seg, x, b, s, stride)
+                di.extend([i] * len(rb)); db.extend(map_boxes_to_frame(rb, stride, scale_xy, wh).tolist()); dsc.extend(rs.tolist())
+            aps = [average_precision(gt_img, gt_box, di, np.array(db).reshape(-1, 4), dsc, height_band_px=band).ap
+                   for band in bands.values()]
+            print("  " + " ".join(f"{k}={v}" for k, v in zip(keys, combo)) + " -> "
+                  + " / ".join(f"{(v if v is not None else float('nan')):.3f}" for v in aps))
+            if (aps[0] or 0.0) > best[0]:
+                best = (aps[0] or 0.0, dict(zip(keys, combo)))
+        if a.write:
+            ckpt, _ = read_checkpoint(a.write if a.grid else a.weights)
+            ckpt["config"].update(best[1])
+            ckpt.setdefault("meta", {})["refiner_tuned"] = {"data": str(Path(a.data).resolve()), "frames_per_video": a.frames,
+                                                            "grid": a.refiner_grid, "det_ap50": round(best[0], 4)}
+            torch.save(ckpt, a.write)
+            print(f"wrote {a.write} with refiner settings {best[1]} (AP50 {best[0]:.3f} on {a.data})")
     return 0
 
 

@@ -25,7 +25,7 @@ from common.actions import PRIMARY, SECONDARY_WITH_NONE
 from common.errors import WeightsError
 from drone_agent.perception.boxes import BoxConfig, generate_boxes, map_boxes_to_frame
 from drone_agent.perception.poinet import POINet, POINetConfig
-from drone_agent.perception.refine import refine_boxes
+from drone_agent.perception.refine import second_look
 from drone_agent.perception.types import Detections
 
 log = logging.getLogger(__name__)
@@ -194,7 +194,8 @@ class Perception:
             reg = out["reg"][0].numpy()
             boxes_map, scores = generate_boxes(seg, reg, self.box_cfg)
             if getattr(self.model, "box_refiner", None) is not None:
-                boxes_map = refine_boxes(self.model.box_refiner, out["features"], seg, x, boxes_map, self.stride)
+                boxes_map, scores = second_look(self.model.box_refiner, self.model.config, out["features"], seg, x,
+                                                boxes_map, scores, self.stride)
             features = out["features"]
         h, w = frame_bgr.shape[:2]
         return RawDetections(boxes_map, scores, features, self.stride, scale_xy, (w, h))

@@ -42,6 +42,12 @@ class POINetConfig:
     head_channels: int = 32  # hidden channels of the S and R heads
     neck: str = "concat"  # "concat" or "fpn" (top-down pass before the concatenation)
     box_refiner: bool = False  # a second look at each decoded box (perception/refine.py; not in the paper)
+    refiner_score: bool = False  # the refiner also predicts each box's IoU, which then ranks the boxes
+    refiner_hidden: int = 128  # width of the refiner's MLPs
+    refiner_image_crop: int = 16  # side of the refiner's image crops (8, 16, 32 or 64)
+    refiner_passes: int = 1  # refinement passes at inference
+    refiner_score_weight: float = 1.0  # a in score = box score^(1 - a) x predicted IoU^a
+    refiner_nms_iou: float = 1.0  # NMS after a scoring refiner (1 = none)
 
     @property
     def feat_channels(self) -> int:  # channels of F_t
@@ -124,7 +130,8 @@ class POINet(nn.Module):
         self.seg_head = Head(c, config.head_channels, 1, bias_init=-math.log((1 - SEG_PRIOR) / SEG_PRIOR))
         self.reg_head = Head(c, config.head_channels, 2)
         # used after the box generator (Perception), not in forward: it needs the boxes
-        self.box_refiner = BoxRefiner(c) if config.box_refiner else None
+        self.box_refiner = (BoxRefiner(c, config.refiner_hidden, config.refiner_score, config.refiner_image_crop)
+                            if config.box_refiner else None)
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 

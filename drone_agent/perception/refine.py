@@ -3,9 +3,12 @@
 The moment decoder finds most people but sizes their boxes from the spread of a blurred S, so
 many land between IoU 0.3 and 0.5 of the truth. The refiner looks again at each box: bilinear
 crops around the expanded square box of F_t and S (8 x 8, stride-4 cells) and of the network's
-input image (16 x 16, for the edges a stride-4 map cannot see), two small conv branches, then an
+input image (16 x 16 or ``image_crop``, for the edges a stride-4 map cannot see), two small conv branches, then an
 MLP to a correction of the box in the R-CNN parametrisation: centre shift over the square's side,
-log width and height ratios. It changes the boxes, never the scores or the set of boxes.
+log width and height ratios. With ``score=True`` a second MLP on the same crops predicts the IoU
+the refined box will have with its person (a second-stage score, as in IoU-Net): ``Perception``
+then ranks boxes by it and drops the duplicates it exposes (NMS), so the box generator may
+propose more boxes than it could rank alone. ``refine_boxes`` may run several passes.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import torch
 from torch import Tensor, nn
 
 from drone_agent.perception.crops import crop_features, expand_square
+from drone_agent.perception.nms import nms
 
 REFINE_EXPAND = 2.0  # side of the square crop / the box's longer side
 MAX_LOG_SCALE = 1.0  # |log size ratio| the refiner may apply (e = 2.7x)
@@ -28,29 +32,38 @@ def _branch(c_in: int, widths: tuple[int, ...]) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def _mlp(c_in: int, hidden: int, c_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(c_in, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, c_out))
+
+
 class BoxRefiner(nn.Module):
-    def __init__(self, feat_channels: int, hidden: int = 128):
+    def __init__(self, feat_channels: int, hidden: int = 128, score: bool = False, image_crop: int = 16):
         super().__init__()
+        if image_crop not in (8, 16, 32, 64):
+            raise ValueError(f"expected an image crop side of 8, 16, 32 or 64, got {image_crop}")
+        self.image_crop = image_crop
         self.maps = _branch(feat_channels + 1, (32, 32))  # F_t + S, 8 x 8 -> 4 x 4
-        self.image = _branch(3, (16, 32, 32))  # RGB, 16 x 16 -> 4 x 4
-        self.mlp = nn.Sequential(nn.Linear(2 * 32 * 16 + 2, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 4))
+        self.image = _branch(3, (16,) + (32,) * (image_crop.bit_length() - 3))  # RGB, image_crop^2 -> 4 x 4
+        self.mlp = _mlp(2 * 32 * 16 + 2, hidden, 4)
         nn.init.zeros_(self.mlp[-1].weight)  # starts as the identity
         nn.init.zeros_(self.mlp[-1].bias)
+        self.score = _mlp(2 * 32 * 16 + 2, hidden, 1) if score else None
 
     def inputs(self, features: Tensor, seg_prob: Tensor, image: Tensor, boxes_px: Tensor, batch_idx: Tensor,
                stride: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """(map crops (N, C + 1, 8, 8), image crops (N, 3, 16, 16), log box size (N, 2), squares (N, 4))
+        """(map crops (N, C + 1, 8, 8), image crops (N, 3, image_crop, image_crop), log box size (N, 2), squares (N, 4))
         for boxes in input pixels; features (B, C, h, w), seg_prob (B, 1, h, w), image (B, 3, H, W) in [0, 1]."""
         sq = expand_square(boxes_px, REFINE_EXPAND)
         maps = crop_features(torch.cat([features, seg_prob], dim=1), sq, batch_idx, stride, 8)
-        img = crop_features(image, sq, batch_idx, 1, 16) - 0.5
+        img = crop_features(image, sq, batch_idx, 1, self.image_crop) - 0.5
         wh = (boxes_px[:, 2:] - boxes_px[:, :2]).clamp(min=1.0)
         return maps, img, torch.log(wh / float(stride)), sq
 
-    def forward(self, maps: Tensor, img: Tensor, log_wh: Tensor) -> Tensor:
-        """Corrections (N, 4): dx, dy (over the square's side), log w ratio, log h ratio."""
+    def forward(self, maps: Tensor, img: Tensor, log_wh: Tensor) -> tuple[Tensor, Tensor | None]:
+        """Corrections (N, 4): dx, dy (over the square's side), log w ratio, log h ratio; and the
+        logits (N,) of the refined boxes' IoU with their people (None without a score head)."""
         z = torch.cat([self.maps(maps).flatten(1), self.image(img).flatten(1), log_wh], dim=1)
-        return self.mlp(z)
+        return self.mlp(z), (self.score(z)[:, 0] if self.score is not None else None)
 
 
 def apply_deltas(boxes_px: Tensor, squares: Tensor, deltas: Tensor) -> Tensor:
@@ -68,15 +81,43 @@ def target_deltas(boxes_px: Tensor, squares: Tensor, truth_px: Tensor) -> Tensor
     return torch.cat([d_c, d_s.clamp(-MAX_LOG_SCALE, MAX_LOG_SCALE)], dim=1)
 
 
+def box_iou_pairs(a: Tensor, b: Tensor) -> Tensor:
+    """IoU (N,) of box a[i] with box b[i], xyxy."""
+    wh = (torch.minimum(a[:, 2:], b[:, 2:]) - torch.maximum(a[:, :2], b[:, :2])).clamp(min=0)
+    inter = wh[:, 0] * wh[:, 1]
+    area = lambda t: (t[:, 2] - t[:, 0]).clamp(min=0) * (t[:, 3] - t[:, 1]).clamp(min=0)  # noqa: E731
+    return inter / (area(a) + area(b) - inter).clamp(min=1e-6)
+
+
 @torch.no_grad()
-def refine_boxes(refiner: BoxRefiner, features: Tensor, seg_prob: np.ndarray, image: Tensor, boxes_map, stride: int):
-    """Refined boxes (N, 4) in map cells (numpy float32) for one image's boxes in map cells;
-    features (1, C, h, w), seg_prob (h, w) (S as the box generator saw it), image (1, 3, H, W)."""
+def refine_boxes(refiner: BoxRefiner, features: Tensor, seg_prob: np.ndarray, image: Tensor, boxes_map, stride: int,
+                 passes: int = 1) -> tuple[np.ndarray, np.ndarray | None]:
+    """(refined boxes (N, 4) in map cells, predicted IoU (N,) or None without a score head), numpy
+    float32, for one image's boxes in map cells after ``passes`` passes (the score is the last
+    pass's); features (1, C, h, w), seg_prob (h, w) (S as the box generator saw it), image (1, 3, H, W)."""
     if len(boxes_map) == 0:
-        return boxes_map
+        return boxes_map, (np.zeros((0,), np.float32) if refiner.score is not None else None)
     b = torch.as_tensor(np.asarray(boxes_map, np.float32)) * stride
     idx = torch.zeros(len(b), dtype=torch.int64)
     seg = torch.from_numpy(np.ascontiguousarray(seg_prob, np.float32))[None, None]
-    maps, img, log_wh, sq = refiner.inputs(features, seg, image, b, idx, stride)
-    refined = apply_deltas(b, sq, refiner(maps, img, log_wh))
-    return (refined / stride).numpy().astype(np.float32)
+    logits = None
+    for _ in range(max(1, passes)):
+        maps, img, log_wh, sq = refiner.inputs(features, seg, image, b, idx, stride)
+        deltas, logits = refiner(maps, img, log_wh)
+        b = apply_deltas(b, sq, deltas)
+    iou = None if logits is None else torch.sigmoid(logits).numpy().astype(np.float32)
+    return (b / stride).numpy().astype(np.float32), iou
+
+
+def second_look(refiner: BoxRefiner, config, features: Tensor, seg_prob: np.ndarray, image: Tensor, boxes_map: np.ndarray,
+                scores: np.ndarray, stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """The refiner on one image's decoded boxes (map cells) and scores, as a POINetConfig says:
+    ``refiner_passes`` passes; with a score head, score = box score^(1 - a) x predicted IoU^a
+    (a = ``refiner_score_weight``), then NMS at ``refiner_nms_iou``. Boxes and scores, float32."""
+    boxes_map, iou = refine_boxes(refiner, features, seg_prob, image, boxes_map, stride, config.refiner_passes)
+    if iou is None:
+        return boxes_map, scores
+    a = config.refiner_score_weight
+    scores = (np.clip(scores, 1e-6, 1.0) ** (1.0 - a) * iou ** a).astype(np.float32)
+    keep = nms(boxes_map, scores, config.refiner_nms_iou)
+    return boxes_map[keep], scores[keep]

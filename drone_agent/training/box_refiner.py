@@ -2,17 +2,21 @@
 
 1. The frozen detector of --init (a poinet or joint checkpoint) runs on ``--max-frames`` training
    frames spread over the set, at the inference size, and decodes its boxes with the
-   checkpoint's box settings. Each box that overlaps a person (IoU >= 0.2) becomes an example,
-   and so does one jittered copy of every person's true box (people the decoder missed or merged
-   still teach the refiner). The refiner's inputs (crops of F_t, S and the image) are kept.
-2. The refiner (``perception/refine.py``) trains on them: smooth L1 on the box corrections,
-   Adam at ``--lr``, batches of ``--batch``, cosine decay over ``--time-budget-min`` (or
-   ``--epochs`` passes). Everything else in the checkpoint stays as it was, a joint model's
-   ActivityNet included.
+   checkpoint's box settings (``--decoder`` replaces its decoder). Each box becomes an example,
+   paired with the person it overlaps most, and so does one jittered copy of every person's true
+   box (people the decoder missed or merged still teach the refiner). The refiner's inputs
+   (crops of F_t, S and the image) are kept.
+2. The refiner (``perception/refine.py``) trains on them: smooth L1 on the box corrections of the
+   boxes that overlap their person (IoU >= 0.2); with ``--refiner-score`` also binary cross-entropy
+   of the score head against the IoU the refined box (its own prediction, held fixed) has with
+   that person, 0 for boxes on no one. Adam at ``--lr``, batches of ``--batch``, cosine decay over
+   ``--time-budget-min`` (or ``--epochs`` passes). Everything else in the checkpoint stays as it
+   was, a joint model's ActivityNet included.
 """
 
 from __future__ import annotations
 
+import copy
 import logging
 import math
 import sys
@@ -23,19 +27,23 @@ import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
+from torch import Tensor
+from tqdm import tqdm
 
 from common.errors import ConfigError, WeightsError
 from drone_agent.perception.boxes import BoxConfig, _iou_matrix, generate_boxes
 from drone_agent.perception.joint_pipeline import split_state_dict
 from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, Perception, file_sha256, read_checkpoint
 from drone_agent.perception.poinet import POINet, POINetConfig
-from drone_agent.perception.refine import target_deltas
+from drone_agent.perception.refine import apply_deltas, box_iou_pairs, target_deltas
 
 log = logging.getLogger(__name__)
 
 MATCH_IOU = 0.2
 JITTER_SHIFT = 0.15  # of the box size
 JITTER_LOG_SCALE = 0.3
+SCORE_LOSS_WEIGHT = 0.2  # of the score head's cross-entropy against the corrections' smooth L1
+NOBODY = np.array([[-1e4, -1e4, -1e4 + 1.0, -1e4 + 1.0]])  # the "person" of a frame without any
 
 
 def _jitter(boxes: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -45,41 +53,60 @@ def _jitter(boxes: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.concatenate([c - wh / 2, c + wh / 2], axis=1)
 
 
-def collect_examples(per: Perception, paths: list[str], boxes: list[np.ndarray], frames: int, seed: int):
-    """(map crops, image crops, log sizes, target deltas) over ``frames`` frames spread over the set."""
+def collect_examples(per: Perception, paths: list[str], boxes: list[np.ndarray], frames: int, seed: int,
+                     progress: bool = False) -> dict:
+    """Examples over ``frames`` frames spread over the set: "maps", "imgs" (crops, float16), "sizes"
+    (log box sizes), "boxes", "squares", "truth" (the paired person), "targets" (the corrections
+    to it) and "matched" (the box overlaps that person at IoU >= MATCH_IOU)."""
     refiner = per.model.box_refiner
     rng = np.random.default_rng(seed)
-    maps, imgs, sizes, targets = [], [], [], []
-    for i in np.linspace(0, len(paths) - 1, min(frames, len(paths))).astype(int):
+    parts: dict[str, list] = {k: [] for k in ("maps", "imgs", "sizes", "boxes", "squares", "truth", "targets", "matched")}
+    picks = np.linspace(0, len(paths) - 1, min(frames, len(paths))).astype(int)
+    for i in tqdm(picks, desc="box refiner examples", unit="frame", disable=not progress, mininterval=5.0):
         frame = cv2.imread(paths[i], cv2.IMREAD_COLOR)
-        if frame is None or len(boxes[i]) == 0:
+        if frame is None:
             continue
         x, scale_xy = per.prepare(frame)
         with torch.no_grad():
             out = per.model(x)
         seg = torch.sigmoid(out["seg_logits"])
         found, _ = generate_boxes(seg[0, 0].numpy(), out["reg"][0].numpy(), per.box_cfg)
-        truth = boxes[i] * np.array([scale_xy[0], scale_xy[1]] * 2, np.float32)
-        props = found.astype(np.float64) * per.stride
-        pair_truth = np.zeros((0, 4))
-        if len(props):
-            iou = _iou_matrix(props, truth.astype(np.float64))[0]
-            best = iou.argmax(axis=1)
-            ok = iou[np.arange(len(props)), best] >= MATCH_IOU
-            props, pair_truth = props[ok], truth[best[ok]]
-        props = np.concatenate([props, _jitter(truth.astype(np.float64), rng)])
-        pair_truth = np.concatenate([pair_truth, truth])
+        truth = (boxes[i] * np.array([scale_xy[0], scale_xy[1]] * 2, np.float32)).astype(np.float64)
+        props = np.concatenate([found.astype(np.float64) * per.stride, _jitter(truth, rng)])
+        if len(props) == 0:
+            continue
+        people = truth if len(truth) else NOBODY
+        iou = _iou_matrix(props, people)[0]
+        best = iou.argmax(axis=1)
+        pair = people[best]
+        matched = iou[np.arange(len(props)), best] >= MATCH_IOU
+        matched[len(found):] = len(truth) > 0  # the jittered copies
         b = torch.as_tensor(props, dtype=torch.float32)
+        t = torch.as_tensor(pair, dtype=torch.float32)
         with torch.no_grad():
-            m, im, lw, sq = refiner.inputs(out["features"], seg, x, b,
-                                           torch.zeros(len(b), dtype=torch.int64), per.stride)
-        maps.append(m.half())
-        imgs.append(im.half())
-        sizes.append(lw)
-        targets.append(target_deltas(b, sq, torch.as_tensor(pair_truth, dtype=torch.float32)))
-    if not maps:
+            m, im, lw, sq = refiner.inputs(out["features"], seg, x, b, torch.zeros(len(b), dtype=torch.int64), per.stride)
+        for k, v in (("maps", m.half()), ("imgs", im.half()), ("sizes", lw), ("boxes", b), ("squares", sq), ("truth", t),
+                     ("targets", target_deltas(b, sq, t)), ("matched", torch.as_tensor(matched))):
+            parts[k].append(v)
+    if not parts["maps"]:
+        raise ConfigError("expected training frames with boxes or people for --stage box-refiner, got none")
+    ex = {k: torch.cat(v) for k, v in parts.items()}
+    if not bool(ex["matched"].any()):
         raise ConfigError("expected training frames with people for --stage box-refiner, got none")
-    return torch.cat(maps), torch.cat(imgs), torch.cat(sizes), torch.cat(targets)
+    return ex
+
+
+def refiner_loss(refiner, ex: dict, idx: Tensor) -> Tensor:
+    """Smooth L1 on the corrections of the matched boxes, plus the score head's cross-entropy."""
+    deltas, logits = refiner(ex["maps"][idx].float(), ex["imgs"][idx].float(), ex["sizes"][idx])
+    matched = ex["matched"][idx]
+    loss = F.smooth_l1_loss(deltas[matched], ex["targets"][idx][matched], beta=0.05) if bool(matched.any()) else deltas.sum() * 0
+    if logits is not None:
+        with torch.no_grad():
+            refined = apply_deltas(ex["boxes"][idx], ex["squares"][idx], deltas)
+            iou = box_iou_pairs(refined, ex["truth"][idx])
+        loss = loss + SCORE_LOSS_WEIGHT * F.binary_cross_entropy_with_logits(logits, iou)
+    return loss
 
 
 def train_box_refiner(args) -> int:
@@ -94,7 +121,10 @@ def train_box_refiner(args) -> int:
         raise WeightsError(f"expected a poinet or joint checkpoint for --stage box-refiner in {path}, got {ckpt['model']!r}")
     parts = split_state_dict(ckpt["state_dict"], ("poinet", "activity"), str(path)) if ckpt["model"] == "joint" else None
     det_state = parts["poinet"] if parts else ckpt["state_dict"]
-    config = {**ckpt["config"], "box_refiner": True}
+    config = {**ckpt["config"], "box_refiner": True, "refiner_score": bool(args.refiner_score),
+              "refiner_hidden": args.refiner_hidden, "refiner_image_crop": args.refiner_image_crop}
+    if args.decoder is not None:
+        config["box"] = {**config.get("box", {}), "decoder": args.decoder}
     net = POINet(POINetConfig.from_dict(config))
     det_state = {k: v for k, v in det_state.items() if not k.startswith("box_refiner.")}  # a refiner is retrained
     missing, unexpected = net.load_state_dict(det_state, strict=False)
@@ -102,15 +132,16 @@ def train_box_refiner(args) -> int:
         raise WeightsError(f"expected the weights of a POINet in {path}, got missing {missing[:4]}, unexpected {unexpected[:4]}")
     refiner = net.box_refiner
     box_cfg = BoxConfig.from_dict(config.get("box"))
-    per = Perception(net, "poinet", "box-refiner-training", box_cfg, tuple(config.get("input_wh", DEFAULT_INPUT_WH)),
-                     threads=args.threads, optimise=False)
+    # a fused, channels-last copy collects the examples (fusing in place would change the saved weights)
+    per = Perception(copy.deepcopy(net), "poinet", "box-refiner-training", box_cfg,
+                     tuple(config.get("input_wh", DEFAULT_INPUT_WH)), threads=args.threads)
 
     t0 = time.time()
     paths, boxes, data_meta = training_samples(args.data)
     frames = args.max_frames if args.max_frames is not None else 1500
-    maps, imgs, sizes, targets = collect_examples(per, paths, boxes, frames, args.seed)
+    ex = collect_examples(per, paths, boxes, frames, args.seed, progress=not args.no_progress)
     collect_s = time.time() - t0
-    n = len(targets)
+    n = len(ex["targets"])
     log.info("box refiner: %d examples from %d frames in %.0f s", n, min(frames, len(paths)), collect_s)
 
     refiner.train()
@@ -128,8 +159,7 @@ def train_box_refiner(args) -> int:
             progress = step / total if budget_s is None else max(step / total, (time.time() - t1) / budget_s)
             for g in optimizer.param_groups:
                 g["lr"] = lr_at(progress, step, args.lr, args.warmup_steps, args.min_lr_frac)
-            pred = refiner(maps[idx].float(), imgs[idx].float(), sizes[idx])
-            loss = F.smooth_l1_loss(pred, targets[idx], beta=0.05)
+            loss = refiner_loss(refiner, ex, idx)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -138,7 +168,7 @@ def train_box_refiner(args) -> int:
             smoothed = v if smoothed is None else 0.98 * smoothed + 0.02 * v
             if step % args.log_every == 0:
                 curve.append({"step": step, "wall_s": round(time.time() - t1, 1), "loss": round(smoothed, 5)})
-                log.info("step %d/%d smooth L1 %.4f", step, total, smoothed)
+                log.info("step %d/%d loss %.4f", step, total, smoothed)
     train_s = time.time() - t1
     state = {k: v.contiguous() for k, v in net.state_dict().items()}
     if parts is not None:
@@ -147,7 +177,7 @@ def train_box_refiner(args) -> int:
         **ckpt.get("meta", {}),
         "box_refiner": {
             "command": " ".join(["drone-agent"] + sys.argv[1:]), "data": data_meta, "frames": min(frames, len(paths)),
-            "examples": n, "steps": step, "collect_s": round(collect_s, 1), "train_s": round(train_s, 1),
+            "examples": n, "matched": int(ex["matched"].sum()), "steps": step, "score": bool(args.refiner_score), "collect_s": round(collect_s, 1), "train_s": round(train_s, 1),
             "batch": batch, "lr": args.lr, "init": {"path": str(path), "sha256": file_sha256(path)}, "curve": curve,
             "saved_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         },

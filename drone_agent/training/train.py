@@ -71,6 +71,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ema", type=float, default=0.0,
                    help="detector stage: decay of an exponential moving average of the weights, which is what the "
                         "checkpoint holds and validation scores (0 = off; e.g. 0.999)")
+    p.add_argument("--refiner-score", action="store_true",
+                   help="box-refiner stage: also train the refiner's score head (predicted IoU), which then ranks the boxes")
+    p.add_argument("--refiner-hidden", type=int, default=128, help="box-refiner stage: width of the refiner's MLPs")
+    p.add_argument("--refiner-image-crop", type=int, default=16, choices=(8, 16, 32, 64),
+                   help="box-refiner stage: side of the refiner's image crops")
+    p.add_argument("--decoder", choices=("corners", "moments", "both"), default=None,
+                   help="box-refiner stage: the box generator's decoder for the proposals and the written checkpoint "
+                        "(default: --init's)")
     p.add_argument("--reg-weight", type=float, default=2.0, help="weight of the R loss")
     p.add_argument("--seg-loss", choices=("focal", "bce"), default="bce", help="loss of S (plus dice); also the joint stage's")
     p.add_argument("--neck", choices=NECKS, default="concat", help="POINet neck: plain concatenation (shipped) or a top-down pass first (fpn)")

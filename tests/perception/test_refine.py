@@ -1,11 +1,11 @@
-"""POINet's box refiner: deltas round-trip, identity at init, the training stage on tiny data."""
+"""POINet's box refiner: deltas round-trip, identity at init, the score head, the second look."""
 
 import numpy as np
 import torch
 
 from drone_agent.perception.pipeline import Perception, read_checkpoint
 from drone_agent.perception.poinet import POINet, POINetConfig
-from drone_agent.perception.refine import BoxRefiner, apply_deltas, refine_boxes, target_deltas
+from drone_agent.perception.refine import BoxRefiner, apply_deltas, box_iou_pairs, refine_boxes, second_look, target_deltas
 
 torch.set_num_threads(1)
 
@@ -26,5 +26,48 @@ def test_a_fresh_refiner_leaves_boxes_alone():
     with torch.no_grad():
         out = net(x)
     boxes = np.array([[2.0, 3.0, 6.0, 9.0], [10.0, 1.0, 12.5, 4.0]], np.float32)
-    assert np.allclose(refine_boxes(net.box_refiner, out["features"], torch.sigmoid(out["seg_logits"])[0, 0].numpy(), x, boxes, 4), boxes, atol=1e-5)
+    refined, iou = refine_boxes(net.box_refiner, out["features"], torch.sigmoid(out["seg_logits"])[0, 0].numpy(), x, boxes, 4,
+                                passes=3)
+    assert np.allclose(refined, boxes, atol=1e-5) and iou is None
     assert isinstance(net.box_refiner, BoxRefiner) and POINet(POINetConfig()).box_refiner is None
+
+
+def test_box_iou_pairs():
+    a = torch.tensor([[0.0, 0.0, 2.0, 2.0], [0.0, 0.0, 2.0, 2.0], [0.0, 0.0, 1.0, 1.0]])
+    b = torch.tensor([[0.0, 0.0, 2.0, 2.0], [1.0, 0.0, 3.0, 2.0], [5.0, 5.0, 6.0, 6.0]])
+    assert torch.allclose(box_iou_pairs(a, b), torch.tensor([1.0, 1 / 3, 0.0]))
+
+
+def _scoring_net(**cfg):
+    net = POINet(POINetConfig(box_refiner=True, refiner_score=True, **cfg)).eval()
+    x = torch.rand(1, 3, 64, 96)
+    with torch.no_grad():
+        out = net(x)
+    return net, x, out, torch.sigmoid(out["seg_logits"])[0, 0].numpy()
+
+
+def test_the_score_head_ranks_and_nms_drops_duplicates():
+    net, x, out, seg = _scoring_net(refiner_nms_iou=0.5, refiner_score_weight=1.0)
+    with torch.no_grad():  # a score head that prefers tall boxes (log h is the last input)
+        head = net.box_refiner.score[-1]
+        head.weight.zero_(), head.bias.zero_()
+        net.box_refiner.score[0].weight.zero_(), net.box_refiner.score[0].bias.zero_()
+        net.box_refiner.score[0].weight[0, -1] = 1.0
+        head.weight[0, 0] = 1.0
+    boxes = np.array([[2.0, 2.0, 6.0, 6.0], [2.0, 2.0, 6.0, 6.5], [14.0, 2.0, 16.0, 12.0]], np.float32)
+    refined, iou = refine_boxes(net.box_refiner, out["features"], seg, x, boxes, 4)
+    assert iou.shape == (3,) and np.all((iou > 0) & (iou < 1)) and iou[2] > iou[1] > iou[0]
+    kept, scores = second_look(net.box_refiner, net.config, out["features"], seg, x, boxes, np.full(3, 0.9, np.float32), 4)
+    assert np.allclose(kept, boxes[[2, 1]], atol=1e-5)  # the first two overlap at IoU 0.89: the lower score goes
+    assert np.allclose(scores, iou[[2, 1]], atol=1e-6) and scores.dtype == np.float32
+
+
+def test_the_score_weight_mixes_the_box_score_in():
+    net, x, out, seg = _scoring_net(refiner_score_weight=0.5)
+    boxes = np.array([[2.0, 2.0, 6.0, 6.0]], np.float32)
+    _, iou = refine_boxes(net.box_refiner, out["features"], seg, x, boxes, 4)
+    _, scores = second_look(net.box_refiner, net.config, out["features"], seg, x, boxes, np.array([0.25], np.float32), 4)
+    assert np.allclose(scores, np.sqrt(0.25 * iou), atol=1e-6)
+    empty, s0 = second_look(net.box_refiner, net.config, out["features"], seg, x, np.zeros((0, 4), np.float32),
+                            np.zeros((0,), np.float32), 4)
+    assert empty.shape == (0, 4) and s0.shape == (0,)

@@ -233,3 +233,21 @@ def test_box_refiner_stage_keeps_the_rest_of_the_checkpoint(tiny_data, tmp_path)
     assert det_out.xyxy.shape[1] == 4
     with pytest.raises(ConfigError, match="--init"):
         _train(tiny_data, tmp_path / "x.pt", "--stage", "box-refiner")
+
+
+def test_box_refiner_stage_with_a_score_head_and_another_decoder(tiny_data, tmp_path):
+    det = tmp_path / "det.pt"
+    assert _train(tiny_data, det, "--max-steps", "2") == 0
+    out = tmp_path / "ref.pt"
+    assert _train(tiny_data, out, "--stage", "box-refiner", "--init", str(det), "--max-steps", "3", "--max-frames", "4",
+                  "--refiner-score", "--decoder", "both") == 0
+    ckpt = read_checkpoint(out)[0]
+    assert ckpt["config"]["refiner_score"] is True and ckpt["config"]["box"]["decoder"] == "both"
+    assert ckpt["meta"]["box_refiner"]["score"] is True
+    assert 0 < ckpt["meta"]["box_refiner"]["matched"] <= ckpt["meta"]["box_refiner"]["examples"]
+    assert any(k.startswith("box_refiner.score.") for k in ckpt["state_dict"])
+    per = Perception.load(out, threads=1)
+    frame = np.zeros((64, 96, 3), np.uint8)
+    frame[20:40, 30:36] = 200
+    det_out = per(frame)
+    assert det_out.xyxy.shape[1] == 4 and np.all((det_out.conf >= 0) & (det_out.conf <= 1))
