@@ -2,7 +2,8 @@
 
 1. The frozen detector of --init (a poinet or joint checkpoint) runs on ``--max-frames`` training
    frames spread over the set, at the inference size, and decodes its boxes with the
-   checkpoint's box settings (``--decoder`` replaces its decoder). Each box becomes an example,
+   checkpoint's box settings (``--decoder`` replaces its decoder here, e.g. "both" for more and
+   worse proposals; the written checkpoint keeps its own). Each box becomes an example,
    paired with the person it overlaps most, and so does one jittered copy of every person's true
    box (people the decoder missed or merged still teach the refiner). The refiner's inputs
    (crops of F_t, S and the image) are kept.
@@ -123,15 +124,13 @@ def train_box_refiner(args) -> int:
     det_state = parts["poinet"] if parts else ckpt["state_dict"]
     config = {**ckpt["config"], "box_refiner": True, "refiner_score": bool(args.refiner_score),
               "refiner_hidden": args.refiner_hidden, "refiner_image_crop": args.refiner_image_crop}
-    if args.decoder is not None:
-        config["box"] = {**config.get("box", {}), "decoder": args.decoder}
     net = POINet(POINetConfig.from_dict(config))
     det_state = {k: v for k, v in det_state.items() if not k.startswith("box_refiner.")}  # a refiner is retrained
     missing, unexpected = net.load_state_dict(det_state, strict=False)
     if unexpected or any(not k.startswith("box_refiner.") for k in missing):
         raise WeightsError(f"expected the weights of a POINet in {path}, got missing {missing[:4]}, unexpected {unexpected[:4]}")
     refiner = net.box_refiner
-    box_cfg = BoxConfig.from_dict(config.get("box"))
+    box_cfg = BoxConfig.from_dict({**config.get("box", {}), **({"decoder": args.decoder} if args.decoder else {})})
     # a fused, channels-last copy collects the examples (fusing in place would change the saved weights)
     per = Perception(copy.deepcopy(net), "poinet", "box-refiner-training", box_cfg,
                      tuple(config.get("input_wh", DEFAULT_INPUT_WH)), threads=args.threads)
@@ -177,7 +176,7 @@ def train_box_refiner(args) -> int:
         **ckpt.get("meta", {}),
         "box_refiner": {
             "command": " ".join(["drone-agent"] + sys.argv[1:]), "data": data_meta, "frames": min(frames, len(paths)),
-            "examples": n, "matched": int(ex["matched"].sum()), "steps": step, "score": bool(args.refiner_score), "collect_s": round(collect_s, 1), "train_s": round(train_s, 1),
+            "examples": n, "matched": int(ex["matched"].sum()), "steps": step, "score": bool(args.refiner_score), "decoder": box_cfg.decoder, "collect_s": round(collect_s, 1), "train_s": round(train_s, 1),
             "batch": batch, "lr": args.lr, "init": {"path": str(path), "sha256": file_sha256(path)}, "curve": curve,
             "saved_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         },

@@ -77,8 +77,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--refiner-image-crop", type=int, default=16, choices=(8, 16, 32, 64),
                    help="box-refiner stage: side of the refiner's image crops")
     p.add_argument("--decoder", choices=("corners", "moments", "both"), default=None,
-                   help="box-refiner stage: the box generator's decoder for the proposals and the written checkpoint "
-                        "(default: --init's)")
+                   help="box-refiner stage: the box generator's decoder for the training proposals (default: --init's; "
+                        "the written checkpoint keeps --init's box settings)")
     p.add_argument("--reg-weight", type=float, default=2.0, help="weight of the R loss")
     p.add_argument("--seg-loss", choices=("focal", "bce"), default="bce", help="loss of S (plus dice); also the joint stage's")
     p.add_argument("--neck", choices=NECKS, default="concat", help="POINet neck: plain concatenation (shipped) or a top-down pass first (fpn)")

@@ -242,8 +242,9 @@ def test_box_refiner_stage_with_a_score_head_and_another_decoder(tiny_data, tmp_
     assert _train(tiny_data, out, "--stage", "box-refiner", "--init", str(det), "--max-steps", "3", "--max-frames", "4",
                   "--refiner-score", "--decoder", "both") == 0
     ckpt = read_checkpoint(out)[0]
-    assert ckpt["config"]["refiner_score"] is True and ckpt["config"]["box"]["decoder"] == "both"
-    assert ckpt["meta"]["box_refiner"]["score"] is True
+    assert ckpt["config"]["refiner_score"] is True
+    assert ckpt["config"]["box"] == read_checkpoint(det)[0]["config"]["box"]  # --decoder is for the training proposals
+    assert ckpt["meta"]["box_refiner"]["score"] is True and ckpt["meta"]["box_refiner"]["decoder"] == "both"
     assert 0 < ckpt["meta"]["box_refiner"]["matched"] <= ckpt["meta"]["box_refiner"]["examples"]
     assert any(k.startswith("box_refiner.score.") for k in ckpt["state_dict"])
     per = Perception.load(out, threads=1)
