@@ -3,9 +3,9 @@
 The moment decoder finds most people but sizes their boxes from the spread of a blurred S, so
 many land between IoU 0.3 and 0.5 of the truth. The refiner looks again at each box: bilinear
 crops around the expanded square box of F_t and S (8 x 8, stride-4 cells) and of the network's
-input image (16 x 16 or ``image_crop``, for the edges a stride-4 map cannot see), two small conv branches, then an
-MLP to a correction of the box in the R-CNN parametrisation: centre shift over the square's side,
-log width and height ratios. With ``score=True`` a second MLP on the same crops predicts the IoU
+input image (``image_crop``, 16 x 16 by default, for the edges a stride-4 map cannot see), two
+small conv branches, then an MLP to a correction of the box in the R-CNN parametrisation: centre
+shift over the square's side, log width and height ratios. With ``score=True`` a second MLP on the same crops predicts the IoU
 the refined box will have with its person (a second-stage score, as in IoU-Net): ``Perception``
 then ranks boxes by it and drops the duplicates it exposes (NMS), so the box generator may
 propose more boxes than it could rank alone. ``refine_boxes`` may run several passes.
