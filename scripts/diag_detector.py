@@ -105,64 +105,68 @@ def main() -> int:
     print(f"S: dice@0.5 {2 * inter / max(union, 1):.3f}, mean S on people {s_pos / max(n_pos, 1):.3f}, "
           f"on background {s_neg / max(n_neg, 1):.4f}")
     bands = {"all": None, "<16": (0, 16), "16-32": (16, 32), ">=32": (32, 1e9)}
+
+    def band_aps(di, db, dsc) -> list:
+        return [average_precision(gt_img, gt_box, di, np.array(db).reshape(-1, 4), dsc, height_band_px=band).ap
+                for band in bands.values()]
+
     print(f"{'maps':<14}" + "".join(f"{b:>8}" for b in bands) + "   n_det")
     for k, (di, db, dsc) in rows.items():
-        aps = [average_precision(gt_img, gt_box, di, np.array(db).reshape(-1, 4), dsc, height_band_px=band).ap
-               for band in bands.values()]
+        aps = band_aps(di, db, dsc)
         print(f"{k:<14}" + "".join(f"{(v if v is not None else float('nan')):8.3f}" for v in aps) + f"   {len(di)}")
     if iou_before:
         b, r = np.array(iou_before), np.array(iou_after)
         m = b >= 0.2
         print(f"refiner: {m.sum()} boxes at IoU >= 0.2 with a person: mean IoU {b[m].mean():.3f} -> {r[m].mean():.3f}, "
               f"share at IoU >= 0.5 {np.mean(b[m] >= 0.5):.3f} -> {np.mean(r[m] >= 0.5):.3f}")
-    if a.grid:
-        keys = [kv.split("=")[0] for kv in a.grid]
-        values = [[_typed(cfg, k, v) for v in kv.split("=")[1].split(",")] for k, kv in zip(keys, a.grid)]
-        print("grid (predicted maps): " + " ".join(keys) + " -> AP50 all / <16 / 16-32 / >=32")
-        best = (-1.0, cfg)
+    def search(title: str, base, grid: list[str], decode) -> tuple[float, dict]:
+        """Scores every combination of ``grid`` (key=v1,v2 over the fields of ``base``); decode(c) gives
+        (image ids, frame boxes, scores) for one replaced config. Returns the best (AP50, overrides)."""
+        keys = [kv.split("=")[0] for kv in grid]
+        values = [[_typed(base, k, v) for v in kv.split("=")[1].split(",")] for k, kv in zip(keys, grid)]
+        print(f"{title}: " + " ".join(keys) + " -> AP50 all / <16 / 16-32 / >=32")
+        best = (-1.0, {})
         for combo in itertools.product(*values):
-            c = dataclasses.replace(cfg, **dict(zip(keys, combo)))
-            di, db, dsc = [], [], []
-            for i, seg, reg, scale_xy, wh, _ in cached:
-                b, s = generate_boxes(seg, reg, c)
-                di.extend([i] * len(b)); db.extend(map_boxes_to_frame(b, stride, scale_xy, wh).tolist()); dsc.extend(s.tolist())
-            aps = [average_precision(gt_img, gt_box, di, np.array(db).reshape(-1, 4), dsc, height_band_px=band).ap
-                   for band in bands.values()]
-            print("  " + " ".join(f"{k}={v}" for k, v in zip(keys, combo)) + " -> "
-                  + " / ".join(f"{(v if v is not None else float('nan')):.3f}" for v in aps))
-            if (aps[0] or 0.0) > best[0]:
-                best = (aps[0] or 0.0, c)
-        if a.write:
-            ckpt, _ = read_checkpoint(a.weights)
-            ckpt["config"]["box"] = best[1].to_dict()
-            ckpt.setdefault("meta", {})["box_tuned"] = {"data": str(Path(a.data).resolve()), "frames_per_video": a.frames,
-                                                        "grid": a.grid, "det_ap50": round(best[0], 4)}
-            torch.save(ckpt, a.write)
-            print(f"wrote {a.write} with box config {best[1]} (AP50 {best[0]:.3f} on {a.data})")
-    if a.refiner_grid and refiner is not None:
-        keys = [kv.split("=")[0] for kv in a.refiner_grid]
-        values = [[_typed(det.model.config, k, v) for v in kv.split("=")[1].split(",")] for k, kv in zip(keys, a.refiner_grid)]
-        print("refiner grid: " + " ".join(keys) + " -> AP50 all / <16 / 16-32 / >=32")
-        best = (-1.0, None)
-        for combo in itertools.product(*values):
-            c = dataclasses.replace(det.model.config, **dict(zip(keys, combo)))
-            di, db, dsc = [], [], []
-            for i, seg, _, scale_xy, wh, (features, x, b, s) in cached:
-                rb, rs = second_look(refiner, c, features, seg, x, b, s, stride)
-                di.extend([i] * len(rb)); db.extend(map_boxes_to_frame(rb, stride, scale_xy, wh).tolist()); dsc.extend(rs.tolist())
-            aps = [average_precision(gt_img, gt_box, di, np.array(db).reshape(-1, 4), dsc, height_band_px=band).ap
-                   for band in bands.values()]
+            aps = band_aps(*decode(dataclasses.replace(base, **dict(zip(keys, combo)))))
             print("  " + " ".join(f"{k}={v}" for k, v in zip(keys, combo)) + " -> "
                   + " / ".join(f"{(v if v is not None else float('nan')):.3f}" for v in aps))
             if (aps[0] or 0.0) > best[0]:
                 best = (aps[0] or 0.0, dict(zip(keys, combo)))
+        return best
+
+    def decode_boxes(c):
+        di, db, dsc = [], [], []
+        for i, seg, reg, scale_xy, wh, _ in cached:
+            b, s = generate_boxes(seg, reg, c)
+            di.extend([i] * len(b)); db.extend(map_boxes_to_frame(b, stride, scale_xy, wh).tolist()); dsc.extend(s.tolist())
+        return di, db, dsc
+
+    def decode_refined(c):
+        di, db, dsc = [], [], []
+        for i, seg, _, scale_xy, wh, (features, x, b, s) in cached:
+            rb, rs = second_look(refiner, c, features, seg, x, b, s, stride)
+            di.extend([i] * len(rb)); db.extend(map_boxes_to_frame(rb, stride, scale_xy, wh).tolist()); dsc.extend(rs.tolist())
+        return di, db, dsc
+
+    if a.grid:
+        ap, best = search("grid (predicted maps)", cfg, a.grid, decode_boxes)
+        if a.write:
+            box = dataclasses.replace(cfg, **best)
+            ckpt, _ = read_checkpoint(a.weights)
+            ckpt["config"]["box"] = box.to_dict()
+            ckpt.setdefault("meta", {})["box_tuned"] = {"data": str(Path(a.data).resolve()), "frames_per_video": a.frames,
+                                                        "grid": a.grid, "det_ap50": round(ap, 4)}
+            torch.save(ckpt, a.write)
+            print(f"wrote {a.write} with box config {box} (AP50 {ap:.3f} on {a.data})")
+    if a.refiner_grid and refiner is not None:
+        ap, best = search("refiner grid", det.model.config, a.refiner_grid, decode_refined)
         if a.write:
             ckpt, _ = read_checkpoint(a.write if a.grid else a.weights)
-            ckpt["config"].update(best[1])
+            ckpt["config"].update(best)
             ckpt.setdefault("meta", {})["refiner_tuned"] = {"data": str(Path(a.data).resolve()), "frames_per_video": a.frames,
-                                                            "grid": a.refiner_grid, "det_ap50": round(best[0], 4)}
+                                                            "grid": a.refiner_grid, "det_ap50": round(ap, 4)}
             torch.save(ckpt, a.write)
-            print(f"wrote {a.write} with refiner settings {best[1]} (AP50 {best[0]:.3f} on {a.data})")
+            print(f"wrote {a.write} with refiner settings {best} (AP50 {ap:.3f} on {a.data})")
     return 0
 
 
