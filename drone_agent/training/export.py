@@ -75,7 +75,8 @@ def export_onnx(weights: str | Path | None, out: Path, size_wh: tuple[int, int] 
         "config": ckpt["config"], "source": str(path),
     }
     if ckpt["config"].get("box_refiner"):  # it runs per box after the box generator, outside this graph
-        sidecar["box_refiner"] = "not exported: boxes from this graph are the box generator's, unrefined"
+        sidecar["box_refiner"] = ("not exported: boxes from this graph are the box generator's, unrefined"
+                                  + (" and ranked by its own score" if ckpt["config"].get("refiner_score") else ""))
     if check:
         import onnxruntime as ort
 
