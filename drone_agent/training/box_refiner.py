@@ -101,7 +101,10 @@ def refiner_loss(refiner, ex: dict, idx: Tensor) -> Tensor:
     """Smooth L1 on the corrections of the matched boxes, plus the score head's cross-entropy."""
     deltas, logits = refiner(ex["maps"][idx].float(), ex["imgs"][idx].float(), ex["sizes"][idx])
     matched = ex["matched"][idx]
-    loss = F.smooth_l1_loss(deltas[matched], ex["targets"][idx][matched], beta=0.05) if bool(matched.any()) else deltas.sum() * 0
+    if bool(matched.any()):
+        loss = F.smooth_l1_loss(deltas[matched], ex["targets"][idx][matched], beta=0.05)
+    else:
+        loss = deltas.sum() * 0
     if logits is not None:
         with torch.no_grad():
             refined = apply_deltas(ex["boxes"][idx], ex["squares"][idx], deltas)
@@ -176,7 +179,8 @@ def train_box_refiner(args) -> int:
         **ckpt.get("meta", {}),
         "box_refiner": {
             "command": " ".join(["drone-agent"] + sys.argv[1:]), "data": data_meta, "frames": min(frames, len(paths)),
-            "examples": n, "matched": int(ex["matched"].sum()), "steps": step, "score": bool(args.refiner_score), "decoder": box_cfg.decoder, "collect_s": round(collect_s, 1), "train_s": round(train_s, 1),
+            "examples": n, "matched": int(ex["matched"].sum()), "steps": step, "score": bool(args.refiner_score),
+            "decoder": box_cfg.decoder, "collect_s": round(collect_s, 1), "train_s": round(train_s, 1),
             "batch": batch, "lr": args.lr, "init": {"path": str(path), "sha256": file_sha256(path)}, "curve": curve,
             "saved_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         },
