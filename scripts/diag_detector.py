@@ -34,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from drone_agent.data.okutama import DataSet  # noqa: E402
 from drone_agent.perception.boxes import _iou_matrix, generate_boxes, map_boxes_to_frame  # noqa: E402
 from drone_agent.perception.pipeline import Perception, read_checkpoint  # noqa: E402
-from drone_agent.perception.refine import refine_boxes, second_look  # noqa: E402
+from drone_agent.perception.refine import refine_boxes, rescore, second_look  # noqa: E402
 from drone_agent.training.evaluate import average_precision  # noqa: E402
 from drone_agent.training.targets import encode_targets  # noqa: E402
 
@@ -62,7 +62,7 @@ def main() -> int:
     stride = det.stride
     refiner = getattr(det.model, "box_refiner", None)
     iou_before, iou_after = [], []
-    cached = []  # (image id, seg, reg, scale_xy, frame_wh) for the grid
+    cached = []  # (image id, seg, reg, scale_xy, frame_wh, (F_t, input, boxes, scores) or None) for the grids
     rows = {k: ([], [], []) for k in ("gtS+gtR", "predS+gtR", "gtS+predR", "predS+predR")
             + (("+refiner",) if refiner is not None else ())}
     gt_img, gt_box = [], []
@@ -88,10 +88,10 @@ def main() -> int:
                 "gtS+gtR": (gseg, greg), "predS+gtR": (seg, mixed_r), "gtS+predR": (gseg, reg), "predS+predR": (seg, reg)}.items()}
             if refiner is not None:
                 b, s = decoded["predS+predR"]
-                decoded["+refiner"] = second_look(refiner, det.model.config, out["features"], seg, x, b, s, stride)
+                refined, iou = refine_boxes(refiner, out["features"], seg, x, b, stride, det.model.config.refiner_passes)
+                decoded["+refiner"] = rescore(det.model.config, refined, s, iou)
                 if len(b) and len(bnet):
                     iou_before += _iou_matrix(b.astype(np.float64) * stride, bnet.astype(np.float64))[0].max(axis=1).tolist()
-                    refined, _ = refine_boxes(refiner, out["features"], seg, x, b, stride, det.model.config.refiner_passes)
                     iou_after += _iou_matrix(refined.astype(np.float64) * stride, bnet.astype(np.float64))[0].max(axis=1).tolist()
             for k, (b, s) in decoded.items():
                 fb = map_boxes_to_frame(b, stride, scale_xy, (frame.shape[1], frame.shape[0]))
@@ -119,34 +119,36 @@ def main() -> int:
         m = b >= 0.2
         print(f"refiner: {m.sum()} boxes at IoU >= 0.2 with a person: mean IoU {b[m].mean():.3f} -> {r[m].mean():.3f}, "
               f"share at IoU >= 0.5 {np.mean(b[m] >= 0.5):.3f} -> {np.mean(r[m] >= 0.5):.3f}")
-    def search(title: str, base, grid: list[str], decode) -> tuple[float, dict]:
-        """Scores every combination of ``grid`` (key=v1,v2 over the fields of ``base``); decode(c) gives
+
+    def search(title: str, base, grid: list[str], decode_fn) -> tuple[float, dict]:
+        """Scores every combination of ``grid`` (key=v1,v2 over the fields of ``base``); decode_fn(c) gives
         (image ids, frame boxes, scores) for one replaced config. Returns the best (AP50, overrides)."""
         keys = [kv.split("=")[0] for kv in grid]
         values = [[_typed(base, k, v) for v in kv.split("=")[1].split(",")] for k, kv in zip(keys, grid)]
         print(f"{title}: " + " ".join(keys) + " -> AP50 all / <16 / 16-32 / >=32")
         best = (-1.0, {})
         for combo in itertools.product(*values):
-            aps = band_aps(*decode(dataclasses.replace(base, **dict(zip(keys, combo)))))
+            aps = band_aps(*decode_fn(dataclasses.replace(base, **dict(zip(keys, combo)))))
             print("  " + " ".join(f"{k}={v}" for k, v in zip(keys, combo)) + " -> "
                   + " / ".join(f"{(v if v is not None else float('nan')):.3f}" for v in aps))
             if (aps[0] or 0.0) > best[0]:
                 best = (aps[0] or 0.0, dict(zip(keys, combo)))
         return best
 
-    def decode_boxes(c):
+    def decode(frame_boxes):
+        """(image ids, frame boxes, scores) over the cached frames; frame_boxes(entry) -> (boxes in cells, scores)."""
         di, db, dsc = [], [], []
-        for i, seg, reg, scale_xy, wh, _ in cached:
-            b, s = generate_boxes(seg, reg, c)
+        for entry in cached:
+            i, scale_xy, wh = entry[0], entry[3], entry[4]
+            b, s = frame_boxes(entry)
             di.extend([i] * len(b)); db.extend(map_boxes_to_frame(b, stride, scale_xy, wh).tolist()); dsc.extend(s.tolist())
         return di, db, dsc
 
+    def decode_boxes(c):
+        return decode(lambda e: generate_boxes(e[1], e[2], c))
+
     def decode_refined(c):
-        di, db, dsc = [], [], []
-        for i, seg, _, scale_xy, wh, (features, x, b, s) in cached:
-            rb, rs = second_look(refiner, c, features, seg, x, b, s, stride)
-            di.extend([i] * len(rb)); db.extend(map_boxes_to_frame(rb, stride, scale_xy, wh).tolist()); dsc.extend(rs.tolist())
-        return di, db, dsc
+        return decode(lambda e: second_look(refiner, c, e[5][0], e[1], e[5][1], e[5][2], e[5][3], stride))
 
     if a.grid:
         ap, best = search("grid (predicted maps)", cfg, a.grid, decode_boxes)

@@ -109,15 +109,21 @@ def refine_boxes(refiner: BoxRefiner, features: Tensor, seg_prob: np.ndarray, im
     return (b / stride).numpy().astype(np.float32), iou
 
 
-def second_look(refiner: BoxRefiner, config, features: Tensor, seg_prob: np.ndarray, image: Tensor, boxes_map: np.ndarray,
-                scores: np.ndarray, stride: int) -> tuple[np.ndarray, np.ndarray]:
-    """The refiner on one image's decoded boxes (map cells) and scores, as a POINetConfig says:
-    ``refiner_passes`` passes; with a score head, score = box score^(1 - a) x predicted IoU^a
-    (a = ``refiner_score_weight``), then NMS at ``refiner_nms_iou``. Boxes and scores, float32."""
-    boxes_map, iou = refine_boxes(refiner, features, seg_prob, image, boxes_map, stride, config.refiner_passes)
+def rescore(config, boxes_map: np.ndarray, scores: np.ndarray, iou: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """Refined boxes ranked as a POINetConfig says: without a score head (iou None) as they were;
+    with one, score = box score^(1 - a) x predicted IoU^a (a = ``refiner_score_weight``), then NMS
+    at ``refiner_nms_iou``. Boxes and scores, float32."""
     if iou is None:
         return boxes_map, scores
     a = config.refiner_score_weight
     scores = (np.clip(scores, 1e-6, 1.0) ** (1.0 - a) * iou ** a).astype(np.float32)
     keep = nms(boxes_map, scores, config.refiner_nms_iou)
     return boxes_map[keep], scores[keep]
+
+
+def second_look(refiner: BoxRefiner, config, features: Tensor, seg_prob: np.ndarray, image: Tensor, boxes_map: np.ndarray,
+                scores: np.ndarray, stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """The refiner on one image's decoded boxes (map cells) and scores: ``config.refiner_passes``
+    passes of ``refine_boxes``, then ``rescore``."""
+    refined, iou = refine_boxes(refiner, features, seg_prob, image, boxes_map, stride, config.refiner_passes)
+    return rescore(config, refined, scores, iou)
