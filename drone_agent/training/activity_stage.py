@@ -241,18 +241,19 @@ def train_activity(args) -> int:
     box_cfg = BoxConfig.from_dict(detector_config.get("box"))
     progress = not getattr(args, "no_progress", False)
     a = model.activity.config
-    key = {"format": 2, "init_sha256": file_sha256(init_path), "chunk": int(args.chunk), "seed": args.seed, "max_frames": max_frames,
+    cache_seed = args.seed if getattr(args, "cache_seed", None) is None else int(args.cache_seed)
+    key = {"format": 2, "init_sha256": file_sha256(init_path), "chunk": int(args.chunk), "seed": cache_seed, "max_frames": max_frames,
            "crop_size": a.crop_size, "alpha_e": a.alpha_e, "sigma_scale": list(a.sigma_scale), "stride": a.stride}
     cache_path = Path(args.cache) if getattr(args, "cache", None) else None
     cache = cached(cache_path, {**key, "data": str(Path(args.data).resolve())}, lambda: build_cache(
-        model, box_cfg, input_wh, dataset, int(args.chunk), loss_cfg, args.seed, threads, max_frames, progress))
+        model, box_cfg, input_wh, dataset, int(args.chunk), loss_cfg, cache_seed, threads, max_frames, progress))
     val = None
     if getattr(args, "val_data", None):
         val_path = None if cache_path is None else cache_path.with_name(cache_path.stem + ".val" + cache_path.suffix)
         val_set = DataSet.open(args.val_data, split="test")
         val = cached(val_path, {**key, "data": str(Path(args.val_data).resolve())}, lambda: build_cache(
-            model, box_cfg, input_wh, val_set, int(args.chunk), loss_cfg, args.seed, threads, max_frames, progress))
-        val_idx = sample_windows(val, VAL_WINDOWS, length, np.random.default_rng([args.seed, 1]))
+            model, box_cfg, input_wh, val_set, int(args.chunk), loss_cfg, cache_seed, threads, max_frames, progress))
+        val_idx = sample_windows(val, VAL_WINDOWS, length, np.random.default_rng([cache_seed, 1]))
     cache_s = time.time() - t0
     log.info("activity cache: %d observations in %d sequences (%.0f MB) in %.0f s",
              len(cache), len(cache.seq_len), cache.crops.numel() * 2 / 1e6, cache_s)
@@ -270,7 +271,7 @@ def train_activity(args) -> int:
         "frames": int(sum(len(v.frame_paths) if max_frames is None else min(max_frames, len(v.frame_paths)) for v in dataset.videos)),
         "chunk": int(args.chunk),
         "observations": len(cache), "sequences": len(cache.seq_len), "clip_len": length, "batch": batch,
-        "lr": lr, "lambda_w": args.lambda_w, "seed": args.seed, "threads": threads, "torch": str(torch.__version__),
+        "lr": lr, "lambda_w": args.lambda_w, "seed": args.seed, "cache_seed": cache_seed, "threads": threads, "torch": str(torch.__version__),
         "cache_s": round(cache_s, 1), "dropout": net.config.dropout, "weight_decay": weight_decay,
         "val_data": None if val is None else str(Path(args.val_data).resolve()),
     }

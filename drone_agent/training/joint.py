@@ -321,6 +321,9 @@ def add_joint_arguments(parser: argparse.ArgumentParser) -> None:
     _add(parser, "--chunk", type=int, default=24, help="activity: frames per video chunk of box sequences (a new tracker / jitter each)")
     _add(parser, "--max-frames", type=int, default=None, help="activity: use at most the first N frames of each video")
     _add(parser, "--cache", default=None, help="activity: file of the crop cache (built and saved if missing, reused if built for the same detector / data / settings)")
+    _add(parser, "--cache-seed", type=int, default=None,
+         help="activity: seed of the cached box jitter and validation windows (default: --seed); "
+              "runs that differ only in --seed can then share one cache")
     _add(parser, "--val-every", type=int, default=500, help="activity: steps between validation losses (with --val-data; the best step ships)")
     _add(parser, "--dropout", type=float, default=0.0, help="ActivityNet: dropout on the encoded crop in training")
     _add(parser, "--embed-dims", type=int, default=0, help="ActivityNet: Linear + ReLU bottleneck of the encoded crop to N dims (0: none)")

@@ -143,3 +143,27 @@ def test_activity_stage_from_the_command_line(tmp_path):
                      "--clip-len", "3", "--hidden", "8", "--enc-channels", "4", "--threads", "1", "--no-progress"]) == 0
     meta = read_checkpoint(out)[0]["meta"]
     assert meta["steps"] == 2 and meta["frames"] == 6 and meta["clip_len"] == 3
+
+
+def test_runs_with_another_seed_share_a_cache_through_cache_seed(tmp_path):
+    from drone_agent.cli import main as cli_main
+    from drone_agent.perception.pipeline import read_checkpoint
+
+    _tiny_dataset(tmp_path / "d")
+    _tiny_detector_checkpoint(tmp_path / "det.pt")
+    cache = tmp_path / "cache.pt"
+
+    def run(out: str, *extra: str) -> int:
+        return cli_main(["train", "--stage", "activity", "--data", str(tmp_path / "d"), "--out", str(tmp_path / out),
+                         "--init", str(tmp_path / "det.pt"), "--max-steps", "1", "--batch", "4", "--chunk", "4",
+                         "--clip-len", "3", "--hidden", "8", "--enc-channels", "4", "--threads", "1", "--no-progress",
+                         "--cache", str(cache), *extra])
+
+    assert run("a.pt") == 0
+    built = cache.stat().st_mtime_ns
+    assert run("b.pt", "--seed", "1", "--cache-seed", "0") == 0
+    assert cache.stat().st_mtime_ns == built  # loaded, not rebuilt
+    meta = read_checkpoint(tmp_path / "b.pt")[0]["meta"]
+    assert meta["seed"] == 1 and meta["cache_seed"] == 0
+    with pytest.raises(ConfigError, match="activity cache"):  # another seed's jitter: a different cache
+        run("c.pt", "--seed", "1")
