@@ -8,28 +8,98 @@ Input "image" (1, 3, H, W) RGB in [0, 1] (H, W: --size rounded up to multiples o
 checkpoint's config (stride, box generator), the model id and the input size, so an
 onnxruntime pipeline can run the same box generator. The check runs both on one random input
 and fails (exit 1) if any output differs by more than 1e-3.
+
+A checkpoint with a box refiner also gets ``<out stem>.refiner.onnx``: one refinement pass for
+one image's boxes. Inputs "features" (1, C, h, w) and "seg_prob" (1, 1, h, w) (sigmoid of
+"seg_logits", as the box generator saw it) from the first graph, the same "image", and "boxes"
+(N, 4, input pixels, x0 y0 x1 y1, N >= 1); outputs "refined" (N, 4, input pixels) and, with a score
+head, "iou" (N,): the predicted IoU of each refined box with its person, which ranks the boxes
+(score = box score^(1 - a) x iou^a, then NMS; a and the NMS IoU are in the sidecar). It is checked
+against torch the same way, on more boxes than it was traced with.
 """
 
 from __future__ import annotations
 
 import json
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from common.errors import ConfigError, WeightsError
 from drone_agent.perception.joint_pipeline import split_state_dict
 from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, build_detector, file_sha256, fuse_conv_bn, load_state, read_checkpoint
+from drone_agent.perception.refine import apply_deltas
 
 
 OUTPUTS = ("features", "seg_logits", "reg")
+REFINER_INPUTS = ("features", "seg_prob", "image", "boxes")
 CHECK_ATOL = 1e-3
 
 
 class ExportCheckError(WeightsError):
     """The exported ONNX model does not reproduce the torch outputs."""
+
+
+class RefinerGraph(torch.nn.Module):
+    """One pass of POINet's box refiner over one image's boxes, as a graph of tensors only."""
+
+    def __init__(self, refiner: torch.nn.Module, stride: int):
+        super().__init__()
+        self.refiner, self.stride = refiner, stride
+
+    def forward(self, features, seg_prob, image, boxes):
+        idx = torch.zeros_like(boxes[:, 0], dtype=torch.int64)
+        maps, img, log_wh, squares = self.refiner.inputs(features, seg_prob, image, boxes, idx, self.stride)
+        deltas, logits = self.refiner(maps, img, log_wh)
+        refined = apply_deltas(boxes, squares, deltas)
+        return (refined,) if logits is None else (refined, torch.sigmoid(logits))
+
+
+def _check(path: Path, inputs: dict, ref) -> float:
+    """Largest |onnxruntime - torch| over the outputs; raises ExportCheckError past CHECK_ATOL."""
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    got = sess.run(None, {k: v.numpy() for k, v in inputs.items()})
+    diff = max(float(np.abs(g - r.numpy()).max()) for g, r in zip(got, ref))
+    if diff > CHECK_ATOL:
+        raise ExportCheckError(f"expected {path.name}'s outputs within {CHECK_ATOL} of torch, got a difference of {diff:.2e}")
+    return diff
+
+
+def _export_refiner(model, x: Tensor, out: Path, opset: int, check: bool) -> dict:
+    """Writes ``<out stem>.refiner.onnx``; returns its sidecar entry."""
+    stride, cfg = int(model.config.stride), model.config
+    graph = RefinerGraph(model.box_refiner, stride).eval()
+    gen = torch.Generator().manual_seed(1)
+
+    def some_boxes(n: int) -> Tensor:
+        h, w = x.shape[2:]
+        c = torch.rand(n, 2, generator=gen) * torch.tensor([w, h])
+        half = 3.0 + torch.rand(n, 2, generator=gen) * 30.0
+        return torch.cat([c - half, c + half], dim=1)
+
+    with torch.inference_mode():
+        net = model(x)
+        maps = (net["features"], torch.sigmoid(net["seg_logits"]), x)
+        outputs = ["refined"] + (["iou"] if cfg.refiner_score else [])
+        path = out.with_name(out.stem + ".refiner.onnx")
+        with warnings.catch_warnings():  # the tracer's notes on the crop code's shape checks
+            warnings.simplefilter("ignore")
+            torch.onnx.export(graph, maps + (some_boxes(5),), str(path), dynamo=False, input_names=list(REFINER_INPUTS),
+                              output_names=outputs, opset_version=max(opset, 16),  # grid_sample needs opset 16
+                              dynamic_axes={"boxes": {0: "n"}, **{k: {0: "n"} for k in outputs}})
+        entry = {"file": path.name, "inputs": list(REFINER_INPUTS), "outputs": outputs, "passes": cfg.refiner_passes,
+                 "score_weight": cfg.refiner_score_weight if cfg.refiner_score else None,
+                 "nms_iou": cfg.refiner_nms_iou if cfg.refiner_score else None}
+        if check:
+            boxes = some_boxes(11)  # not the traced count: the box axis is dynamic
+            entry["max_abs_diff"] = _check(path, dict(zip(REFINER_INPUTS, maps + (boxes,))), graph(*maps, boxes))
+    return entry
 
 
 def add_arguments(p) -> None:
@@ -74,18 +144,10 @@ def export_onnx(weights: str | Path | None, out: Path, size_wh: tuple[int, int] 
         "input_wh": [w, h], "input": "RGB [0, 1], (1, 3, H, W)", "outputs": list(OUTPUTS),
         "config": ckpt["config"], "source": str(path),
     }
-    if ckpt["config"].get("box_refiner"):  # it runs per box after the box generator, outside this graph
-        sidecar["box_refiner"] = ("not exported: boxes from this graph are the box generator's, unrefined"
-                                  + (" and ranked by its own score" if ckpt["config"].get("refiner_score") else ""))
     if check:
-        import onnxruntime as ort
-
-        sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
-        got = sess.run(list(OUTPUTS), {"image": x.numpy()})
-        diff = max(float(np.abs(g - ref[k].numpy()).max()) for g, k in zip(got, OUTPUTS))
-        sidecar["max_abs_diff"] = diff
-        if diff > CHECK_ATOL:
-            raise ExportCheckError(f"expected ONNX outputs within {CHECK_ATOL} of torch, got a difference of {diff:.2e}")
+        sidecar["max_abs_diff"] = _check(out, {"image": x}, [ref[k] for k in OUTPUTS])
+    if model.box_refiner is not None:  # it runs per box after the box generator: a second graph
+        sidecar["box_refiner"] = _export_refiner(model, x, out, opset, check)
     Path(str(out) + ".json").write_text(json.dumps(sidecar, indent=1))
     return sidecar
 

@@ -145,3 +145,40 @@ def test_export_of_the_shipped_joint_weights_takes_its_detector(tmp_path):
     assert cli_main(["export", "--out", str(out), "--size", "128x96"]) == 0  # default weights: joint
     side = json.loads((tmp_path / "d.onnx.json").read_text())
     assert side["model_id"].startswith("joint-") and side["max_abs_diff"] < 1e-3
+
+
+def test_export_with_a_scoring_refiner_gives_the_same_boxes_through_onnxruntime(tmp_path):
+    import onnxruntime as ort
+
+    from drone_agent.perception.boxes import generate_boxes
+    from drone_agent.perception.refine import rescore
+
+    config = {**SMALL.to_dict(), "box_refiner": True, "refiner_score": True, "refiner_nms_iou": 0.5,
+              "input_wh": [128, 96], "box": BoxConfig(decoder="moments", moment_threshold=0.5).to_dict()}
+    torch.manual_seed(0)
+    net = build_detector("poinet", config)
+    with torch.no_grad():  # blobs of S, and a refiner that moves boxes (it starts as the identity)
+        net.seg_head[-1].bias.fill_(0.0)
+        net.seg_head[-1].weight.normal_(0, 3e4)  # a random net's S is flat: make it vary
+        net.box_refiner.mlp[-1].weight.normal_(0, 0.05)
+    torch.save(checkpoint_dict("poinet", config, net.state_dict(), {}), tmp_path / "r.pt")
+    out = tmp_path / "r.onnx"
+    assert cli_main(["export", "--weights", str(tmp_path / "r.pt"), "--out", str(out)]) == 0
+    side = json.loads((tmp_path / "r.onnx.json").read_text())["box_refiner"]
+    assert side["file"] == "r.refiner.onnx" and side["outputs"] == ["refined", "iou"] and side["max_abs_diff"] < 1e-3
+
+    frame = np.random.default_rng(3).integers(0, 255, (96, 128, 3), np.uint8)
+    per = Perception.load(tmp_path / "r.pt", threads=1)
+    raw = per.detect_raw(frame)
+    x, _ = per.prepare(frame)
+    image = x.contiguous().numpy()
+    features, seg_logits, reg = ort.InferenceSession(str(out)).run(None, {"image": image})
+    seg = 1.0 / (1.0 + np.exp(-seg_logits))
+    boxes, scores = generate_boxes(seg[0, 0], reg[0], per.box_cfg)
+    assert len(boxes) >= 2
+    refined, iou = ort.InferenceSession(str(tmp_path / side["file"])).run(
+        None, {"features": features, "seg_prob": seg, "image": image, "boxes": boxes * per.stride})
+    got, got_scores = rescore(per.model.config, refined / per.stride, scores, iou)
+    assert not np.allclose(refined / per.stride, boxes, atol=1e-3)  # the refiner did move them
+    np.testing.assert_allclose(got, raw.boxes_map, atol=1e-3)
+    np.testing.assert_allclose(got_scores, raw.scores, atol=1e-3)
