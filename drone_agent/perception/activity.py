@@ -262,7 +262,7 @@ class ActivityRuntime:
         if len(boxes) > self.config.max_boxes:
             top = np.argsort(-scores, kind="stable")[: self.config.max_boxes]
             boxes, scores = boxes[top], scores[top]
-        upd = self.tracker.update(boxes)
+        upd = self.tracker.update(boxes, shift_xy)
         self.states.drop(upd.died)
         for k in upd.died:
             self.last_xyxy.pop(k, None)

@@ -12,6 +12,7 @@ keys are "poinet.*" and "activity.*".
 
 from __future__ import annotations
 
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -36,9 +37,8 @@ def runtime_config_from_dict(d: dict | None) -> RuntimeConfig:
 
 
 def runtime_config_to_dict(cfg: RuntimeConfig) -> dict:
-    t = cfg.tracker
     return {
-        "tracker": {"iou_gate": t.iou_gate, "min_hits": t.min_hits, "max_misses": t.max_misses, "velocity_gain": t.velocity_gain},
+        "tracker": asdict(cfg.tracker),
         "nms_iou": cfg.nms_iou, "min_conf": cfg.min_conf, "max_boxes": cfg.max_boxes, "det_weight": cfg.det_weight,
     }
 

@@ -8,7 +8,10 @@ detection, its track id and key, and the keys of the tracks that died this frame
 recurrent state can be dropped.
 
 Prediction: the centre moves by the track's velocity (pixels per frame, an exponential average
-of the observed centre displacement); width and height stay at the last observed values.
+of the observed centre displacement); width and height stay at the last observed values. Given
+the camera's global image shift since the last frame (``update(..., shift_xy)``, ``ego_motion``
+on), every track first moves with the ground, so the velocity is the person's own and a drone
+that pans or drifts does not pull its boxes away from their tracks.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ class TrackerConfig:
     min_hits: int = 2           # k: matches (creation included) before a track is confirmed
     max_misses: int = 3         # m: consecutive misses that end a confirmed track
     velocity_gain: float = 0.6  # weight of the newest displacement in the velocity average
+    ego_motion: bool = True     # move the tracks by the image shift given to update() before matching
 
     def __post_init__(self) -> None:
         if not 0.0 < self.iou_gate <= 1.0:
@@ -76,9 +80,14 @@ class Tracker:
     def live_keys(self) -> tuple[int, ...]:
         return tuple(t.key for t in self._tracks)
 
-    def update(self, xyxy: np.ndarray) -> TrackUpdate:
-        """Associate this frame's boxes (N, 4) with the live tracks."""
+    def update(self, xyxy: np.ndarray, shift_xy: np.ndarray | None = None) -> TrackUpdate:
+        """Associate this frame's boxes (N, 4) with the live tracks. shift_xy: the global image
+        shift (dx, dy) since the previous frame (a static ground point at p is now at p + shift)."""
         boxes = np.asarray(xyxy, dtype=np.float64).reshape(-1, 4)
+        if shift_xy is not None and self.config.ego_motion:
+            move = np.tile(np.asarray(shift_xy, np.float64).reshape(2), 2)
+            for trk in self._tracks:
+                trk.xyxy = trk.xyxy + move
         n = len(boxes)
         det_track = np.zeros(n, dtype=np.int64)
         prev = boxes.copy()

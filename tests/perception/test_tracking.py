@@ -81,3 +81,18 @@ def test_prediction_bridges_a_missed_frame_and_reports_the_previous_box():
 def test_bad_config(kwargs):
     with pytest.raises(ConfigError):
         TrackerConfig(**kwargs)
+
+
+@pytest.mark.parametrize("ego_motion, switches", [(True, False), (False, True)])
+def test_a_panning_camera_keeps_ids_when_the_image_shift_is_given(ego_motion, switches):
+    """A person walking 1 px/frame while the camera pans: the image moves 12 px/frame, then
+    stops. With the shift, the track follows the ground; without it, the stop breaks it."""
+    tracker = Tracker(TrackerConfig(min_hits=1, ego_motion=ego_motion))
+    ids = set()
+    x = 0.0
+    for t in range(12):
+        shift = -12.0 if t < 6 else 0.0  # the ground moves left in the image while the drone flies right
+        x += shift + 1.0
+        upd = tracker.update(np.array([box(x)]), np.array([shift if t else 0.0, 0.0]))
+        ids.add(int(upd.track[0]))
+    assert (len(ids) > 1) == switches
