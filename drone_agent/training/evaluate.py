@@ -347,6 +347,54 @@ def action_ap(gt: GroundTruth, pred: Predictions, **kw) -> tuple[dict[str, APRes
     return per_class(PRIMARY, gt.primary, pred.primary_p), per_class(SECONDARY, gt.secondary, pred.secondary_p)
 
 
+def _take_videos(gt: GroundTruth, pred: Predictions, pick: np.ndarray) -> tuple[GroundTruth, Predictions]:
+    """The ground truth and predictions of the videos ``pick`` (indices into the videos present,
+    repeats allowed), renumbered as a data set of len(pick) videos."""
+    vids, first, count = np.unique(gt.image_video, return_index=True, return_counts=True)
+    g_img, g_rows, p_img, p_rows, iv = [], [], [], [], []
+    off = 0
+    for k, v in enumerate(pick):
+        s, c = first[v], count[v]
+        gs = np.flatnonzero((gt.image >= s) & (gt.image < s + c))
+        ps = np.flatnonzero((pred.image >= s) & (pred.image < s + c))
+        g_rows.append(gs); g_img.append(gt.image[gs] - s + off)
+        p_rows.append(ps); p_img.append(pred.image[ps] - s + off)
+        iv.append(np.full(c, k))
+        off += c
+    g, q = np.concatenate(g_rows), np.concatenate(p_rows)
+    sub_gt = GroundTruth(np.concatenate(g_img), gt.xyxy[g], gt.track[g], gt.primary[g], gt.secondary[g], gt.crowd[g],
+                         np.concatenate(iv))
+    sub_pred = Predictions(np.concatenate(p_img), pred.xyxy[q], pred.conf[q], pred.track[q],
+                           None if pred.primary_p is None else pred.primary_p[q],
+                           None if pred.secondary_p is None else pred.secondary_p[q])
+    return sub_gt, sub_pred
+
+
+def bootstrap_intervals(gt: GroundTruth, pred: Predictions, n: int, seed: int = 0, level: float = 0.95) -> dict:
+    """Percentile intervals of det_ap50, primary_map and secondary_map over ``n`` resamples of the
+    videos with replacement: how much the figures would move on another draw of as many videos
+    like these. {key: [low, high]} (None where undefined), plus "resamples" and "level"."""
+    if n < 2:
+        raise ConfigError(f"expected at least 2 bootstrap resamples, got {n}")
+    rng = np.random.default_rng(seed)
+    n_videos = len(np.unique(gt.image_video))
+    draws: dict[str, list[float]] = {"det_ap50": [], "primary_map": [], "secondary_map": []}
+    for _ in range(n):
+        sub_gt, sub_pred = _take_videos(gt, pred, rng.integers(0, n_videos, n_videos))
+        values = {"det_ap50": average_precision(sub_gt.image, sub_gt.xyxy, sub_pred.image, sub_pred.xyxy,
+                                                sub_pred.conf, gt_crowd=sub_gt.crowd).ap}
+        actions = action_ap(sub_gt, sub_pred)
+        if actions is not None:
+            values["primary_map"], values["secondary_map"] = mean_ap(actions[0]), mean_ap(actions[1])
+        for k, v in values.items():
+            if v is not None:
+                draws[k].append(v)
+    tail = 100.0 * (1.0 - level) / 2.0
+    out: dict = {k: ([float(np.percentile(v, tail)), float(np.percentile(v, 100.0 - tail))] if len(v) >= 2 else None)
+                 for k, v in draws.items()}
+    return {**out, "resamples": n, "level": level}
+
+
 # --------------------------------------------------------------------------- identity switches
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 from common.actions import PRIMARY, SECONDARY
 from common.errors import FleetError, WeightsError
 from drone_agent.data.okutama import LABEL_SETS, DataSet, image_id
-from drone_agent.training.evaluate import Collected, coco_results, collect, results_of
+from drone_agent.training.evaluate import Collected, bootstrap_intervals, coco_results, collect, results_of
 from drone_agent.training.plots import save_pr_curves
 
 NO_WEIGHTS_MESSAGE = "no shipped weights yet: pass --weights"
@@ -39,6 +39,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--label-set", default=LABEL_SETS[0], choices=LABEL_SETS, help="ground-truth label set")
     parser.add_argument("--threads", type=int, default=2, help="inference threads")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--bootstrap", type=int, default=0, metavar="N",
+                        help="also give 95 %% intervals of det_ap50 / primary_map / secondary_map over N resamples "
+                             "of the videos (key \"bootstrap\"; e.g. 200)")
 
 
 def load_perception(weights: Path | None, threads: int):
@@ -88,6 +91,11 @@ def format_tables(results: dict) -> str:
         lines += ["", f"Tracking: {results['id_switches_per_100']:.2f} identity switches per 100 frames "
                       f"({t['id_switches']} switches, {t['matches']} matches, {t['misses']} misses, "
                       f"{t['false_positives']} false positives)"]
+    if results.get("bootstrap"):
+        b = results["bootstrap"]
+        spans = [f"{k} {100 * v[0]:.1f}-{100 * v[1]:.1f}" for k in ("det_ap50", "primary_map", "secondary_map")
+                 if (v := b.get(k)) is not None]
+        lines += ["", f"{100 * b['level']:.0f} % intervals over {b['resamples']} resamples of the videos (%): " + ", ".join(spans)]
     return "\n".join(lines)
 
 
@@ -116,6 +124,8 @@ def main(args: argparse.Namespace) -> int:
         collected = collect(dataset, perception, max_frames=args.max_frames, progress=not args.no_progress)
         results = results_of(collected, str(perception.model_id), args.data, args.split, args.label_set)
         results["weights"] = None if args.weights is None else str(args.weights)
+        if args.bootstrap:
+            results["bootstrap"] = bootstrap_intervals(collected.gt, collected.pred, args.bootstrap)
         image_ids = _image_ids(collected, args.data, args.split, args.label_set, dataset) if args.predictions_out else None
     except FleetError as exc:
         print(f"drone-agent evaluate: {exc}", file=sys.stderr)

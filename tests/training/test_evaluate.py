@@ -16,6 +16,7 @@ from drone_agent.training.evaluate import (
     Predictions,
     action_ap,
     average_precision,
+    bootstrap_intervals,
     detection_ap,
     mean_ap,
     score,
@@ -347,3 +348,27 @@ def test_predictions_from_detections():
     assert Predictions.from_detections([no_head, Detections()]).primary_p is None
     with pytest.raises(ConfigError, match="every frame with detections"):
         Predictions.from_detections([one, no_head])
+
+
+def _videos_table(found_per_video):
+    """One frame per video, one person per frame; the detector finds the person of video v when
+    found_per_video[v], else it puts a box elsewhere."""
+    n = len(found_per_video)
+    gt = GroundTruth.build(np.arange(n), np.arange(n), np.tile(BOX, (n, 1)))
+    far = [50.0, 50.0, 60.0, 60.0]
+    xyxy = np.array([BOX if f else far for f in found_per_video], float)
+    pred = Predictions(np.arange(n), xyxy, np.full(n, 0.9), np.full(n, -1), None, None)
+    return gt, pred
+
+
+def test_bootstrap_over_videos_spans_the_per_video_spread():
+    gt, pred = _videos_table([True] * 10)
+    b = bootstrap_intervals(gt, pred, 50)
+    assert b["det_ap50"] == pytest.approx([1.0, 1.0]) and b["primary_map"] is None and b["resamples"] == 50
+    gt, pred = _videos_table([True] * 5 + [False] * 5)  # AP moves with how many found videos a resample draws
+    full = detection_ap(gt, pred)["all"].ap
+    lo, hi = bootstrap_intervals(gt, pred, 400, seed=1)["det_ap50"]
+    assert lo < full < hi and hi - lo > 0.2
+    assert bootstrap_intervals(gt, pred, 400, seed=1)["det_ap50"] == [lo, hi]  # seeded
+    with pytest.raises(ConfigError, match="resamples"):
+        bootstrap_intervals(gt, pred, 1)

@@ -155,10 +155,13 @@ def test_cli_writes_json_plots_and_coco(data_root, tmp_path, monkeypatch, capsys
     out = tmp_path / "res" / "eval.json"
     preds = tmp_path / "preds.json"
     rc = cli.main(["evaluate", "--data", str(data_root), "--weights", "w.pt", "--json", str(out),
-                   "--predictions-out", str(preds), "--no-progress"])
+                   "--predictions-out", str(preds), "--no-progress", "--bootstrap", "20"])
     assert rc == 0 and loaded == [Path("w.pt")]
     res = json.loads(out.read_text())
     assert CONTRACT_KEYS <= res.keys() and res["model"] == "oracle-v1" and res["frames"] == 40
+    boot = res["bootstrap"]
+    assert boot["resamples"] == 20 and boot["det_ap50"][0] <= res["det_ap50"] + 0.05 and boot["det_ap50"][1] <= 1.0
+    assert boot["primary_map"] is not None and boot["primary_map"][0] <= boot["primary_map"][1]
     text = capsys.readouterr().out
     assert "AP50" in text and "Hand Shaking" in text and "mAP" in text and f"{100 * res['det_ap50']:.1f}" in text
     pngs = sorted(p.name for p in out.parent.glob("*.png"))
