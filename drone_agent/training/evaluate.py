@@ -370,29 +370,60 @@ def _take_videos(gt: GroundTruth, pred: Predictions, pick: np.ndarray) -> tuple[
     return sub_gt, sub_pred
 
 
-def bootstrap_intervals(gt: GroundTruth, pred: Predictions, n: int, seed: int = 0, level: float = 0.95) -> dict:
-    """Percentile intervals of det_ap50, primary_map and secondary_map over ``n`` resamples of the
-    videos with replacement: how much the figures would move on another draw of as many videos
-    like these. {key: [low, high]} (None where undefined), plus "resamples" and "level"."""
+HEADLINE = ("det_ap50", "primary_map", "secondary_map")
+
+
+def _headline(gt: GroundTruth, pred: Predictions) -> dict[str, float | None]:
+    """det AP50 (all heights) and the two action mAPs (None without action columns)."""
+    out = {"det_ap50": average_precision(gt.image, gt.xyxy, pred.image, pred.xyxy, pred.conf, gt_crowd=gt.crowd).ap,
+           "primary_map": None, "secondary_map": None}
+    actions = action_ap(gt, pred)
+    if actions is not None:
+        out["primary_map"], out["secondary_map"] = mean_ap(actions[0]), mean_ap(actions[1])
+    return out
+
+
+def _resampled(gt: GroundTruth, preds: Sequence[Predictions], n: int, seed: int) -> dict[str, list[list[float]]]:
+    """Per headline key, per resample of the videos with replacement, the value of each of
+    ``preds`` on the same resampled videos (resamples where some value is undefined are left out)."""
     if n < 2:
         raise ConfigError(f"expected at least 2 bootstrap resamples, got {n}")
     rng = np.random.default_rng(seed)
     n_videos = len(np.unique(gt.image_video))
-    draws: dict[str, list[float]] = {"det_ap50": [], "primary_map": [], "secondary_map": []}
+    draws: dict[str, list[list[float]]] = {k: [] for k in HEADLINE}
     for _ in range(n):
-        sub_gt, sub_pred = _take_videos(gt, pred, rng.integers(0, n_videos, n_videos))
-        values = {"det_ap50": average_precision(sub_gt.image, sub_gt.xyxy, sub_pred.image, sub_pred.xyxy,
-                                                sub_pred.conf, gt_crowd=sub_gt.crowd).ap}
-        actions = action_ap(sub_gt, sub_pred)
-        if actions is not None:
-            values["primary_map"], values["secondary_map"] = mean_ap(actions[0]), mean_ap(actions[1])
-        for k, v in values.items():
-            if v is not None:
-                draws[k].append(v)
+        pick = rng.integers(0, n_videos, n_videos)
+        values = [_headline(*_take_videos(gt, p, pick)) for p in preds]
+        for k in HEADLINE:
+            if all(v[k] is not None for v in values):
+                draws[k].append([v[k] for v in values])
+    return draws
+
+
+def _interval(values, level: float) -> list[float] | None:
     tail = 100.0 * (1.0 - level) / 2.0
-    out: dict = {k: ([float(np.percentile(v, tail)), float(np.percentile(v, 100.0 - tail))] if len(v) >= 2 else None)
-                 for k, v in draws.items()}
-    return {**out, "resamples": n, "level": level}
+    return [float(np.percentile(values, tail)), float(np.percentile(values, 100.0 - tail))] if len(values) >= 2 else None
+
+
+def bootstrap_intervals(gt: GroundTruth, pred: Predictions, n: int, seed: int = 0, level: float = 0.95) -> dict:
+    """Percentile intervals of det_ap50, primary_map and secondary_map over ``n`` resamples of the
+    videos with replacement: how much the figures would move on another draw of as many videos
+    like these. {key: [low, high]} (None where undefined), plus "resamples" and "level"."""
+    draws = _resampled(gt, [pred], n, seed)
+    return {**{k: _interval([d[0] for d in v], level) for k, v in draws.items()}, "resamples": n, "level": level}
+
+
+def bootstrap_difference(gt: GroundTruth, pred_a: Predictions, pred_b: Predictions, n: int, seed: int = 0,
+                         level: float = 0.95) -> dict:
+    """Paired: both models on the same resampled videos. Per headline key, the interval of
+    a - b and the share of resamples in which a is ahead ("a_ahead"). Much narrower than either
+    model's own interval, because the videos that are hard for one are hard for the other."""
+    draws = _resampled(gt, [pred_a, pred_b], n, seed)
+    out: dict = {"resamples": n, "level": level}
+    for k, v in draws.items():
+        d = np.array([a - b for a, b in v])
+        out[k] = None if len(d) < 2 else {"a_minus_b": _interval(d, level), "a_ahead": float(np.mean(d > 0))}
+    return out
 
 
 # --------------------------------------------------------------------------- identity switches

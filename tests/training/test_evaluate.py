@@ -16,6 +16,7 @@ from drone_agent.training.evaluate import (
     Predictions,
     action_ap,
     average_precision,
+    bootstrap_difference,
     bootstrap_intervals,
     detection_ap,
     mean_ap,
@@ -372,3 +373,17 @@ def test_bootstrap_over_videos_spans_the_per_video_spread():
     assert bootstrap_intervals(gt, pred, 400, seed=1)["det_ap50"] == [lo, hi]  # seeded
     with pytest.raises(ConfigError, match="resamples"):
         bootstrap_intervals(gt, pred, 1)
+
+
+def test_paired_bootstrap_sees_a_difference_that_each_interval_hides():
+    """A finds the person of every video B finds, and one more in ten: their own intervals
+    overlap, but on the same resampled videos A is never behind."""
+    found_b = [True] * 5 + [False] * 5
+    gt, pred_b = _videos_table(found_b)
+    _, pred_a = _videos_table([True] * 6 + [False] * 4)
+    own_a, own_b = (bootstrap_intervals(gt, p, 300, seed=2)["det_ap50"] for p in (pred_a, pred_b))
+    assert own_a[0] < own_b[1]  # the two intervals overlap
+    d = bootstrap_difference(gt, pred_a, pred_b, 300, seed=2)["det_ap50"]
+    assert d["a_minus_b"][0] >= 0.0 and d["a_minus_b"][1] > 0.0 and d["a_ahead"] > 0.5
+    same = bootstrap_difference(gt, pred_b, pred_b, 50)["det_ap50"]
+    assert same["a_minus_b"] == [0.0, 0.0] and same["a_ahead"] == 0.0
