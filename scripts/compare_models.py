@@ -20,7 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from drone_agent.data.okutama import DataSet  # noqa: E402
 from drone_agent.perception.pipeline import Perception  # noqa: E402
-from drone_agent.training.evaluate import HEADLINE, bootstrap_difference, collect, score  # noqa: E402
+from drone_agent.training.evaluate import HEADLINE, bootstrap_difference, collect, headline  # noqa: E402
 
 
 def main() -> int:
@@ -42,8 +42,7 @@ def main() -> int:
     diff = bootstrap_difference(gt, runs["a"].pred, runs["b"].pred, a.resamples)
     out = {"data": str(a.data), "videos": len(ds.videos), "a": str(a.a), "b": str(a.b), **diff}
     for name in ("a", "b"):
-        m = score(gt, runs[name].pred)
-        out[name + "_figures"] = {k: m[k] for k in HEADLINE}
+        out[name + "_figures"] = headline(gt, runs[name].pred)
     print(f"{a.data}: {len(ds.videos)} videos, {a.resamples} paired resamples; A = {a.a}, B = {a.b}")
     for k in HEADLINE:
         fa, fb, d = out["a_figures"][k], out["b_figures"][k], diff[k]

@@ -350,7 +350,7 @@ def action_ap(gt: GroundTruth, pred: Predictions, **kw) -> tuple[dict[str, APRes
 def _take_videos(gt: GroundTruth, pred: Predictions, pick: np.ndarray) -> tuple[GroundTruth, Predictions]:
     """The ground truth and predictions of the videos ``pick`` (indices into the videos present,
     repeats allowed), renumbered as a data set of len(pick) videos."""
-    vids, first, count = np.unique(gt.image_video, return_index=True, return_counts=True)
+    _, first, count = np.unique(gt.image_video, return_index=True, return_counts=True)
     g_img, g_rows, p_img, p_rows, iv = [], [], [], [], []
     off = 0
     for k, v in enumerate(pick):
@@ -373,7 +373,7 @@ def _take_videos(gt: GroundTruth, pred: Predictions, pick: np.ndarray) -> tuple[
 HEADLINE = ("det_ap50", "primary_map", "secondary_map")
 
 
-def _headline(gt: GroundTruth, pred: Predictions) -> dict[str, float | None]:
+def headline(gt: GroundTruth, pred: Predictions) -> dict[str, float | None]:
     """det AP50 (all heights) and the two action mAPs (None without action columns)."""
     out = {"det_ap50": average_precision(gt.image, gt.xyxy, pred.image, pred.xyxy, pred.conf, gt_crowd=gt.crowd).ap,
            "primary_map": None, "secondary_map": None}
@@ -393,7 +393,7 @@ def _resampled(gt: GroundTruth, preds: Sequence[Predictions], n: int, seed: int)
     draws: dict[str, list[list[float]]] = {k: [] for k in HEADLINE}
     for _ in range(n):
         pick = rng.integers(0, n_videos, n_videos)
-        values = [_headline(*_take_videos(gt, p, pick)) for p in preds]
+        values = [headline(*_take_videos(gt, p, pick)) for p in preds]
         for k in HEADLINE:
             if all(v[k] is not None for v in values):
                 draws[k].append([v[k] for v in values])

@@ -18,7 +18,7 @@ from pathlib import Path
 from common.actions import PRIMARY, SECONDARY
 from common.errors import FleetError, WeightsError
 from drone_agent.data.okutama import LABEL_SETS, DataSet, image_id
-from drone_agent.training.evaluate import Collected, bootstrap_intervals, coco_results, collect, results_of
+from drone_agent.training.evaluate import HEADLINE, Collected, bootstrap_intervals, coco_results, collect, results_of
 from drone_agent.training.plots import save_pr_curves
 
 NO_WEIGHTS_MESSAGE = "no shipped weights yet: pass --weights"
@@ -93,8 +93,7 @@ def format_tables(results: dict) -> str:
                       f"{t['false_positives']} false positives)"]
     if results.get("bootstrap"):
         b = results["bootstrap"]
-        spans = [f"{k} {100 * v[0]:.1f}-{100 * v[1]:.1f}" for k in ("det_ap50", "primary_map", "secondary_map")
-                 if (v := b.get(k)) is not None]
+        spans = [f"{k} {100 * v[0]:.1f}-{100 * v[1]:.1f}" for k in HEADLINE if (v := b.get(k)) is not None]
         lines += ["", f"{100 * b['level']:.0f} % intervals over {b['resamples']} resamples of the videos (%): " + ", ".join(spans)]
     return "\n".join(lines)
 
