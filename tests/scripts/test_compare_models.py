@@ -1,0 +1,64 @@
+"""scripts/compare_models.py end to end, with the oracle test double in place of both checkpoints."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from drone_agent.data.okutama import DataSet
+from tests.training.doubles_perception import OracleConfig, OraclePerception
+from tests.training.test_evaluate_model import make_dataset
+
+_PATH = Path(__file__).resolve().parents[2] / "scripts" / "compare_models.py"
+_spec = importlib.util.spec_from_file_location("compare_models", _PATH)
+compare_models = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(compare_models)
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory) -> Path:
+    return make_dataset(tmp_path_factory.mktemp("cmp"), {f"1.1.{i}": "test" for i in range(1, 5)}, 10)
+
+
+def run(monkeypatch, data_root, tmp_path, configs: dict[str, OracleConfig]) -> dict:
+    ds = DataSet.open(data_root, split="test")
+    loaded = []
+
+    class FakePerception:
+        @staticmethod
+        def load(weights, threads=2):
+            loaded.append(Path(weights).name)
+            return OraclePerception.from_dataset(ds, configs[Path(weights).name], model_id=Path(weights).name)
+
+    monkeypatch.setattr(compare_models, "Perception", FakePerception)
+    out = tmp_path / "cmp.json"
+    monkeypatch.setattr(sys, "argv", ["compare_models.py", "--data", str(data_root), "--a", "a.pt", "--b", "b.pt",
+                                      "--resamples", "50", "--json", str(out)])
+    assert compare_models.main() == 0
+    assert loaded == ["a.pt", "b.pt"]
+    return json.loads(out.read_text())
+
+
+def test_a_better_model_is_ahead_in_every_resample(monkeypatch, data_root, tmp_path, capsys):
+    good = OracleConfig(seed=1)
+    poor = OracleConfig(miss_rate=0.4, action_accuracy=0.3, seed=2)
+    res = run(monkeypatch, data_root, tmp_path, {"a.pt": good, "b.pt": poor})
+    assert res["videos"] == 4 and res["resamples"] == 50
+    assert res["a_figures"]["det_ap50"] == pytest.approx(1.0)
+    assert res["b_figures"]["det_ap50"] < 0.8
+    for k in ("det_ap50", "primary_map"):
+        lo, hi = res[k]["a_minus_b"]
+        assert 0 < lo <= hi and res[k]["a_ahead"] == 1.0
+    assert "A ahead in 100 %" in capsys.readouterr().out
+
+
+def test_a_model_against_itself_differs_by_nothing(monkeypatch, data_root, tmp_path):
+    same = OracleConfig(jitter_px=1.0, miss_rate=0.2, seed=3)
+    res = run(monkeypatch, data_root, tmp_path, {"a.pt": same, "b.pt": same})
+    assert res["a_figures"] == res["b_figures"]
+    for k in ("det_ap50", "primary_map", "secondary_map"):
+        assert res[k]["a_minus_b"] == [0.0, 0.0] and res[k]["a_ahead"] == 0.0
