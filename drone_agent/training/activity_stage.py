@@ -110,7 +110,7 @@ def build_cache(model: JointModel, box_cfg, input_wh, dataset, chunk: int, loss_
                         prev_box = {k: b + move for k, b in prev_box.items()}
                     raw = det.detect_raw(img)
                     pred = (np.asarray(raw.boxes_map, np.float64).reshape(-1, 4) * stride, np.asarray(raw.scores).reshape(-1))
-                    xyxy, bidx, keys, _ = seqs.boxes_at(t, [pred])
+                    xyxy, bidx, keys, _ = seqs.boxes_at(t, [pred], [move[:2]])
                     bar.update(1)
                     if not keys:
                         continue
@@ -242,7 +242,7 @@ def train_activity(args) -> int:
     progress = not getattr(args, "no_progress", False)
     a = model.activity.config
     cache_seed = args.seed if getattr(args, "cache_seed", None) is None else int(args.cache_seed)
-    key = {"format": 2, "init_sha256": file_sha256(init_path), "chunk": int(args.chunk), "seed": cache_seed, "max_frames": max_frames,
+    key = {"format": 3, "init_sha256": file_sha256(init_path), "chunk": int(args.chunk), "seed": cache_seed, "max_frames": max_frames,
            "crop_size": a.crop_size, "alpha_e": a.alpha_e, "sigma_scale": list(a.sigma_scale), "stride": a.stride}
     cache_path = Path(args.cache) if getattr(args, "cache", None) else None
     cache = cached(cache_path, {**key, "data": str(Path(args.data).resolve())}, lambda: build_cache(

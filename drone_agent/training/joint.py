@@ -41,6 +41,7 @@ from drone_agent.perception.bnlstm import TrackStates
 from drone_agent.perception.joint_pipeline import runtime_config_from_dict, runtime_config_to_dict, split_state_dict
 from drone_agent.perception.nms import iou_matrix
 from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, checkpoint_dict, file_sha256, load_state, read_checkpoint
+from drone_agent.perception.refine import second_look
 from drone_agent.perception.tracking import Tracker, TrackerConfig
 from drone_agent.training.clips import FrameTruth
 
@@ -117,10 +118,13 @@ class ClipSequences:
         y0 = self.rng.uniform(0, np.maximum(H - wh[:, 1], 1))
         return np.stack([x0, y0, x0 + wh[:, 0], y0 + wh[:, 1]], 1), self.rng.normal(0.0, 1.0, (k, 2))
 
-    def boxes_at(self, t: int, predicted: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray, list, list]:
+    def boxes_at(self, t: int, predicted: list[tuple[np.ndarray, np.ndarray]],
+                 shifts: list[np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, list, list]:
         """(boxes (N, 4) window px, batch index (N,), sequence keys, keys that ended) at frame t.
 
-        predicted: per clip (boxes (n, 4) window px, scores (n,)) of the detector at t."""
+        predicted: per clip (boxes (n, 4) window px, scores (n,)) of the detector at t; shifts:
+        per clip the global image shift (dx, dy) since t - 1, which the trackers take out as at
+        inference (None: no shift)."""
         cfg = self.cfg
         boxes, bidx, keys, ended = [], [], [], []
 
@@ -143,7 +147,7 @@ class ClipSequences:
             add(b, neg0 + np.concatenate([vel, vel], 1) * t, [("neg", b, k) for k in range(len(neg0))])
             pred_xyxy, pred_score = predicted[b]
             top = np.argsort(-pred_score, kind="stable")[: cfg.max_pred]
-            upd = self.trackers[b].update(pred_xyxy[top])
+            upd = self.trackers[b].update(pred_xyxy[top], None if shifts is None else shifts[b])
             add(b, pred_xyxy[top], [("det", b, int(k)) for k in upd.key])
             ended.extend(("det", b, int(k)) for k in upd.died)
         if not boxes:
@@ -188,11 +192,12 @@ def joint_loss(
     det_total = images.new_zeros(())
     sums = {"primary": images.new_zeros(()), "secondary": images.new_zeros(()), "conf": images.new_zeros(())}
     counts = {"primary": 0, "secondary": 0, "conf": 0}
+    refiner = getattr(model.poinet, "box_refiner", None)
     for t in range(t_len):
         truth_t = [clip[t] for clip in truth]
-        if ego:  # move every stored previous box with the camera (global image shift since t - 1)
-            shift = [np.tile(shifts[b](images[b, t].mean(0).numpy()), 2) for b in range(b_size)]
-            prev_box = {k: box + shift[k[1]] for k, box in prev_box.items()}
+        shift = [shifts[b](images[b, t].mean(0).numpy()) for b in range(b_size)]  # global image shift since t - 1
+        if ego:  # move every stored previous box with the camera
+            prev_box = {k: box + np.tile(shift[k[1]], 2) for k, box in prev_box.items()}
         x = images[:, t].contiguous(memory_format=torch.channels_last)  # NHWC: ~1.3x faster on CPU
         if freeze_detector:
             with torch.no_grad():
@@ -205,8 +210,12 @@ def joint_loss(
         predicted = []
         for b in range(b_size):
             boxes_map, scores = box_fn(seg[b], reg[b])
+            if refiner is not None:  # the boxes inference would give: the refiner's second look
+                with torch.no_grad():
+                    boxes_map, scores = second_look(refiner, model.poinet.config, out["features"][b : b + 1].detach(),
+                                                    seg[b], x[b : b + 1], boxes_map, scores, stride)
             predicted.append((np.asarray(boxes_map, np.float64).reshape(-1, 4) * stride, np.asarray(scores).reshape(-1)))
-        xyxy, bidx, keys, ended = seqs.boxes_at(t, predicted)
+        xyxy, bidx, keys, ended = seqs.boxes_at(t, predicted, shift)
         states.drop(ended)
         if not keys:
             continue

@@ -134,6 +134,55 @@ def test_sequences_keep_keys_and_jitter_per_track():
     assert ("det", 0, 0) in keys2 and ("det", 0, 0) not in keys3 and ended == []  # missed once, still alive
 
 
+def test_detector_tracks_take_out_the_camera_shift():
+    """A static person under a camera that pans 12 px a frame: with the shift, one track; without, the
+    10 px box overlaps its last place too little (IoU < 0.1) and is taken for someone new."""
+    clips = [(FrameTruth.empty(),) * 3]
+    cfg = JointLossConfig(negatives=0, shifted=0)
+    keys = {}
+    for with_shift in (True, False):
+        seqs = ClipSequences(clips, (128, 64), cfg, np.random.default_rng(0))
+        seen = []
+        for t in range(3):
+            box = np.array([[20.0 + 12 * t, 10.0, 30.0 + 12 * t, 30.0]])
+            shifts = [np.array([12.0, 0.0])] if with_shift else None
+            _, _, k, _ = seqs.boxes_at(t, [(box, np.array([0.9]))], shifts)
+            seen.append(k[0])
+        keys[with_shift] = seen
+    assert len(set(keys[True])) == 1
+    assert len(set(keys[False])) == 3
+
+
+def test_joint_loss_feeds_the_refiner_boxes_when_the_detector_has_a_refiner(monkeypatch):
+    import drone_agent.training.joint as joint
+
+    model = make_model().train()
+    model.poinet.box_refiner = nn.Linear(1, 1)  # a stand-in: second_look is replaced below
+    model.poinet.config = type("Cfg", (), {"stride": 4, "feat_channels": 8})()
+    calls = []
+
+    def fake_second_look(refiner, config, features, seg_prob, image, boxes_map, scores, stride):
+        assert refiner is model.poinet.box_refiner and not features.requires_grad
+        assert features.shape[0] == 1 and image.shape[0] == 1 and seg_prob.ndim == 2 and stride == 4
+        calls.append(len(boxes_map))
+        return np.array([[2.0, 2.0, 4.0, 6.0]]), np.array([0.7])  # one box, whatever came in
+
+    monkeypatch.setattr(joint, "second_look", fake_second_look)
+    images, clips = fake_batch()
+    seen = []
+    real_boxes_at = ClipSequences.boxes_at
+
+    def spy(self, t, predicted, shifts=None):
+        seen.append([p[0].tolist() for p in predicted])
+        return real_boxes_at(self, t, predicted, shifts)
+
+    monkeypatch.setattr(ClipSequences, "boxes_at", spy)
+    joint_loss(model, images, clips, JointLossConfig(), det_loss_double,
+               lambda s, r: (np.zeros((0, 4)), np.zeros(0)), np.random.default_rng(0))
+    assert len(calls) == 2 * 3  # each clip, each frame
+    assert all(frame == [[[8.0, 8.0, 16.0, 24.0]]] * 2 for frame in seen)  # refined boxes, in window px
+
+
 def test_model_checks_channels():
     with pytest.raises(ConfigError):
         JointModel(TinyDetector(), ActivityNet(ActivityConfig(feat_channels=5)))
