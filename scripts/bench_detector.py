@@ -4,7 +4,9 @@
 
 Reports the network alone and the full Perception call (network + box generator + mapping):
 mean, 2 sigma and median over --runs timed runs after --warmup runs; eager unfused vs BN-fused
-channels-last. Frames: a real data set frame if --frame is given, else uniform noise.
+channels-last. Frames: a real data set frame if --frame is given, else uniform noise. With
+``--onnx``, also the network exported by ``drone-agent export`` (at the same input size) under
+onnxruntime's CPU provider with --threads intra-op threads.
 """
 
 from __future__ import annotations
@@ -13,7 +15,9 @@ import argparse
 import json
 import platform
 import statistics
+import tempfile
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -38,6 +42,22 @@ def timed(fn, runs: int, warmup: int) -> list[float]:
     return out
 
 
+def time_onnx(weights, x: torch.Tensor, threads: int, runs: int, warmup: int) -> dict:
+    """The network exported at x's size, timed under onnxruntime (CPU provider)."""
+    import onnxruntime as ort
+
+    from drone_agent.training.export import export_onnx
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "poinet.onnx"
+        export_onnx(weights, out, (x.shape[3], x.shape[2]), check=False)
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
+        sess = ort.InferenceSession(str(out), opts, providers=["CPUExecutionProvider"])
+        feed = {"image": x.numpy()}
+        return {**stats(timed(lambda: sess.run(None, feed), runs, warmup)), "onnxruntime": ort.__version__}
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--weights", default=None, help="checkpoint (default: the shipped weights)")
@@ -46,6 +66,7 @@ def main() -> int:
     p.add_argument("--warmup", type=int, default=5)
     p.add_argument("--frame", default=None, help="an image file to time on (resized to 960x544)")
     p.add_argument("--json", default=None, help="also write the results here")
+    p.add_argument("--onnx", action="store_true", help="also time the exported network under onnxruntime")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     if args.frame:
@@ -75,6 +96,8 @@ def main() -> int:
         "network_fused_channels_last": stats(timed(net_fused, args.runs, args.warmup)),
         "perception_call": stats(timed(lambda: perception(frame), args.runs, args.warmup)),
     }
+    if args.onnx:
+        res["network_onnxruntime"] = time_onnx(args.weights, x_nchw, args.threads, args.runs, args.warmup)
     print(json.dumps(res, indent=1))
     if args.json:
         with open(args.json, "w") as f:
