@@ -79,6 +79,20 @@ def build_detector(kind: str, config: dict) -> nn.Module:
     raise WeightsError(f"expected a detector model ('poinet' or 'dense-baseline'), got {kind!r}")
 
 
+def decode_detector(kind: str, out: dict[str, Tensor], box_cfg: BoxConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(boxes (N, 4) in map cells, scores (N,), person map (h, w) in [0, 1]) of image 0 of a
+    detector's output: POINet's box generator on S and R, or the dense baseline's decoder, whose
+    objectness map stands in for S (the box refiner crops it)."""
+    if kind == "dense-baseline":
+        from drone_agent.training.baseline import decode_dense  # noqa: PLC0415 (see build_detector)
+
+        boxes_map, scores = decode_dense(out)
+        return boxes_map, scores, torch.sigmoid(out["obj_logits"][0, 0]).numpy()
+    seg = torch.sigmoid(out["seg_logits"][0, 0]).numpy()
+    boxes_map, scores = generate_boxes(seg, out["reg"][0].numpy(), box_cfg)
+    return boxes_map, scores, seg
+
+
 def load_state(model: nn.Module, state_dict: dict, where: str) -> None:
     try:
         model.load_state_dict(state_dict, strict=True)
@@ -186,17 +200,11 @@ class Perception:
         x, scale_xy = self.prepare(frame_bgr)
         with torch.inference_mode():
             out = self.model(x)
-        if self.kind == "dense-baseline":
-            boxes_map, scores = self.model.decode(out, self.box_cfg)
-            features = None
-        else:
-            seg = torch.sigmoid(out["seg_logits"][0, 0]).numpy()
-            reg = out["reg"][0].numpy()
-            boxes_map, scores = generate_boxes(seg, reg, self.box_cfg)
-            if getattr(self.model, "box_refiner", None) is not None:
-                boxes_map, scores = second_look(self.model.box_refiner, self.model.config, out["features"], seg, x,
-                                                boxes_map, scores, self.stride)
-            features = out["features"]
+        boxes_map, scores, seg = decode_detector(self.kind, out, self.box_cfg)
+        if getattr(self.model, "box_refiner", None) is not None:
+            boxes_map, scores = second_look(self.model.box_refiner, self.model.config, out["features"], seg, x,
+                                            boxes_map, scores, self.stride)
+        features = None if self.kind == "dense-baseline" else out["features"]
         h, w = frame_bgr.shape[:2]
         return RawDetections(boxes_map, scores, features, self.stride, scale_xy, (w, h))
 

@@ -2,7 +2,8 @@
 on POINet's backbone and neck, decoded by score threshold + NMS (cv2.dnn.NMSBoxes).
 
 Same backbone, same F_t, same stride and the same training command (``--model dense-baseline``)
-as POINet, so the two compare at equal budget. Targets: a cell is positive where POINet's S is 1
+as POINet, so the two compare at equal budget. ``--stage box-refiner`` gives it POINet's box
+refiner too (its objectness map in place of S). Targets: a cell is positive where POINet's S is 1
 (centre inside a box, smaller box owns overlaps, tiny boxes own their centre cell); there the
 ltrb distances (in cells, from the cell centre to the four sides of the owning box) and the
 centerness sqrt(min(l, r) / max(l, r) * min(t, b) / max(t, b)) are regressed. Score =
@@ -23,6 +24,7 @@ from torch import Tensor, nn
 from drone_agent.perception.backbone import MobileNetV2Backbone
 from drone_agent.perception.boxes import BoxConfig
 from drone_agent.perception.poinet import IMAGENET_MEAN, IMAGENET_STD, SEG_PRIOR, Head, MultiScaleNeck, POINetConfig
+from drone_agent.perception.refine import BoxRefiner
 from drone_agent.training.losses import focal_loss
 
 SCORE_THRESHOLD = 0.05
@@ -46,6 +48,9 @@ class DenseBaseline(nn.Module):
         self.cls_head = Head(c, config.head_channels, 2, bias_init=0.0)  # objectness, centerness
         nn.init.constant_(self.cls_head[-1].bias[0], -math.log((1 - SEG_PRIOR) / SEG_PRIOR))
         self.box_head = Head(c, config.head_channels, 4)  # log ltrb in cells
+        # as POINet's (perception/refine.py), with the objectness map in place of S
+        self.box_refiner = (BoxRefiner(c, config.refiner_hidden, config.refiner_score, config.refiner_image_crop)
+                            if config.box_refiner else None)
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 

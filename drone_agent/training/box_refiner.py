@@ -1,6 +1,6 @@
 """`drone-agent train --stage box-refiner --init W.pt`: POINet's box refiner on a frozen detector.
 
-1. The frozen detector of --init (a poinet or joint checkpoint) runs on ``--max-frames`` training
+1. The frozen detector of --init (a poinet, joint or dense-baseline checkpoint) runs on ``--max-frames`` training
    frames spread over the set, at the inference size, and decodes its boxes with the
    checkpoint's box settings (``--decoder`` replaces its decoder here, e.g. "both" for more and
    worse proposals; the written checkpoint keeps its own). Each box becomes an example,
@@ -32,10 +32,11 @@ from torch import Tensor
 from tqdm import tqdm
 
 from common.errors import ConfigError, WeightsError
-from drone_agent.perception.boxes import BoxConfig, _iou_matrix, generate_boxes
+from drone_agent.perception.boxes import BoxConfig, _iou_matrix
 from drone_agent.perception.joint_pipeline import split_state_dict
-from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, Perception, file_sha256, read_checkpoint
-from drone_agent.perception.poinet import POINet, POINetConfig
+from drone_agent.perception.pipeline import (
+    DEFAULT_INPUT_WH, Perception, build_detector, decode_detector, file_sha256, read_checkpoint,
+)
 from drone_agent.perception.refine import apply_deltas, box_iou_pairs, target_deltas
 
 log = logging.getLogger(__name__)
@@ -70,8 +71,8 @@ def collect_examples(per: Perception, paths: list[str], boxes: list[np.ndarray],
         x, scale_xy = per.prepare(frame)
         with torch.no_grad():
             out = per.model(x)
-        seg = torch.sigmoid(out["seg_logits"])
-        found, _ = generate_boxes(seg[0, 0].numpy(), out["reg"][0].numpy(), per.box_cfg)
+        found, _, seg = decode_detector(per.kind, out, per.box_cfg)
+        seg = torch.from_numpy(seg)[None, None]
         truth = (boxes[i] * np.array([scale_xy[0], scale_xy[1]] * 2, np.float32)).astype(np.float64)
         props = np.concatenate([found.astype(np.float64) * per.stride, _jitter(truth, rng)])
         if len(props) == 0:
@@ -121,21 +122,23 @@ def train_box_refiner(args) -> int:
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     ckpt, path = read_checkpoint(args.init)
-    if ckpt["model"] not in ("poinet", "joint"):
-        raise WeightsError(f"expected a poinet or joint checkpoint for --stage box-refiner in {path}, got {ckpt['model']!r}")
+    if ckpt["model"] not in ("poinet", "joint", "dense-baseline"):
+        raise WeightsError(f"expected a poinet, joint or dense-baseline checkpoint for --stage box-refiner in {path}, "
+                           f"got {ckpt['model']!r}")
+    kind = "dense-baseline" if ckpt["model"] == "dense-baseline" else "poinet"
     parts = split_state_dict(ckpt["state_dict"], ("poinet", "activity"), str(path)) if ckpt["model"] == "joint" else None
     det_state = parts["poinet"] if parts else ckpt["state_dict"]
     config = {**ckpt["config"], "box_refiner": True, "refiner_score": bool(args.refiner_score),
               "refiner_hidden": args.refiner_hidden, "refiner_image_crop": args.refiner_image_crop}
-    net = POINet(POINetConfig.from_dict(config))
+    net = build_detector(kind, config)
     det_state = {k: v for k, v in det_state.items() if not k.startswith("box_refiner.")}  # a refiner is retrained
     missing, unexpected = net.load_state_dict(det_state, strict=False)
     if unexpected or any(not k.startswith("box_refiner.") for k in missing):
-        raise WeightsError(f"expected the weights of a POINet in {path}, got missing {missing[:4]}, unexpected {unexpected[:4]}")
+        raise WeightsError(f"expected the weights of a {kind} in {path}, got missing {missing[:4]}, unexpected {unexpected[:4]}")
     refiner = net.box_refiner
     box_cfg = BoxConfig.from_dict({**config.get("box", {}), **({"decoder": args.decoder} if args.decoder else {})})
     # a fused, channels-last copy collects the examples (fusing in place would change the saved weights)
-    per = Perception(copy.deepcopy(net), "poinet", "box-refiner-training", box_cfg,
+    per = Perception(copy.deepcopy(net), kind, "box-refiner-training", box_cfg,
                      tuple(config.get("input_wh", DEFAULT_INPUT_WH)), threads=args.threads)
 
     t0 = time.time()

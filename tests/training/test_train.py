@@ -252,3 +252,28 @@ def test_box_refiner_stage_with_a_score_head_and_another_decoder(tiny_data, tmp_
     frame[20:40, 30:36] = 200
     det_out = per(frame)
     assert det_out.xyxy.shape[1] == 4 and np.all((det_out.conf >= 0) & (det_out.conf <= 1))
+
+
+def test_box_refiner_stage_on_the_dense_baseline(tiny_data, tmp_path, monkeypatch):
+    import drone_agent.perception.pipeline as pipeline
+
+    det = tmp_path / "dense.pt"
+    assert _train(tiny_data, det, "--model", "dense-baseline", "--max-steps", "2") == 0
+    out = tmp_path / "dense_ref.pt"
+    assert _train(tiny_data, out, "--stage", "box-refiner", "--init", str(det), "--max-steps", "3", "--max-frames", "4",
+                  "--refiner-score") == 0
+    before, after = read_checkpoint(det)[0], read_checkpoint(out)[0]
+    assert after["model"] == "dense-baseline" and after["config"]["box_refiner"] is True
+    assert after["meta"]["box_refiner"]["examples"] >= 3
+    for k, v in before["state_dict"].items():  # the detector is frozen
+        assert torch.equal(v, after["state_dict"][k]), k
+    looks = []
+    real = pipeline.second_look
+    monkeypatch.setattr(pipeline, "second_look", lambda *a: looks.append(a[3].shape) or real(*a))
+    frame = np.zeros((64, 96, 3), np.uint8)
+    frame[20:40, 30:36] = 200
+    per = Perception.load(out, threads=1)
+    det_out = per(frame)
+    assert det_out.xyxy.shape[1] == 4 and np.all((det_out.conf >= 0) & (det_out.conf <= 1))
+    x, _ = per.prepare(frame)
+    assert looks == [(x.shape[2] // 4, x.shape[3] // 4)]  # the refiner ran, on the stride-4 objectness map
