@@ -1,6 +1,7 @@
 """Perception: checkpoint loading and errors, odd frame sizes, fused network = eager, detect CLI."""
 
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -11,7 +12,7 @@ from common.errors import WeightsError
 from drone_agent.cli import main as cli_main
 from drone_agent.perception.boxes import BoxConfig
 from drone_agent.perception.pipeline import (
-    DEFAULT_INPUT_WH, Perception, build_detector, checkpoint_dict, network_size, read_checkpoint,
+    DEFAULT_INPUT_WH, DEFAULT_WEIGHTS, Perception, build_detector, checkpoint_dict, network_size, read_checkpoint,
 )
 from drone_agent.perception.poinet import POINetConfig
 
@@ -182,3 +183,18 @@ def test_export_with_a_scoring_refiner_gives_the_same_boxes_through_onnxruntime(
     assert not np.allclose(refined / per.stride, boxes, atol=1e-3)  # the refiner did move them
     np.testing.assert_allclose(got, raw.boxes_map, atol=1e-3)
     np.testing.assert_allclose(got_scores, raw.scores, atol=1e-3)
+
+
+def test_shipped_dense_detector_loads_refines_and_finds_a_person():
+    """drone_agent/weights/dense.pt: the equal-budget dense baseline with its box refiner (model card)."""
+    path = DEFAULT_WEIGHTS.parent / "dense.pt"
+    assert path.stat().st_size < 10 * 2**20
+    ckpt, _ = read_checkpoint(path)
+    assert ckpt["model"] == "dense-baseline" and ckpt["config"]["box_refiner"] and "train" not in ckpt
+    per = Perception.load(path, threads=1)
+    assert per.model.box_refiner is not None and per.model_id.startswith("dense-baseline-w0.5-")
+    frame = cv2.imread(str(Path(__file__).resolve().parents[2] / "docs" / "synth_sample.jpg"), cv2.IMREAD_COLOR)
+    det = per(frame)
+    h, w = frame.shape[:2]
+    assert (det.conf > 0.5).sum() >= 10 and np.all((det.conf >= 0) & (det.conf <= 1))  # 20 on this sample scene
+    assert np.all(det.xyxy[:, 2] <= w + 1) and np.all(det.xyxy[:, 3] <= h + 1)
