@@ -22,7 +22,6 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from drone_agent.perception.backbone import MobileNetV2Backbone
-from drone_agent.perception.boxes import BoxConfig
 from drone_agent.perception.poinet import IMAGENET_MEAN, IMAGENET_STD, SEG_PRIOR, Head, MultiScaleNeck, POINetConfig
 from drone_agent.perception.refine import BoxRefiner
 from drone_agent.training.losses import focal_loss
@@ -60,10 +59,6 @@ class DenseBaseline(nn.Module):
         f_t = self.neck(self.backbone((x - self.mean) / self.std))
         cls = self.cls_head(f_t)
         return {"features": f_t, "obj_logits": cls[:, :1], "ctr_logits": cls[:, 1:], "ltrb": torch.exp(self.box_head(f_t).clamp(max=6.0))}
-
-    def decode(self, out: dict[str, Tensor], box_cfg: BoxConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Boxes (N, 4) in map cells and scores of image 0 of ``out`` (see :func:`decode_dense`)."""
-        return decode_dense(out)
 
 
 def decode_dense(out: dict[str, Tensor]) -> tuple[np.ndarray, np.ndarray]:
