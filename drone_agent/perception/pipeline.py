@@ -134,7 +134,7 @@ class RawDetections:
 
     boxes_map: np.ndarray  # (N, 4) in map cells
     scores: np.ndarray  # (N,)
-    features: Tensor | None  # F_t (1, C, h, w) or None (dense baseline)
+    features: Tensor  # F_t (1, C, h, w) (the dense baseline has one too: same backbone and neck)
     stride: int
     scale_xy: tuple[float, float]  # network pixels per frame pixel
     frame_wh: tuple[int, int]
@@ -204,9 +204,8 @@ class Perception:
         if getattr(self.model, "box_refiner", None) is not None:
             boxes_map, scores = second_look(self.model.box_refiner, self.model.config, out["features"], seg, x,
                                             boxes_map, scores, self.stride)
-        features = None if self.kind == "dense-baseline" else out["features"]
         h, w = frame_bgr.shape[:2]
-        return RawDetections(boxes_map, scores, features, self.stride, scale_xy, (w, h))
+        return RawDetections(boxes_map, scores, out["features"], self.stride, scale_xy, (w, h))
 
     def __call__(self, frame_bgr: np.ndarray) -> Detections:
         raw = self.detect_raw(frame_bgr)
