@@ -1,4 +1,4 @@
-"""Perception for a "joint" checkpoint (POINet + ActivityNet): tracks, actions, confidence.
+"""Perception for a "joint" checkpoint (detector + ActivityNet): tracks, actions, confidence.
 
 detector (``Perception.detect_raw``) -> candidate boxes -> tracker -> (global image shift, for
 the camera's own motion) -> crops + attention ->
@@ -6,8 +6,10 @@ one batched BNLSTM step for all tracks -> heads -> confidence -> NMS -> Detectio
 ids, primary_p, secondary_p and conf = the ActivityNet confidence.
 
 Checkpoint: ``config`` is the detector's (POINetConfig keys, "box", "input_wh") plus
-"activity" (ActivityConfig) and optionally "runtime" (tracker / NMS settings); ``state_dict``
-keys are "poinet.*" and "activity.*".
+"activity" (ActivityConfig), optionally "runtime" (tracker / NMS settings) and "detector" (which
+network: "poinet", the default when absent, or "dense-baseline"); ``state_dict`` keys are
+"poinet.*" (the detector part, whichever network it is: the name predates the choice) and
+"activity.*".
 """
 
 from __future__ import annotations
@@ -21,8 +23,8 @@ from torch import nn
 from common.errors import WeightsError
 from drone_agent.perception.activity import ActivityConfig, ActivityNet, ActivityRuntime, GlobalShift, RuntimeConfig
 from drone_agent.perception.boxes import BoxConfig, map_boxes_to_frame
-from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, Perception, file_sha256, fuse_conv_bn, load_state
-from drone_agent.perception.poinet import POINet, POINetConfig
+from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, Perception, build_detector, file_sha256, fuse_conv_bn, load_state
+from drone_agent.perception.poinet import POINet
 from drone_agent.perception.tracking import TrackerConfig
 from drone_agent.perception.types import Detections
 
@@ -54,6 +56,14 @@ def split_state_dict(state_dict: dict, prefixes: tuple[str, ...], where: str) ->
     return parts
 
 
+def detector_part(ckpt: dict, where: str) -> tuple[str, dict]:
+    """(detector kind, its state_dict) of a detector or joint checkpoint."""
+    if ckpt["model"] != "joint":
+        return ckpt["model"], ckpt["state_dict"]
+    kind = ckpt["config"].get("detector", POINet.KIND)
+    return kind, split_state_dict(ckpt["state_dict"], ("poinet", "activity"), where)["poinet"]
+
+
 class JointPerception(Perception):
     def __init__(self, model: nn.Module, activity: ActivityNet, model_id: str, box_cfg: BoxConfig = BoxConfig(),
                  input_wh: tuple[int, int] = DEFAULT_INPUT_WH, threads: int = 2, runtime: RuntimeConfig = RuntimeConfig(),
@@ -71,13 +81,14 @@ class JointPerception(Perception):
         cfg = ckpt["config"]
         if not isinstance(cfg.get("activity"), dict):
             raise WeightsError(f"expected config['activity'] (ActivityConfig) in the joint checkpoint {path}, got none")
-        poinet = POINet(POINetConfig.from_dict(cfg))
+        kind, _ = detector_part(ckpt, str(path))
+        detector = build_detector(kind, cfg)
         activity = ActivityNet(ActivityConfig.from_dict(cfg["activity"]))
         parts = split_state_dict(ckpt["state_dict"], ("poinet", "activity"), str(path))
-        load_state(poinet, parts["poinet"], f"{path} (poinet)")
+        load_state(detector, parts["poinet"], f"{path} (detector)")
         load_state(activity, parts["activity"], f"{path} (activity)")
         model_id = f"joint-w{cfg.get('width', '?')}-{file_sha256(path)[:8]}"
-        return cls(poinet, activity, model_id, BoxConfig.from_dict(cfg.get("box")), tuple(cfg.get("input_wh", DEFAULT_INPUT_WH)),
+        return cls(detector, activity, model_id, BoxConfig.from_dict(cfg.get("box")), tuple(cfg.get("input_wh", DEFAULT_INPUT_WH)),
                    threads, runtime_config_from_dict(cfg.get("runtime")))
 
     def reset(self) -> None:

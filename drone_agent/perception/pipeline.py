@@ -24,6 +24,7 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval
 from common.actions import PRIMARY, SECONDARY_WITH_NONE
 from common.errors import WeightsError
 from drone_agent.perception.boxes import BoxConfig, generate_boxes, map_boxes_to_frame
+from drone_agent.perception.dense import DenseBaseline, DenseBaselineConfig, decode_dense
 from drone_agent.perception.poinet import POINet, POINetConfig
 from drone_agent.perception.refine import second_look
 from drone_agent.perception.types import Detections
@@ -68,29 +69,23 @@ def read_checkpoint(weights: str | Path | None) -> tuple[dict, Path]:
 
 def build_detector(kind: str, config: dict) -> nn.Module:
     """An untrained network of ``kind`` ("poinet" or "dense-baseline") from a checkpoint config."""
-    if kind == "poinet":
+    if kind == POINet.KIND:
         return POINet(POINetConfig.from_dict(config))
-    if kind == "dense-baseline":
-        # The baseline lives with the training code; only a comparison checkpoint reaches here,
-        # never the drone's shipped model, so the runtime does not import training otherwise.
-        from drone_agent.training.baseline import DenseBaseline, DenseBaselineConfig
-
+    if kind == DenseBaseline.KIND:
         return DenseBaseline(DenseBaselineConfig.from_dict(config))
-    raise WeightsError(f"expected a detector model ('poinet' or 'dense-baseline'), got {kind!r}")
+    raise WeightsError(f"expected a detector model ({POINet.KIND!r} or {DenseBaseline.KIND!r}), got {kind!r}")
 
 
-def decode_detector(kind: str, out: dict[str, Tensor], box_cfg: BoxConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def decode_detector(model: nn.Module, out: dict[str, Tensor], box_cfg: BoxConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(boxes (N, 4) in map cells, scores (N,), person map (h, w) in [0, 1]) of image 0 of a
-    detector's output: POINet's box generator on S and R, or the dense baseline's decoder, whose
-    objectness map stands in for S (the box refiner crops it)."""
-    if kind == "dense-baseline":
-        from drone_agent.training.baseline import decode_dense  # noqa: PLC0415 (see build_detector)
-
+    detector's output: POINet's box generator on S and R, or the dense baseline's decoder. The
+    person map (S, or the baseline's objectness) is what the box refiner crops."""
+    person = torch.sigmoid(out[model.PERSON_LOGITS][0, 0]).numpy()
+    if model.KIND == DenseBaseline.KIND:
         boxes_map, scores = decode_dense(out)
-        return boxes_map, scores, torch.sigmoid(out["obj_logits"][0, 0]).numpy()
-    seg = torch.sigmoid(out["seg_logits"][0, 0]).numpy()
-    boxes_map, scores = generate_boxes(seg, out["reg"][0].numpy(), box_cfg)
-    return boxes_map, scores, seg
+    else:
+        boxes_map, scores = generate_boxes(person, out["reg"][0].numpy(), box_cfg)
+    return boxes_map, scores, person
 
 
 def load_state(model: nn.Module, state_dict: dict, where: str) -> None:
@@ -200,7 +195,7 @@ class Perception:
         x, scale_xy = self.prepare(frame_bgr)
         with torch.inference_mode():
             out = self.model(x)
-        boxes_map, scores, seg = decode_detector(self.kind, out, self.box_cfg)
+        boxes_map, scores, seg = decode_detector(self.model, out, self.box_cfg)
         if getattr(self.model, "box_refiner", None) is not None:
             boxes_map, scores = second_look(self.model.box_refiner, self.model.config, out["features"], seg, x,
                                             boxes_map, scores, self.stride)

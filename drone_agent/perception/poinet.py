@@ -120,6 +120,10 @@ class MultiScaleNeck(nn.Module):
 
 
 class POINet(nn.Module):
+    KIND = "poinet"  # checkpoint model name; also picks the decoder (pipeline.decode_detector)
+    OUTPUTS = ("features", "seg_logits", "reg")  # forward()'s keys, in ONNX output order
+    PERSON_LOGITS = "seg_logits"  # the person map the box refiner crops (S)
+
     def __init__(self, config: POINetConfig = POINetConfig()):
         super().__init__()
         self.config = config

@@ -34,7 +34,7 @@ from torch import Tensor, nn
 from common.errors import ConfigError, WeightsError
 from drone_agent.perception.activity import ActivityNet, GlobalShift, frame_context
 from drone_agent.perception.joint_pipeline import runtime_config_from_dict
-from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, Perception, file_sha256, network_size, read_checkpoint
+from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, MODEL_KINDS, Perception, file_sha256, network_size, read_checkpoint
 from drone_agent.training.clips import FrameTruth
 from drone_agent.training.joint import (
     ClipSequences, JointLossConfig, JointModel, _build_model, _opt, joint_checkpoint, match_targets, save_loss_curve,
@@ -86,7 +86,7 @@ def build_cache(model: JointModel, box_cfg, input_wh, dataset, chunk: int, loss_
 
     if chunk < 2:
         raise ConfigError(f"expected --chunk >= 2 frames, got {chunk}")
-    det = Perception(copy.deepcopy(model.poinet), "poinet", "cache", box_cfg, input_wh, threads)
+    det = Perception(copy.deepcopy(model.poinet), model.poinet.KIND, "cache", box_cfg, input_wh, threads)
     cropper = ActivityNet(replace(model.activity.config, attention=True))  # only its crop(): weights unused
     stride = det.stride
     ego = model.activity.config.motion and model.activity.config.ego_motion
@@ -222,8 +222,8 @@ def train_activity(args) -> int:
     torch.set_num_threads(threads)
     torch.manual_seed(args.seed)
     init, init_path = read_checkpoint(args.init)
-    if init["model"] not in ("poinet", "joint"):
-        raise WeightsError(f"expected a 'poinet' or 'joint' checkpoint for --init, got {init['model']!r}")
+    if init["model"] not in MODEL_KINDS:
+        raise WeightsError(f"expected a detector or joint checkpoint for --init, got {init['model']!r}")
     model, detector_config = _build_model(args, init)
     model.eval()
     net = model.activity
@@ -237,6 +237,8 @@ def train_activity(args) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     dataset = DataSet.open(args.data, split="train")
+    if not dataset.videos:
+        raise ConfigError(f"expected videos of the train split in {args.data}, got none (a test or validation set?)")
     max_frames = getattr(args, "max_frames", None)
     box_cfg = BoxConfig.from_dict(detector_config.get("box"))
     progress = not getattr(args, "no_progress", False)

@@ -33,7 +33,7 @@ from tqdm import tqdm
 
 from common.errors import ConfigError, WeightsError
 from drone_agent.perception.boxes import BoxConfig, _iou_matrix
-from drone_agent.perception.joint_pipeline import split_state_dict
+from drone_agent.perception.joint_pipeline import detector_part
 from drone_agent.perception.pipeline import (
     DEFAULT_INPUT_WH, Perception, build_detector, decode_detector, file_sha256, read_checkpoint,
 )
@@ -71,7 +71,7 @@ def collect_examples(per: Perception, paths: list[str], boxes: list[np.ndarray],
         x, scale_xy = per.prepare(frame)
         with torch.no_grad():
             out = per.model(x)
-        found, _, seg = decode_detector(per.kind, out, per.box_cfg)
+        found, _, seg = decode_detector(per.model, out, per.box_cfg)
         seg = torch.from_numpy(seg)[None, None]
         truth = (boxes[i] * np.array([scale_xy[0], scale_xy[1]] * 2, np.float32)).astype(np.float64)
         props = np.concatenate([found.astype(np.float64) * per.stride, _jitter(truth, rng)])
@@ -125,9 +125,7 @@ def train_box_refiner(args) -> int:
     if ckpt["model"] not in ("poinet", "joint", "dense-baseline"):
         raise WeightsError(f"expected a poinet, joint or dense-baseline checkpoint for --stage box-refiner in {path}, "
                            f"got {ckpt['model']!r}")
-    kind = "dense-baseline" if ckpt["model"] == "dense-baseline" else "poinet"
-    parts = split_state_dict(ckpt["state_dict"], ("poinet", "activity"), str(path)) if ckpt["model"] == "joint" else None
-    det_state = parts["poinet"] if parts else ckpt["state_dict"]
+    kind, det_state = detector_part(ckpt, str(path))
     config = {**ckpt["config"], "box_refiner": True, "refiner_score": bool(args.refiner_score),
               "refiner_hidden": args.refiner_hidden, "refiner_image_crop": args.refiner_image_crop}
     net = build_detector(kind, config)
@@ -176,8 +174,9 @@ def train_box_refiner(args) -> int:
                 log.info("step %d/%d loss %.4f", step, total, smoothed)
     train_s = time.time() - t1
     state = {k: v.contiguous() for k, v in net.state_dict().items()}
-    if parts is not None:
-        state = {**{f"poinet.{k}": v for k, v in state.items()}, **{f"activity.{k}": v for k, v in parts["activity"].items()}}
+    if ckpt["model"] == "joint":  # the ActivityNet part is kept as it was
+        activity = {k: v for k, v in ckpt["state_dict"].items() if k.startswith("activity.")}
+        state = {**{f"poinet.{k}": v for k, v in state.items()}, **activity}
     meta = {
         **ckpt.get("meta", {}),
         "box_refiner": {

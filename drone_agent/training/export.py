@@ -1,10 +1,11 @@
-"""`drone-agent export`: a POINet checkpoint -> ONNX (conv+BN fused), checked with onnxruntime.
-For a joint checkpoint (the shipped default) its POINet part is exported.
+"""`drone-agent export`: a detector checkpoint -> ONNX (conv+BN fused), checked with onnxruntime.
+For a joint checkpoint (the shipped default) its detector part is exported.
 
     drone-agent export --weights W.pt --out model.onnx [--size 960x544] [--no-check]
 
 Input "image" (1, 3, H, W) RGB in [0, 1] (H, W: --size rounded up to multiples of 32); outputs
-"features" (F_t), "seg_logits", "reg", as POINet.forward. A sidecar ``<out>.json`` holds the
+"features" (F_t), "seg_logits", "reg", as POINet.forward (the dense baseline's: "features",
+"obj_logits", "ctr_logits", "ltrb"; the sidecar's "outputs" lists them). A sidecar ``<out>.json`` holds the
 checkpoint's config (stride, box generator), the model id and the input size, so an
 onnxruntime pipeline can run the same box generator. The check runs both on one random input
 and fails (exit 1) if any output differs by more than 1e-3.
@@ -12,7 +13,8 @@ and fails (exit 1) if any output differs by more than 1e-3.
 A checkpoint with a box refiner also gets ``<out stem>.refiner.onnx``: one refinement pass for
 one image's boxes. Inputs "features" (1, C, h, w) and "seg_prob" (1, 1, h, w) (sigmoid of
 "seg_logits", as the box generator saw it) from the first graph, the same "image", and "boxes"
-(N, 4, input pixels, x0 y0 x1 y1, N >= 1); outputs "refined" (N, 4, input pixels) and, with a score
+(N, 4, input pixels, x0 y0 x1 y1, N >= 1; for the dense baseline "seg_prob" is the sigmoid of
+"obj_logits"); outputs "refined" (N, 4, input pixels) and, with a score
 head, "iou" (N,): the predicted IoU of each refined box with its person, which ranks the boxes
 (score = box score^(1 - a) x iou^a, then NMS; a and the NMS IoU are in the sidecar). It is checked
 against torch the same way, on more boxes than it was traced with.
@@ -30,12 +32,11 @@ import torch
 from torch import Tensor
 
 from common.errors import ConfigError, WeightsError
-from drone_agent.perception.joint_pipeline import split_state_dict
+from drone_agent.perception.joint_pipeline import detector_part
 from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, build_detector, file_sha256, fuse_conv_bn, load_state, read_checkpoint
 from drone_agent.perception.refine import apply_deltas
 
 
-OUTPUTS = ("features", "seg_logits", "reg")
 REFINER_INPUTS = ("features", "seg_prob", "image", "boxes")
 CHECK_ATOL = 1e-3
 
@@ -45,7 +46,7 @@ class ExportCheckError(WeightsError):
 
 
 class RefinerGraph(torch.nn.Module):
-    """One pass of POINet's box refiner over one image's boxes, as a graph of tensors only."""
+    """One pass of a detector's box refiner over one image's boxes, as a graph of tensors only."""
 
     def __init__(self, refiner: torch.nn.Module, stride: int):
         super().__init__()
@@ -85,7 +86,7 @@ def _export_refiner(model, x: Tensor, out: Path, opset: int, check: bool) -> dic
 
     with torch.inference_mode():
         net = model(x)
-        maps = (net["features"], torch.sigmoid(net["seg_logits"]), x)
+        maps = (net["features"], torch.sigmoid(net[model.PERSON_LOGITS]), x)
         outputs = ["refined"] + (["iou"] if cfg.refiner_score else [])
         path = out.with_name(out.stem + ".refiner.onnx")
         with warnings.catch_warnings():  # the tracer's notes on the crop code's shape checks
@@ -124,12 +125,8 @@ def export_onnx(weights: str | Path | None, out: Path, size_wh: tuple[int, int] 
                 opset: int = 17, check: bool = True) -> dict:
     """Write the ONNX model and its sidecar JSON; returns the sidecar dict (with "max_abs_diff")."""
     ckpt, path = read_checkpoint(weights)
-    state = ckpt["state_dict"]
-    if ckpt["model"] == "joint":  # its detector part (ActivityNet runs per box, outside this graph)
-        state = split_state_dict(state, ("poinet", "activity"), str(path))["poinet"]
-    elif ckpt["model"] != "poinet":
-        raise WeightsError(f"expected a 'poinet' or 'joint' checkpoint to export, got {ckpt['model']!r}")
-    model = build_detector("poinet", ckpt["config"])
+    kind, state = detector_part(ckpt, str(path))  # of a joint one, the detector (ActivityNet runs per box)
+    model = build_detector(kind, ckpt["config"])
     load_state(model, state, str(path))
     model = fuse_conv_bn(model.eval())
     w, h = size_wh or parse_size("x".join(str(v) for v in ckpt["config"].get("input_wh", DEFAULT_INPUT_WH)))
@@ -138,14 +135,14 @@ def export_onnx(weights: str | Path | None, out: Path, size_wh: tuple[int, int] 
     with torch.inference_mode():
         ref = model(x)
         torch.onnx.export(model, (x,), str(out), dynamo=False, input_names=["image"],
-                          output_names=list(OUTPUTS), opset_version=opset)
+                          output_names=list(model.OUTPUTS), opset_version=opset)
     sidecar = {
         "model_id": f"{ckpt['model']}-w{ckpt['config'].get('width', '?')}-{file_sha256(path)[:8]}",
-        "input_wh": [w, h], "input": "RGB [0, 1], (1, 3, H, W)", "outputs": list(OUTPUTS),
+        "input_wh": [w, h], "input": "RGB [0, 1], (1, 3, H, W)", "outputs": list(model.OUTPUTS),
         "config": ckpt["config"], "source": str(path),
     }
     if check:
-        sidecar["max_abs_diff"] = _check(out, {"image": x}, [ref[k] for k in OUTPUTS])
+        sidecar["max_abs_diff"] = _check(out, {"image": x}, [ref[k] for k in model.OUTPUTS])
     if model.box_refiner is not None:  # it runs per box after the box generator: a second graph
         sidecar["box_refiner"] = _export_refiner(model, x, out, opset, check)
     Path(str(out) + ".json").write_text(json.dumps(sidecar, indent=1))

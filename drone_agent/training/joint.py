@@ -38,9 +38,10 @@ from torch import Tensor, nn
 from common.errors import ConfigError, WeightsError
 from drone_agent.perception.activity import ActivityConfig, ActivityNet, GlobalShift, RuntimeConfig, frame_context
 from drone_agent.perception.bnlstm import TrackStates
-from drone_agent.perception.joint_pipeline import runtime_config_from_dict, runtime_config_to_dict, split_state_dict
+from drone_agent.perception.joint_pipeline import detector_part, runtime_config_from_dict, runtime_config_to_dict, split_state_dict
 from drone_agent.perception.nms import iou_matrix
-from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, checkpoint_dict, file_sha256, load_state, read_checkpoint
+from drone_agent.perception.poinet import POINet
+from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, build_detector, checkpoint_dict, file_sha256, load_state, read_checkpoint
 from drone_agent.perception.refine import second_look
 from drone_agent.perception.tracking import Tracker, TrackerConfig
 from drone_agent.training.clips import FrameTruth
@@ -389,18 +390,16 @@ def _freeze_bn_stats(module: nn.Module) -> None:
 
 
 def _build_model(args, init: dict) -> tuple[JointModel, dict]:
-    from drone_agent.perception.poinet import POINet, POINetConfig
-
     cfg = init["config"]
-    detector_config = {k: v for k, v in cfg.items() if k not in ("activity", "runtime")}
-    poinet = POINet(POINetConfig.from_dict(detector_config))
+    kind, det_state = detector_part(init, "--init")
+    detector_config = {**{k: v for k, v in cfg.items() if k not in ("activity", "runtime")}, "detector": kind}
+    poinet = build_detector(kind, detector_config)
+    load_state(poinet, det_state, "--init (detector)")
     if init["model"] == "joint":
         activity = ActivityNet(ActivityConfig.from_dict(cfg["activity"]))
-        parts = split_state_dict(init["state_dict"], ("poinet", "activity"), "--init")
-        load_state(poinet, parts["poinet"], "--init (poinet)")
-        load_state(activity, parts["activity"], "--init (activity)")
+        load_state(activity, split_state_dict(init["state_dict"], ("poinet", "activity"), "--init")["activity"],
+                   "--init (activity)")
     else:
-        load_state(poinet, init["state_dict"], "--init")
         activity = ActivityNet(ActivityConfig(
             feat_channels=poinet.config.feat_channels, stride=poinet.config.stride, crop_size=args.crop_size,
             alpha_e=args.expand, attention=not args.no_attention, motion=not args.no_motion,
@@ -450,6 +449,9 @@ def train_joint(args) -> int:
         if init["model"] not in ("poinet", "joint"):
             raise WeightsError(f"expected a 'poinet' or 'joint' checkpoint for --init, got {init['model']!r}")
     model, detector_config = _build_model(args, init)
+    if model.poinet.KIND != POINet.KIND:  # its losses and box generator are POINet's (S and R)
+        raise ConfigError(f"expected a POINet detector for --stage joint, got {model.poinet.KIND!r} "
+                          "(train ActivityNet on it with --stage activity)")
     input_wh = tuple(detector_config.get("input_wh", DEFAULT_INPUT_WH))
     window = parse_wh(_opt(args, "window", None) or _opt(args, "size", 384))
     clip_cfg = ClipConfig(length=model.activity.config.max_steps if train_state else args.clip_len, step=args.clip_step,

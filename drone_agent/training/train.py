@@ -120,7 +120,8 @@ def make_task(args) -> Task:
         config = {**cfg.to_dict(), "input_wh": list(DEFAULT_INPUT_WH), "box": BoxConfig().to_dict()}
         rw, sl = args.reg_weight, args.seg_loss
         return Task("poinet", config, poinet_encode, lambda out, t: poinet_loss(out, t["seg"], t["reg"], rw, sl))
-    from drone_agent.training.baseline import DenseBaselineConfig, dense_encode, dense_loss
+    from drone_agent.perception.dense import DenseBaselineConfig
+    from drone_agent.training.baseline import dense_encode, dense_loss
 
     cfg = DenseBaselineConfig(width=args.width, stride=args.stride, neck=args.neck)
     config = {**cfg.to_dict(), "input_wh": list(DEFAULT_INPUT_WH), "box": BoxConfig().to_dict()}

@@ -185,6 +185,17 @@ def test_export_with_a_scoring_refiner_gives_the_same_boxes_through_onnxruntime(
     np.testing.assert_allclose(got_scores, raw.scores, atol=1e-3)
 
 
+def test_export_of_a_dense_detector_with_its_refiner(tmp_path):
+    config = {**SMALL.to_dict(), "box_refiner": True, "refiner_score": True, "input_wh": [128, 96]}
+    torch.manual_seed(0)
+    torch.save(checkpoint_dict("dense-baseline", config, build_detector("dense-baseline", config).state_dict(), {}),
+               tmp_path / "d.pt")
+    assert cli_main(["export", "--weights", str(tmp_path / "d.pt"), "--out", str(tmp_path / "d.onnx")]) == 0
+    side = json.loads((tmp_path / "d.onnx.json").read_text())
+    assert side["outputs"] == ["features", "obj_logits", "ctr_logits", "ltrb"] and side["max_abs_diff"] < 1e-3
+    assert side["box_refiner"]["outputs"] == ["refined", "iou"] and side["box_refiner"]["max_abs_diff"] < 1e-3
+
+
 def test_shipped_dense_detector_loads_refines_and_finds_a_person():
     """drone_agent/weights/dense.pt: the equal-budget dense baseline with its box refiner (model card)."""
     path = DEFAULT_WEIGHTS.parent / "dense.pt"

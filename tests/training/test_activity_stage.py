@@ -3,6 +3,7 @@ import pytest
 import torch
 
 from common.errors import ConfigError
+from drone_agent.data.okutama import OKUTAMA_TEST_VIDEOS
 from drone_agent.perception.activity import ActivityConfig, ActivityNet
 from drone_agent.training.activity_stage import ActivityCache, sample_windows, train_activity, window_loss
 from drone_agent.training.joint import JointLossConfig
@@ -118,6 +119,33 @@ def test_train_activity_writes_a_joint_checkpoint_that_runs(tmp_path):
     assert read_checkpoint(tmp_path / "joint.pt")[0]["config"]["runtime"]["det_weight"] == 0.3  # kept from --init
 
 
+def test_activity_stage_on_the_dense_detector_gives_a_joint_model_that_runs_and_exports(tmp_path):
+    import json
+
+    from drone_agent.cli import main as cli_main
+    from drone_agent.perception.pipeline import Perception, read_checkpoint
+    from drone_agent.training.joint import train_joint
+
+    _tiny_dataset(tmp_path / "d")
+    _tiny_detector_checkpoint(tmp_path / "det.pt", kind="dense-baseline")
+    args = _args(tmp_path, chunk=4, batch=4)
+    args.out, args.max_steps = str(tmp_path / "act.pt"), 2
+    assert train_activity(args) == 0
+    ckpt, _ = read_checkpoint(tmp_path / "act.pt")
+    assert ckpt["model"] == "joint" and ckpt["config"]["detector"] == "dense-baseline"
+    det = torch.load(tmp_path / "det.pt", weights_only=True)["state_dict"]
+    assert all(torch.equal(ckpt["state_dict"]["poinet." + k], v) for k, v in det.items())  # the detector untouched
+    p = Perception.load(tmp_path / "act.pt", threads=1)
+    assert p.model.KIND == "dense-baseline"
+    assert p(np.random.default_rng(0).integers(0, 255, (64, 96, 3), np.uint8)).primary_p is not None
+    args.init, args.out, args.max_steps = str(tmp_path / "act.pt"), str(tmp_path / "joint.pt"), 1
+    with pytest.raises(ConfigError, match="POINet detector"):  # the joint stage's losses are POINet's
+        train_joint(args)
+    assert cli_main(["export", "--weights", str(tmp_path / "act.pt"), "--out", str(tmp_path / "a.onnx")]) == 0
+    side = json.loads((tmp_path / "a.onnx.json").read_text())
+    assert side["outputs"] == ["features", "obj_logits", "ctr_logits", "ltrb"] and side["max_abs_diff"] < 1e-3
+
+
 def test_train_activity_bad_arguments(tmp_path):
     _tiny_dataset(tmp_path / "d")
     _tiny_detector_checkpoint(tmp_path / "det.pt")
@@ -128,6 +156,11 @@ def test_train_activity_bad_arguments(tmp_path):
     args = _args(tmp_path, chunk=1)
     args.max_steps = 1
     with pytest.raises(ConfigError, match="chunk"):
+        train_activity(args)
+    _tiny_dataset(tmp_path / "t", name=sorted(OKUTAMA_TEST_VIDEOS)[0])
+    args = _args(tmp_path, data=tmp_path / "t")
+    args.max_steps = 1
+    with pytest.raises(ConfigError, match="train split"):
         train_activity(args)
 
 

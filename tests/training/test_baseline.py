@@ -5,7 +5,8 @@ import pytest
 import torch
 
 from drone_agent.perception.nms import iou_matrix
-from drone_agent.training.baseline import DenseBaseline, DenseBaselineConfig, decode_dense, dense_encode, dense_loss
+from drone_agent.perception.dense import DenseBaseline, DenseBaselineConfig, decode_dense
+from drone_agent.training.baseline import dense_encode, dense_loss
 
 torch.set_num_threads(1)
 

@@ -191,13 +191,13 @@ def test_model_checks_channels():
 # --------------------------------------------------------------------------- clips and the command
 
 
-def _tiny_dataset(root, n_frames=8, wh=(96, 64)):
-    """One video (train split by the official rule), two people moving right 2 px per frame."""
+def _tiny_dataset(root, n_frames=8, wh=(96, 64), name="1.1.1"):
+    """One video (1.1.1: train split by the official rule), two people moving right 2 px per frame."""
     import cv2
 
     from drone_agent.data.okutama import make_label, write_label_file
 
-    frames_dir = root / "Frames" / "1.1.1"
+    frames_dir = root / "Frames" / name
     frames_dir.mkdir(parents=True)
     labels = []
     for f in range(n_frames):
@@ -210,7 +210,7 @@ def _tiny_dataset(root, n_frames=8, wh=(96, 64)):
         cv2.imwrite(str(frames_dir / f"{f}.jpg"), img)
     label_dir = root / "Labels" / "MultiActionLabels" / f"{wh[0]}x{wh[1]}"
     label_dir.mkdir(parents=True)
-    write_label_file(label_dir / "1.1.1.txt", labels)
+    write_label_file(label_dir / f"{name}.txt", labels)
     return root
 
 
@@ -246,13 +246,13 @@ def replace_cfg(cfg, **kw):
     return replace(cfg, **kw)
 
 
-def _tiny_detector_checkpoint(path):
-    from drone_agent.perception.pipeline import checkpoint_dict
-    from drone_agent.perception.poinet import POINet, POINetConfig
+def _tiny_detector_checkpoint(path, kind="poinet"):
+    from drone_agent.perception.pipeline import build_detector, checkpoint_dict
+    from drone_agent.perception.poinet import POINetConfig
 
     torch.manual_seed(0)
-    cfg = POINetConfig(width=0.25, lateral_channels=4, head_channels=8)
-    torch.save(checkpoint_dict("poinet", {**cfg.to_dict(), "input_wh": [96, 64]}, POINet(cfg).state_dict(), {}), path)
+    cfg = {**POINetConfig(width=0.25, lateral_channels=4, head_channels=8).to_dict(), "input_wh": [96, 64]}
+    torch.save(checkpoint_dict(kind, cfg, build_detector(kind, cfg).state_dict(), {}), path)
 
 
 def _args(tmp_path, **kw):

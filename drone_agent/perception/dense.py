@@ -1,0 +1,79 @@
+"""The dense-proposal detector (issue 3's baseline): FCOS-style per-cell objectness, centerness and
+ltrb distances on POINet's backbone and neck, decoded by score threshold + NMS (cv2.dnn.NMSBoxes).
+
+Same backbone, same F_t and the same stride as POINet, so ActivityNet crops from either, and the
+same training command (``--model dense-baseline``), so the two compare at equal budget.
+``--stage box-refiner`` gives it POINet's box refiner too (its objectness map in place of S).
+Score = sigmoid(objectness) * sigmoid(centerness). Targets and loss: training/baseline.py.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from drone_agent.perception.backbone import MobileNetV2Backbone
+from drone_agent.perception.poinet import IMAGENET_MEAN, IMAGENET_STD, SEG_PRIOR, Head, MultiScaleNeck, POINetConfig
+from drone_agent.perception.refine import BoxRefiner
+
+SCORE_THRESHOLD = 0.05
+NMS_IOU = 0.5
+TOP_K = 1000
+
+
+@dataclass(frozen=True, slots=True)
+class DenseBaselineConfig(POINetConfig):
+    """The same backbone and neck settings as POINet (only the heads differ)."""
+
+
+class DenseBaseline(nn.Module):
+    KIND = "dense-baseline"
+    OUTPUTS = ("features", "obj_logits", "ctr_logits", "ltrb")
+    PERSON_LOGITS = "obj_logits"  # stands in for POINet's S
+
+    def __init__(self, config: DenseBaselineConfig = DenseBaselineConfig()):
+        super().__init__()
+        self.config = config
+        self.backbone = MobileNetV2Backbone(config.width)
+        self.neck = MultiScaleNeck(self.backbone.channels, config.lateral_channels, config.stride,
+                                   top_down=config.neck == "fpn")
+        c = config.feat_channels
+        self.cls_head = Head(c, config.head_channels, 2, bias_init=0.0)  # objectness, centerness
+        nn.init.constant_(self.cls_head[-1].bias[0], -math.log((1 - SEG_PRIOR) / SEG_PRIOR))
+        self.box_head = Head(c, config.head_channels, 4)  # log ltrb in cells
+        # as POINet's (perception/refine.py), with the objectness map in place of S
+        self.box_refiner = (BoxRefiner(c, config.refiner_hidden, config.refiner_score, config.refiner_image_crop)
+                            if config.box_refiner else None)
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, x: Tensor) -> dict[str, Tensor]:
+        if x.dim() != 4 or x.shape[1] != 3 or x.shape[2] % 32 or x.shape[3] % 32:
+            raise ValueError(f"expected input (B, 3, H, W) with H, W multiples of 32, got {tuple(x.shape)}")
+        f_t = self.neck(self.backbone((x - self.mean) / self.std))
+        cls = self.cls_head(f_t)
+        return {"features": f_t, "obj_logits": cls[:, :1], "ctr_logits": cls[:, 1:], "ltrb": torch.exp(self.box_head(f_t).clamp(max=6.0))}
+
+
+def decode_dense(out: dict[str, Tensor]) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes (N, 4) in map cells and scores of image 0 of ``out``: threshold, top-k, NMS."""
+    score = (torch.sigmoid(out["obj_logits"][0, 0]) * torch.sigmoid(out["ctr_logits"][0, 0])).numpy()
+    ltrb = out["ltrb"][0].numpy()
+    ys, xs = np.nonzero(score >= SCORE_THRESHOLD)
+    if len(xs) == 0:
+        return np.zeros((0, 4), np.float32), np.zeros((0,), np.float32)
+    s = score[ys, xs]
+    top = np.argsort(-s, kind="stable")[:TOP_K]
+    ys, xs, s = ys[top], xs[top], s[top]
+    cx, cy = xs + 0.5, ys + 0.5
+    l, t, r, b = (ltrb[k, ys, xs] for k in range(4))
+    boxes = np.stack([cx - l, cy - t, cx + r, cy + b], axis=1)
+    keep = cv2.dnn.NMSBoxes([[float(a), float(c), float(e - a), float(d - c)] for a, c, e, d in boxes],
+                            s.astype(float).tolist(), SCORE_THRESHOLD, NMS_IOU)
+    keep = np.asarray(keep, int).reshape(-1)
+    return boxes[keep].astype(np.float32), s[keep].astype(np.float32)
