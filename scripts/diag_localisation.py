@@ -1,0 +1,115 @@
+"""How far are a detector's boxes from the people it almost finds?
+
+For N frames per video of a labelled set, runs a checkpoint's detector (any kind; of a joint one,
+its detector's boxes, before tracking) and, for every visible person, takes the best IoU of any
+box, at any score:
+
+- prints recall at IoU 0.1 / 0.3 / 0.5 / 0.7 (any score) by person height and for occluded people;
+- writes a grid PNG of people whose best box has IoU in [0.2, 0.5) (a near miss: found, but placed
+  or sized wrongly), ground truth green, best box red, with the IoU and the person's first action;
+- prints how those near-miss boxes differ from the truth (median width and height ratio).
+
+    .venv/bin/python scripts/diag_localisation.py --weights drone_agent/weights/dense.pt --data data/val4 \
+        --frames 5 --min-height 32 --png docs/localisation_misses.jpg
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections import Counter
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from drone_agent.data.okutama import DataSet, read_frame  # noqa: E402
+from drone_agent.perception.nms import iou_matrix  # noqa: E402
+from drone_agent.perception.pipeline import Perception  # noqa: E402
+
+TILE = 128
+NEAR_MISS = (0.2, 0.5)
+
+
+def tile(img: np.ndarray, truth: np.ndarray, box: np.ndarray, caption: str) -> np.ndarray:
+    """The region around both boxes, scaled to TILE px, boxes drawn, caption below."""
+    x0, y0 = (int(max(0, v - 8)) for v in np.minimum(truth[:2], box[:2]))
+    x1, y1 = (int(v + 8) for v in np.maximum(truth[2:], box[2:]))
+    crop = img[y0:y1, x0:x1]
+    s = TILE / max(crop.shape[:2])
+    crop = cv2.resize(crop, None, fx=s, fy=s, interpolation=cv2.INTER_NEAREST)
+    for b, colour in ((truth, (0, 255, 0)), (box, (0, 0, 255))):
+        p = ((b - [x0, y0, x0, y0]) * s).astype(int)
+        cv2.rectangle(crop, (p[0], p[1]), (p[2], p[3]), colour, 1)
+    out = np.zeros((TILE + 14, TILE + 4, 3), np.uint8)
+    out[: crop.shape[0], : crop.shape[1]] = crop
+    cv2.putText(out, caption, (2, TILE + 11), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1)
+    return out
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--weights", required=True)
+    p.add_argument("--data", required=True)
+    p.add_argument("--frames", type=int, default=5, help="frames per video (spread over the video)")
+    p.add_argument("--min-height", type=float, default=0.0, help="near-miss tiles only of people at least this tall (px)")
+    p.add_argument("--png", default=None, help="grid of near misses to write (.png, or .jpg: smaller)")
+    p.add_argument("--tiles", type=int, default=48)
+    p.add_argument("--threads", type=int, default=2)
+    a = p.parse_args()
+    per = Perception.load(a.weights, threads=a.threads)
+    data = DataSet.open(a.data, split="test")
+    if not data.videos:
+        print(f"expected test-split videos in {a.data}, got none", file=sys.stderr)
+        return 2
+    rows, tiles, misses = [], [], []  # rows: (height, occluded, best IoU)
+    for video in data.videos:
+        for f in np.linspace(0, len(video.frame_paths) - 1, a.frames).astype(int):
+            people = [lb for lb in video.labels.get(int(f), ()) if not lb.lost]
+            if not people:
+                continue
+            img = read_frame(video.frame_paths[f])
+            boxes = per.detect_raw(img).to_frame()
+            truth = np.asarray([lb.xyxy for lb in people], np.float32)
+            iou = iou_matrix(truth, boxes) if len(boxes) else np.zeros((len(truth), 1))
+            for i, lb in enumerate(people):
+                j, best = int(iou[i].argmax()), float(iou[i].max())
+                height = truth[i, 3] - truth[i, 1]
+                rows.append((height, lb.occluded, best))
+                if not (NEAR_MISS[0] <= best < NEAR_MISS[1] and height >= a.min_height):
+                    continue
+                g, b = truth[i], boxes[j]
+                action = lb.actions[0] if lb.actions else "-"
+                misses.append(((b[2] - b[0]) / (g[2] - g[0]), (b[3] - b[1]) / (g[3] - g[1]), action))
+                if a.png and len(tiles) < a.tiles:
+                    tiles.append(tile(img, g, b, f"{best:.2f} {action}"))
+    if not rows:
+        print(f"no visible people in {a.data}", file=sys.stderr)
+        return 1
+    r = np.asarray(rows, float)
+    print(f"{a.weights} on {a.data}, {a.frames} frames per video: {len(r)} people ({r[:, 1].mean():.1%} occluded)")
+    print(f"{'people':>14s} {'n':>6s}" + "".join(f"  IoU>={t:.1f}" for t in (0.1, 0.3, 0.5, 0.7)))
+    groups = [("all", r[:, 0] >= 0), ("< 16 px", r[:, 0] < 16), ("16-32 px", (r[:, 0] >= 16) & (r[:, 0] < 32)),
+              (">= 32 px", r[:, 0] >= 32), ("occluded", r[:, 1] == 1)]
+    for name, m in groups:
+        if m.any():
+            print(f"{name:>14s} {int(m.sum()):6d}" + "".join(f"  {np.mean(r[m, 2] >= t):8.3f}" for t in (0.1, 0.3, 0.5, 0.7)))
+    if misses:
+        wr, hr = (np.asarray([m[k] for m in misses]) for k in (0, 1))
+        print(f"near misses (best IoU {NEAR_MISS[0]}-{NEAR_MISS[1]}, >= {a.min_height:g} px): {len(misses)}; "
+              f"box / truth width median {np.median(wr):.2f} (10-90 %: {np.quantile(wr, 0.1):.2f}-{np.quantile(wr, 0.9):.2f}), "
+              f"height median {np.median(hr):.2f} ({np.quantile(hr, 0.1):.2f}-{np.quantile(hr, 0.9):.2f})")
+        print("by action:", ", ".join(f"{k} {v}" for k, v in Counter(m[2] for m in misses).most_common()))
+    if a.png and tiles:
+        blank = np.zeros_like(tiles[0])
+        grid = np.vstack([np.hstack(tiles[k: k + 8] + [blank] * (8 - len(tiles[k: k + 8]))) for k in range(0, len(tiles), 8)])
+        Path(a.png).parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(a.png, grid)
+        print(f"near-miss grid (truth green, best box red): {a.png}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
