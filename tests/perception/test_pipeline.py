@@ -209,3 +209,20 @@ def test_shipped_dense_detector_loads_refines_and_finds_a_person():
     h, w = frame.shape[:2]
     assert (det.conf > 0.5).sum() >= 10 and np.all((det.conf >= 0) & (det.conf <= 1))  # 20 on this sample scene
     assert np.all(det.xyxy[:, 2] <= w + 1) and np.all(det.xyxy[:, 3] <= h + 1)
+
+
+def test_shipped_dense_joint_model_tracks_and_labels_people():
+    """drone_agent/weights/dense_joint.pt: ActivityNet on dense.pt's detector (model card, session 9)."""
+    path = DEFAULT_WEIGHTS.parent / "dense_joint.pt"
+    assert path.stat().st_size < 10 * 2**20
+    ckpt, _ = read_checkpoint(path)
+    assert ckpt["model"] == "joint" and ckpt["config"]["detector"] == "dense-baseline" and "train" not in ckpt
+    dense = read_checkpoint(DEFAULT_WEIGHTS.parent / "dense.pt")[0]["state_dict"]
+    assert all(torch.equal(ckpt["state_dict"]["poinet." + k], v) for k, v in dense.items())  # dense.pt's detector
+    per = Perception.load(path, threads=1)
+    assert per.model.KIND == "dense-baseline" and per.model_id.startswith("joint-w0.5-")
+    frame = cv2.imread(str(Path(__file__).resolve().parents[2] / "docs" / "synth_sample.jpg"), cv2.IMREAD_COLOR)
+    for _ in range(3):  # a track is born after min_hits frames
+        det = per(frame)
+    assert (det.track >= 0).sum() >= 10 and det.primary_p.shape == (len(det.xyxy), 5)
+    np.testing.assert_allclose(det.primary_p.sum(1), 1.0, atol=1e-4)
