@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import sys
 from pathlib import Path
@@ -12,11 +11,9 @@ import pytest
 from drone_agent.data.okutama import DataSet
 from tests.training.doubles_perception import OracleConfig, OraclePerception
 from tests.training.test_evaluate_model import make_dataset
+from tests.scripts import load_script
 
-_PATH = Path(__file__).resolve().parents[2] / "scripts" / "compare_models.py"
-_spec = importlib.util.spec_from_file_location("compare_models", _PATH)
-compare_models = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(compare_models)
+compare_models = load_script("compare_models")
 
 
 @pytest.fixture(scope="module")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import sys
 from pathlib import Path
 from types import SimpleNamespace
@@ -13,11 +12,9 @@ import pytest
 from drone_agent.data.okutama import DataSet
 from tests.training.doubles_perception import OracleConfig, OraclePerception
 from tests.training.test_evaluate_model import make_dataset
+from tests.scripts import load_script
 
-_PATH = Path(__file__).resolve().parents[2] / "scripts" / "diag_localisation.py"
-_spec = importlib.util.spec_from_file_location("diag_localisation", _PATH)
-diag = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(diag)
+diag = load_script("diag_localisation")
 
 
 @pytest.fixture(scope="module")

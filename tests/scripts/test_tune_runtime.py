@@ -1,15 +1,10 @@
-import importlib.util
-from pathlib import Path
-
 import pytest
 
 from drone_agent.perception.activity import RuntimeConfig
 from drone_agent.perception.joint_pipeline import runtime_config_from_dict, runtime_config_to_dict
+from tests.scripts import load_script
 
-_PATH = Path(__file__).resolve().parents[2] / "scripts" / "tune_runtime.py"
-_spec = importlib.util.spec_from_file_location("tune_runtime", _PATH)
-tune_runtime = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(tune_runtime)
+tune_runtime = load_script("tune_runtime")
 
 
 def test_with_setting_types_values_and_leaves_the_base_alone():
