@@ -17,9 +17,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from drone_agent.perception.backbone import MobileNetV2Backbone
-from drone_agent.perception.poinet import IMAGENET_MEAN, IMAGENET_STD, SEG_PRIOR, Head, MultiScaleNeck, POINetConfig
-from drone_agent.perception.refine import BoxRefiner
+from drone_agent.perception.poinet import SEG_PRIOR, Head, POINetConfig, Trunk
 
 SCORE_THRESHOLD = 0.05
 NMS_IOU = 0.5
@@ -31,31 +29,20 @@ class DenseBaselineConfig(POINetConfig):
     """The same backbone and neck settings as POINet (only the heads differ)."""
 
 
-class DenseBaseline(nn.Module):
+class DenseBaseline(Trunk):
     KIND = "dense-baseline"
     OUTPUTS = ("features", "obj_logits", "ctr_logits", "ltrb")
-    PERSON_LOGITS = "obj_logits"  # stands in for POINet's S
+    PERSON_LOGITS = "obj_logits"  # stands in for POINet's S (the box refiner crops it)
 
     def __init__(self, config: DenseBaselineConfig = DenseBaselineConfig()):
-        super().__init__()
-        self.config = config
-        self.backbone = MobileNetV2Backbone(config.width)
-        self.neck = MultiScaleNeck(self.backbone.channels, config.lateral_channels, config.stride,
-                                   top_down=config.neck == "fpn")
+        super().__init__(config)
         c = config.feat_channels
         self.cls_head = Head(c, config.head_channels, 2, bias_init=0.0)  # objectness, centerness
         nn.init.constant_(self.cls_head[-1].bias[0], -math.log((1 - SEG_PRIOR) / SEG_PRIOR))
         self.box_head = Head(c, config.head_channels, 4)  # log ltrb in cells
-        # as POINet's (perception/refine.py), with the objectness map in place of S
-        self.box_refiner = (BoxRefiner(c, config.refiner_hidden, config.refiner_score, config.refiner_image_crop)
-                            if config.box_refiner else None)
-        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
     def forward(self, x: Tensor) -> dict[str, Tensor]:
-        if x.dim() != 4 or x.shape[1] != 3 or x.shape[2] % 32 or x.shape[3] % 32:
-            raise ValueError(f"expected input (B, 3, H, W) with H, W multiples of 32, got {tuple(x.shape)}")
-        f_t = self.neck(self.backbone((x - self.mean) / self.std))
+        f_t = self.features(x)
         cls = self.cls_head(f_t)
         return {"features": f_t, "obj_logits": cls[:, :1], "ctr_logits": cls[:, 1:], "ltrb": torch.exp(self.box_head(f_t).clamp(max=6.0))}
 

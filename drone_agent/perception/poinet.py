@@ -119,30 +119,42 @@ class MultiScaleNeck(nn.Module):
         return torch.cat(maps, dim=1)
 
 
-class POINet(nn.Module):
-    KIND = "poinet"  # checkpoint model name; also picks the decoder (pipeline.decode_detector)
-    OUTPUTS = ("features", "seg_logits", "reg")  # forward()'s keys, in ONNX output order
-    PERSON_LOGITS = "seg_logits"  # the person map the box refiner crops (S)
+class Trunk(nn.Module):
+    """What both detectors share: the backbone and neck (-> F_t), input normalisation, and the
+    optional box refiner (used after the box generator by Perception, not in forward: it needs
+    the boxes). Subclasses add their heads and ``forward``."""
 
-    def __init__(self, config: POINetConfig = POINetConfig()):
+    def __init__(self, config: POINetConfig):
         super().__init__()
         self.config = config
         self.backbone = MobileNetV2Backbone(config.width)
         self.neck = MultiScaleNeck(self.backbone.channels, config.lateral_channels, config.stride,
                                    top_down=config.neck == "fpn")
-        c = config.feat_channels
-        self.seg_head = Head(c, config.head_channels, 1, bias_init=-math.log((1 - SEG_PRIOR) / SEG_PRIOR))
-        self.reg_head = Head(c, config.head_channels, 2)
-        # used after the box generator (Perception), not in forward: it needs the boxes
-        self.box_refiner = (BoxRefiner(c, config.refiner_hidden, config.refiner_score, config.refiner_image_crop)
-                            if config.box_refiner else None)
+        self.box_refiner = (BoxRefiner(config.feat_channels, config.refiner_hidden, config.refiner_score,
+                                       config.refiner_image_crop) if config.box_refiner else None)
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
-    def forward(self, x: Tensor) -> dict[str, Tensor]:
+    def features(self, x: Tensor) -> Tensor:
+        """F_t of x (B, 3, H, W) RGB in [0, 1], H and W multiples of 32."""
         if x.dim() != 4 or x.shape[1] != 3 or x.shape[2] % 32 or x.shape[3] % 32:
             raise ValueError(f"expected input (B, 3, H, W) with H, W multiples of 32, got {tuple(x.shape)}")
-        f_t = self.neck(self.backbone((x - self.mean) / self.std))
+        return self.neck(self.backbone((x - self.mean) / self.std))
+
+
+class POINet(Trunk):
+    KIND = "poinet"  # checkpoint model name; also picks the decoder (pipeline.decode_detector)
+    OUTPUTS = ("features", "seg_logits", "reg")  # forward()'s keys, in ONNX output order
+    PERSON_LOGITS = "seg_logits"  # the person map the box refiner crops (S)
+
+    def __init__(self, config: POINetConfig = POINetConfig()):
+        super().__init__(config)
+        c = config.feat_channels
+        self.seg_head = Head(c, config.head_channels, 1, bias_init=-math.log((1 - SEG_PRIOR) / SEG_PRIOR))
+        self.reg_head = Head(c, config.head_channels, 2)
+
+    def forward(self, x: Tensor) -> dict[str, Tensor]:
+        f_t = self.features(x)
         return {
             "features": f_t,
             "seg_logits": self.seg_head(f_t),

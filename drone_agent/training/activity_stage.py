@@ -31,10 +31,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from common.errors import ConfigError, WeightsError
+from common.errors import ConfigError
 from drone_agent.perception.activity import ActivityNet, GlobalShift, frame_context
 from drone_agent.perception.joint_pipeline import runtime_config_from_dict
-from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, MODEL_KINDS, Perception, file_sha256, network_size, read_checkpoint
+from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, Perception, file_sha256, network_size, read_checkpoint
 from drone_agent.training.clips import FrameTruth
 from drone_agent.training.joint import (
     ClipSequences, JointLossConfig, JointModel, _build_model, _opt, joint_checkpoint, match_targets, save_loss_curve,
@@ -222,8 +222,6 @@ def train_activity(args) -> int:
     torch.set_num_threads(threads)
     torch.manual_seed(args.seed)
     init, init_path = read_checkpoint(args.init)
-    if init["model"] not in MODEL_KINDS:
-        raise WeightsError(f"expected a detector or joint checkpoint for --init, got {init['model']!r}")
     model, detector_config = _build_model(args, init)
     model.eval()
     net = model.activity

@@ -122,9 +122,6 @@ def train_box_refiner(args) -> int:
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     ckpt, path = read_checkpoint(args.init)
-    if ckpt["model"] not in ("poinet", "joint", "dense-baseline"):
-        raise WeightsError(f"expected a poinet, joint or dense-baseline checkpoint for --stage box-refiner in {path}, "
-                           f"got {ckpt['model']!r}")
     kind, det_state = detector_part(ckpt, str(path))
     config = {**ckpt["config"], "box_refiner": True, "refiner_score": bool(args.refiner_score),
               "refiner_hidden": args.refiner_hidden, "refiner_image_crop": args.refiner_image_crop}
