@@ -28,25 +28,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from drone_agent.data.okutama import DataSet, read_frame  # noqa: E402
 from drone_agent.perception.nms import iou_matrix  # noqa: E402
 from drone_agent.perception.pipeline import Perception  # noqa: E402
+from drone_agent.training.tiles import box_tile, tile_grid  # noqa: E402
 
-TILE = 128
 NEAR_MISS = (0.2, 0.5)
-
-
-def tile(img: np.ndarray, truth: np.ndarray, box: np.ndarray, caption: str) -> np.ndarray:
-    """The region around both boxes, scaled to TILE px, boxes drawn, caption below."""
-    x0, y0 = (int(max(0, v - 8)) for v in np.minimum(truth[:2], box[:2]))
-    x1, y1 = (int(v + 8) for v in np.maximum(truth[2:], box[2:]))
-    crop = img[y0:y1, x0:x1]
-    s = TILE / max(crop.shape[:2])
-    crop = cv2.resize(crop, None, fx=s, fy=s, interpolation=cv2.INTER_NEAREST)
-    for b, colour in ((truth, (0, 255, 0)), (box, (0, 0, 255))):
-        p = ((b - [x0, y0, x0, y0]) * s).astype(int)
-        cv2.rectangle(crop, (p[0], p[1]), (p[2], p[3]), colour, 1)
-    out = np.zeros((TILE + 14, TILE + 4, 3), np.uint8)
-    out[: crop.shape[0], : crop.shape[1]] = crop
-    cv2.putText(out, caption, (2, TILE + 11), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1)
-    return out
 
 
 def main() -> int:
@@ -84,7 +68,7 @@ def main() -> int:
                 action = lb.actions[0] if lb.actions else "-"
                 misses.append(((b[2] - b[0]) / (g[2] - g[0]), (b[3] - b[1]) / (g[3] - g[1]), action))
                 if a.png and len(tiles) < a.tiles:
-                    tiles.append(tile(img, g, b, f"{best:.2f} {action}"))
+                    tiles.append(box_tile(img, [(g, (0, 255, 0)), (b, (0, 0, 255))], f"{best:.2f} {action}"))
     if not rows:
         print(f"no visible people in {a.data}", file=sys.stderr)
         return 1
@@ -103,10 +87,8 @@ def main() -> int:
               f"height median {np.median(hr):.2f} ({np.quantile(hr, 0.1):.2f}-{np.quantile(hr, 0.9):.2f})")
         print("by action:", ", ".join(f"{k} {v}" for k, v in Counter(m[2] for m in misses).most_common()))
     if a.png and tiles:
-        blank = np.zeros_like(tiles[0])
-        grid = np.vstack([np.hstack(tiles[k: k + 8] + [blank] * (8 - len(tiles[k: k + 8]))) for k in range(0, len(tiles), 8)])
         Path(a.png).parent.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(a.png, grid)
+        cv2.imwrite(a.png, tile_grid(tiles, 8))
         print(f"near-miss grid (truth green, best box red): {a.png}")
     return 0
 

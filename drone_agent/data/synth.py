@@ -18,7 +18,8 @@ the occlusion flag counts tree/bush canopies only.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from contextlib import contextmanager
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -61,6 +62,8 @@ class SynthFrame:
     stamp_s: float
     labels: tuple[PersonLabel, ...]  # visible and lost people, as the writer writes them
     ground_en: dict[int, tuple[float, float]]  # track -> (east_m, north_m)
+    # track -> box of the person's pixels that can be seen, or None (only with ``visible_contrast``)
+    visible: dict[int, tuple[float, float, float, float] | None] = field(default_factory=dict)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -538,8 +541,14 @@ class SceneStream:
         origin_lon_deg: float = DEFAULT_ORIGIN_LON_DEG,
         *,
         jpeg_roundtrip: bool = True,
+        visible_contrast: float | None = None,
     ):
+        """``visible_contrast``: also measure each person's visible extent (``SynthFrame.visible``): the box
+        of its pixels that differ from what lay beneath by more than this (0-255, largest channel
+        difference, before haze, grading and noise) and that nothing drawn later covers. Off by default
+        (it costs time); the labels are unchanged either way."""
         self.seed = int(seed)
+        self.visible_contrast = visible_contrast
         self.size = (int(size[0]), int(size[1]))
         self.origin_lat_deg = float(origin_lat_deg)
         self.origin_lon_deg = float(origin_lon_deg)
@@ -744,9 +753,9 @@ class SceneStream:
             self._step += 1
         pose = self.camera_pose(t_s)
         frame_rng = np.random.default_rng([self.seed, int(round(t_s * 1000)), 7])
-        image, labels = _render(self, pose, t_s, frame_rng, self._frame)
+        image, labels, visible = _render(self, pose, t_s, frame_rng, self._frame)
         ground = {p.track: (p.east_m, p.north_m) for p in self._people}
-        frame = SynthFrame(image, pose, self.origin_lat_deg, self.origin_lon_deg, t_s, labels, ground)
+        frame = SynthFrame(image, pose, self.origin_lat_deg, self.origin_lon_deg, t_s, labels, ground, visible)
         self._frame += 1
         return frame
 
@@ -1182,7 +1191,8 @@ def _cull(sc: _Scene, en: np.ndarray, z: np.ndarray, radius_m: np.ndarray, reach
     return pos[ok], idx[ok]
 
 
-def _render(stream: SceneStream, pose: CameraPose, t_s: float, rng: np.random.Generator, frame: int) -> tuple[np.ndarray, tuple[PersonLabel, ...]]:
+def _render(stream: SceneStream, pose: CameraPose, t_s: float, rng: np.random.Generator, frame: int):
+    """(image, labels, visible extents by track: empty unless ``stream.visible_contrast``)."""
     look = stream.look
     terrain = stream._terrain
     ground, detail = _render_ground(terrain, pose)
@@ -1221,13 +1231,51 @@ def _render(stream: SceneStream, pose: CameraPose, t_s: float, rng: np.random.Ge
     order = [(grp.depth(i), k, i) for k, grp in enumerate(groups) for i in range(len(grp))]
     order += [(g.depth, -1, i) for i, g in enumerate(people)]
     order.sort(key=lambda o: (-o[0], o[1], o[2]))
+    seen = _VisibleExtent(sc.img, stream.visible_contrast) if stream.visible_contrast is not None else None
     for _, k, i in order:
         if k < 0:
-            _draw_person(sc, people[i])
+            if seen is None:
+                _draw_person(sc, people[i])
+            else:
+                with seen.drawing(people[i]):
+                    _draw_person(sc, people[i])
         else:
             groups[k].draw(sc, i)
     labels = _labels(sc, people, frame)
-    return _post(stream, sc.img, pose, t_s, rng), labels
+    visible = seen.boxes() if seen is not None else {}
+    return _post(stream, sc.img, pose, t_s, rng), labels, visible
+
+
+class _VisibleExtent:
+    """Which pixels of each person can be seen: inside its box, changed by more than ``contrast`` when it
+    was drawn, and unchanged by everything drawn after it (people and objects nearer the camera)."""
+
+    def __init__(self, img: np.ndarray, contrast: float):
+        self.img, self.contrast = img, float(contrast)
+        self.drawn: list[tuple[int, int, int, np.ndarray, np.ndarray]] = []  # track, x0, y0, pixels after, changed
+
+    @contextmanager
+    def drawing(self, g: _PersonGeom):
+        h, w = self.img.shape[:2]
+        x0, y0 = max(int(math.floor(g.box[0])), 0), max(int(math.floor(g.box[1])), 0)
+        x1, y1 = min(int(math.ceil(g.box[2])), w), min(int(math.ceil(g.box[3])), h)
+        if x1 <= x0 or y1 <= y0:
+            self.drawn.append((g.person.track, 0, 0, np.zeros((0, 0, 3), np.uint8), np.zeros((0, 0), bool)))
+            yield
+            return
+        before = self.img[y0:y1, x0:x1].copy()
+        yield
+        after = self.img[y0:y1, x0:x1].copy()
+        self.drawn.append((g.person.track, x0, y0, after, cv2.absdiff(after, before).max(axis=2) > self.contrast))
+
+    def boxes(self) -> dict[int, tuple[float, float, float, float] | None]:
+        out = {}
+        for track, x0, y0, after, changed in self.drawn:
+            h, w = changed.shape
+            mine = changed & np.all(self.img[y0:y0 + h, x0:x0 + w] == after, axis=2)
+            ys, xs = np.nonzero(mine)
+            out[track] = (float(x0 + xs.min()), float(y0 + ys.min()), float(x0 + xs.max() + 1), float(y0 + ys.max() + 1)) if len(xs) else None
+        return out
 
 
 def _shade(sc: _Scene, stream: SceneStream, detail: np.ndarray | None) -> None:

@@ -80,6 +80,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="box-refiner stage: the box generator's decoder for the training proposals (default: --init's; "
                         "the written checkpoint keeps --init's box settings)")
     p.add_argument("--reg-weight", type=float, default=2.0, help="weight of the R loss")
+    p.add_argument("--giou-weight", type=float, default=0.0,
+                   help="dense baseline: weight of a GIoU loss on its boxes, beside the L1 on log ltrb (0 = off)")
     p.add_argument("--seg-loss", choices=("focal", "bce"), default="bce", help="loss of S (plus dice); also the joint stage's")
     p.add_argument("--neck", choices=NECKS, default="concat", help="POINet neck: plain concatenation (shipped) or a top-down pass first (fpn)")
     p.add_argument("--val-data", default=None, help="data set for a quick det AP50 at each save (its test split)")
@@ -125,7 +127,8 @@ def make_task(args) -> Task:
 
     cfg = DenseBaselineConfig(width=args.width, stride=args.stride, neck=args.neck)
     config = {**cfg.to_dict(), "input_wh": list(DEFAULT_INPUT_WH), "box": BoxConfig().to_dict()}
-    return Task("dense-baseline", config, dense_encode, dense_loss)
+    gw = args.giou_weight
+    return Task("dense-baseline", config, dense_encode, lambda out, t: dense_loss(out, t, gw))
 
 
 # --------------------------------------------------------------------------- data

@@ -188,3 +188,30 @@ def test_an_empty_scene_writes_frames_without_people(tmp_path):
     write_label_file(tmp_path / "Labels" / "MultiActionLabels" / "160x96" / "synth.0000.txt", frame.labels)
     video = DataSet.open(tmp_path).videos[0]
     assert all(video.labels[k] == () for k in range(3)) and len(video.poses) == 3
+
+
+def test_visible_extent_lies_in_the_label_and_leaves_the_frame_unchanged():
+    """The measurement reads the drawing, it does not change it; what is seen lies inside the label."""
+    ious, seen_people = [], 0
+    for seed in (5, 6, 7):
+        plain = SceneStream(seed, (480, 272), jpeg_roundtrip=False)
+        measured = SceneStream(seed, (480, 272), jpeg_roundtrip=False, visible_contrast=24)
+        for k in range(4):
+            a, b = plain.advance_to(k * 2.0), measured.advance_to(k * 2.0)
+            assert np.array_equal(a.image, b.image) and a.labels == b.labels and a.visible == {}
+            assert set(b.visible) == {lb.track_id for lb in b.labels}
+            for lb in b.labels:
+                box = b.visible.get(lb.track_id)
+                if lb.lost or box is None:
+                    continue
+                seen_people += 1
+                x0, y0, x1, y1 = lb.xyxy
+                assert x0 - 1 <= box[0] < box[2] <= x1 + 1 and y0 - 1 <= box[1] < box[3] <= y1 + 1
+                inter = (box[2] - box[0]) * (box[3] - box[1])
+                ious.append(inter / ((x1 - x0) * (y1 - y0)))
+    assert seen_people > 10 and np.median(ious) > 0.6
+
+
+def test_nothing_is_seen_above_the_largest_contrast():
+    frame = SceneStream(6, (480, 272), jpeg_roundtrip=False, visible_contrast=255).advance_to(0.0)
+    assert any(not lb.lost for lb in frame.labels) and all(v is None for v in frame.visible.values())
