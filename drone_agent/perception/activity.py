@@ -27,7 +27,7 @@ from drone_agent.perception.attention import attention_map
 from drone_agent.perception.bnlstm import BNLSTMCell, TrackStates
 from drone_agent.perception.crops import crop_features, expand_square
 from drone_agent.perception.nms import nms
-from drone_agent.perception.tracking import Tracker, TrackerConfig
+from drone_agent.perception.tracking import Tracker, TrackerConfig, TrackUpdate
 
 MOTION_DIMS = 4  # dx / s, dy / s, log(w / h), log(s / s_prev) with s = max(w, h) of the previous box
 # Per-frame displacements are ~0.1 s; scaled to order 1 like the other inputs (Adam's steps are
@@ -266,6 +266,10 @@ class ActivityRuntime:
         self.states.drop(upd.died)
         for k in upd.died:
             self.last_xyxy.pop(k, None)
+        if upd.duplicate.any():  # second boxes on tracked people: not reported
+            own = ~upd.duplicate
+            boxes, scores = boxes[own], scores[own]
+            upd = TrackUpdate(upd.track[own], upd.key[own], upd.died, upd.prev_xyxy[own], upd.duplicate[own])
         if self.net.config.ego_motion and shift_xy is not None:
             move = np.tile(np.asarray(shift_xy, np.float64).reshape(2), 2)
             self.last_xyxy = {k: b + move for k, b in self.last_xyxy.items()}

@@ -7,8 +7,8 @@ import numpy as np
 from common.errors import ConfigError
 
 
-def iou_matrix(a_xyxy: np.ndarray, b_xyxy: np.ndarray) -> np.ndarray:
-    """IoU (N, M) of boxes a (N, 4) against boxes b (M, 4); 0 where a box has no area."""
+def _overlaps(a_xyxy: np.ndarray, b_xyxy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(intersection (N, M), area of a (N,), area of b (M,))."""
     a = np.asarray(a_xyxy, dtype=np.float64).reshape(-1, 4)
     b = np.asarray(b_xyxy, dtype=np.float64).reshape(-1, 4)
     ix0 = np.maximum(a[:, None, 0], b[None, :, 0])
@@ -18,8 +18,21 @@ def iou_matrix(a_xyxy: np.ndarray, b_xyxy: np.ndarray) -> np.ndarray:
     inter = np.clip(ix1 - ix0, 0, None) * np.clip(iy1 - iy0, 0, None)
     area_a = np.clip(a[:, 2] - a[:, 0], 0, None) * np.clip(a[:, 3] - a[:, 1], 0, None)
     area_b = np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None)
+    return inter, area_a, area_b
+
+
+def iou_matrix(a_xyxy: np.ndarray, b_xyxy: np.ndarray) -> np.ndarray:
+    """IoU (N, M) of boxes a (N, 4) against boxes b (M, 4); 0 where a box has no area."""
+    inter, area_a, area_b = _overlaps(a_xyxy, b_xyxy)
     union = area_a[:, None] + area_b[None, :] - inter
     return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
+
+
+def ios_matrix(a_xyxy: np.ndarray, b_xyxy: np.ndarray) -> np.ndarray:
+    """Intersection over the smaller box's area (N, M): 1 when one box lies inside the other; 0 where a box has no area."""
+    inter, area_a, area_b = _overlaps(a_xyxy, b_xyxy)
+    small = np.minimum(area_a[:, None], area_b[None, :])
+    return np.where(small > 0, inter / np.where(small > 0, small, 1.0), 0.0)
 
 
 def nms(xyxy: np.ndarray, scores: np.ndarray, iou_thr: float = 0.5, score_thr: float = 0.0) -> np.ndarray:

@@ -22,7 +22,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from common.errors import ConfigError
-from drone_agent.perception.nms import iou_matrix
+from drone_agent.perception.nms import iou_matrix, ios_matrix
 
 
 @dataclass(frozen=True, slots=True)
@@ -32,6 +32,8 @@ class TrackerConfig:
     max_misses: int = 3         # m: consecutive misses that end a confirmed track
     velocity_gain: float = 0.6  # weight of the newest displacement in the velocity average
     ego_motion: bool = True     # move the tracks by the image shift given to update() before matching
+    duplicate_ios: float = 0.0  # > 0: an unmatched box overlapping a confirmed track's box of this frame by at least
+    #                             this (intersection over the smaller area) is a duplicate: no track, dropped (0 = off)
 
     def __post_init__(self) -> None:
         if not 0.0 < self.iou_gate <= 1.0:
@@ -40,6 +42,8 @@ class TrackerConfig:
             raise ConfigError(f"expected min_hits >= 1 and max_misses >= 1, got {self.min_hits}, {self.max_misses}")
         if not 0.0 < self.velocity_gain <= 1.0:
             raise ConfigError(f"expected velocity_gain in (0, 1], got {self.velocity_gain}")
+        if not 0.0 <= self.duplicate_ios <= 1.0:
+            raise ConfigError(f"expected duplicate_ios in [0, 1], got {self.duplicate_ios}")
 
 
 @dataclass(slots=True)
@@ -59,9 +63,10 @@ class _Track:
 @dataclass(frozen=True)
 class TrackUpdate:
     track: np.ndarray        # (N,) int64 per detection: track id, -1 while tentative
-    key: np.ndarray          # (N,) int64 per detection: the track's key (always >= 0)
+    key: np.ndarray          # (N,) int64 per detection: the track's key (>= 0; -1 for a duplicate)
     died: tuple[int, ...]    # keys of the tracks that ended this frame
     prev_xyxy: np.ndarray    # (N, 4) the track's previous observed box (the detection's own box for a new track)
+    duplicate: np.ndarray    # (N,) bool: a second box on a tracked person (``duplicate_ios``): no track, key -1
 
 
 class Tracker:
@@ -93,6 +98,7 @@ class Tracker:
         prev = boxes.copy()
         matched_det = np.zeros(n, dtype=bool)
         matched_trk = np.zeros(len(self._tracks), dtype=bool)
+        held = np.zeros(n, dtype=bool)  # matched to a confirmed track
         if n and self._tracks:
             predicted = np.stack([t.predicted() for t in self._tracks])
             iou = iou_matrix(predicted, boxes)
@@ -105,6 +111,7 @@ class Tracker:
                 self._observe(trk, boxes[c])
                 det_track[c] = trk.key
                 matched_det[c] = matched_trk[r] = True
+                held[c] = trk.confirmed
         died = []
         survivors = []
         for trk, hit in zip(self._tracks, matched_trk):
@@ -114,7 +121,12 @@ class Tracker:
                     died.append(trk.key)
                     continue
             survivors.append(trk)
-        for c in np.flatnonzero(~matched_det):
+        duplicate = np.zeros(n, dtype=bool)
+        if self.config.duplicate_ios > 0 and held.any() and not matched_det.all():
+            free = np.flatnonzero(~matched_det)
+            duplicate[free] = ios_matrix(boxes[free], boxes[held]).max(axis=1) >= self.config.duplicate_ios
+            det_track[duplicate] = -1
+        for c in np.flatnonzero(~matched_det & ~duplicate):
             trk = _Track(key=self._next_key, xyxy=boxes[c].copy())
             trk.confirmed = self.config.min_hits <= 1
             self._next_key += 1
@@ -123,7 +135,7 @@ class Tracker:
         self._tracks = survivors
         confirmed = {t.key for t in self._tracks if t.confirmed}
         public = np.array([k if k in confirmed else -1 for k in det_track], dtype=np.int64)
-        return TrackUpdate(track=public, key=det_track, died=tuple(died), prev_xyxy=prev)
+        return TrackUpdate(track=public, key=det_track, died=tuple(died), prev_xyxy=prev, duplicate=duplicate)
 
     def _observe(self, trk: _Track, box: np.ndarray) -> None:
         dt = trk.misses + 1

@@ -92,6 +92,19 @@ def test_runtime_tracks_states_and_nms():
     assert len(rt.states) == 0
 
 
+def test_runtime_drops_second_boxes_on_tracked_people():
+    torch.manual_seed(0)
+    net = ActivityNet(ActivityConfig(feat_channels=4, hidden=8, enc_channels=4))
+    feats = torch.randn(1, 4, 32, 32)
+    person, upper, other = np.array([20.0, 20.0, 30.0, 40.0]), np.array([21.0, 20.0, 29.0, 28.0]), np.array([80.0, 80.0, 90.0, 100.0])
+    for ios, want in ((0.0, 3), (0.7, 2)):
+        rt = ActivityRuntime(net, RuntimeConfig(tracker=TrackerConfig(min_hits=1, duplicate_ios=ios), min_conf=0.0, nms_iou=1.0))
+        rt(feats, np.stack([person, other]), np.array([0.9, 0.8]))
+        out = rt(feats, np.stack([person, upper, other]), np.array([0.9, 0.8, 0.7]))
+        assert len(out.xyxy) == want and len(rt.states) == want and out.primary_p.shape == (want, 5)
+        assert sorted(out.track.tolist()) == list(range(want))
+
+
 def test_runtime_blends_the_detector_score_into_conf():
     feats = torch.randn(1, 4, 32, 32)
     boxes = np.array([[20.0, 20.0, 30.0, 40.0], [80.0, 80.0, 90.0, 100.0]])

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from common.errors import ConfigError
-from drone_agent.perception.nms import iou_matrix, nms
+from drone_agent.perception.nms import iou_matrix, ios_matrix, nms
 
 A = (0, 0, 10, 10)
 A_SHIFT = (1, 0, 11, 10)      # IoU with A = 90 / 110 = 0.818
@@ -35,6 +35,13 @@ def test_iou_matrix_values_and_degenerate_boxes():
     np.testing.assert_allclose(iou[0], [90 / 110, 50 / 150, 1.0])
     np.testing.assert_allclose(iou[1], 0.0)  # zero-area box
     assert iou_matrix(np.zeros((0, 4)), np.array([A])).shape == (0, 1)
+
+
+def test_ios_matrix_is_one_for_a_box_inside_another():
+    inner = (2, 2, 6, 6)
+    ios = ios_matrix(np.array([inner, A_HALF, (3, 3, 3, 9)]), np.array([A]))
+    np.testing.assert_allclose(ios[:, 0], [1.0, 0.5, 0.0])
+    np.testing.assert_allclose(ios_matrix(np.array([A]), np.array([inner])), [[1.0]])  # symmetric
 
 
 def test_bad_input():

@@ -34,7 +34,7 @@ def test_tracker_table(name, cfg, frames, ids, died):
         upd = tracker.update(np.array(boxes, dtype=np.float32).reshape(-1, 4))
         assert upd.track.tolist() == want_ids
         assert upd.died == want_died
-        assert np.all(upd.key >= 0) and upd.key.dtype == np.int64
+        assert np.all(upd.key >= 0) and upd.key.dtype == np.int64 and not upd.duplicate.any()
         confirmed = upd.track >= 0
         assert np.array_equal(upd.track[confirmed], upd.key[confirmed])
 
@@ -96,3 +96,22 @@ def test_a_panning_camera_keeps_ids_when_the_image_shift_is_given(ego_motion, sw
         upd = tracker.update(np.array([box(x)]), np.array([shift if t else 0.0, 0.0]))
         ids.add(int(upd.track[0]))
     assert (len(ids) > 1) == switches
+
+
+def test_a_second_box_on_a_confirmed_track_is_a_duplicate_without_a_track():
+    person, upper = box(0, h=20.0), (1.0, 0.0, 9.0, 8.0)  # upper: inside person (IoU 0.32, IoS 1)
+    for ios, want in ((0.0, False), (0.7, True)):
+        tracker = Tracker(TrackerConfig(min_hits=1, duplicate_ios=ios))
+        tracker.update(np.array([person]))
+        upd = tracker.update(np.array([person, upper]))
+        assert upd.duplicate.tolist() == [False, want] and upd.track[0] == 0
+        assert (upd.key[1] == -1) == want and len(tracker.live_keys) == (1 if want else 2)
+    # next to a tentative track, or apart from the tracked box, a box starts its own track
+    tentative = Tracker(TrackerConfig(min_hits=3, duplicate_ios=0.7))
+    tentative.update(np.array([person]))
+    assert not tentative.update(np.array([person, upper])).duplicate.any()
+    apart = Tracker(TrackerConfig(min_hits=1, duplicate_ios=0.7))
+    apart.update(np.array([person]))
+    assert not apart.update(np.array([person, box(8.0)])).duplicate.any()  # touching neighbour: IoS 0.2
+    with pytest.raises(ConfigError):
+        TrackerConfig(duplicate_ios=1.5)
