@@ -19,7 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from drone_agent.data.okutama import DataSet, read_frame  # noqa: E402
 from drone_agent.detect import annotate, people_json  # noqa: E402
 from drone_agent.perception.pipeline import Perception  # noqa: E402
-from drone_agent.training.tiles import tile_grid  # noqa: E402
+from drone_agent.training.tiles import write_grid  # noqa: E402
 
 
 def main() -> int:
@@ -48,8 +48,7 @@ def main() -> int:
         img = annotate(frame, people_json(det))
         cv2.putText(img, v.name, (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (255, 255, 255), 2)
         tiles.append(cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2), interpolation=cv2.INTER_AREA))
-    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(a.out, tile_grid(tiles, 2))
+    write_grid(a.out, tiles, 2)
     print(f"wrote {a.out} ({', '.join(v.name for v in videos)}, frame {a.frame})")
     return 0
 

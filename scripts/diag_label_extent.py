@@ -16,7 +16,7 @@ height:
   label green, visible extent blue, the detector's best box red.
 
     .venv/bin/python scripts/diag_label_extent.py --data data/val4 --frames 5 \
-        --weights drone_agent/weights/dense.pt --png docs/label_extent.jpg
+        --weights drone_agent/weights/dense.pt --png runs/label_extent.jpg
 """
 
 from __future__ import annotations
@@ -26,7 +26,6 @@ import json
 import sys
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -34,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from drone_agent.data.okutama import DataSet, read_frame  # noqa: E402
 from drone_agent.data.synth import GENERATOR_VERSION, SceneStream  # noqa: E402
 from drone_agent.perception.nms import iou_matrix  # noqa: E402
-from drone_agent.training.tiles import box_tile, tile_grid  # noqa: E402
+from drone_agent.training.tiles import box_tile, write_grid  # noqa: E402
 
 BANDS = (("all", 0, np.inf), ("< 16 px", 0, 16), ("16-32 px", 16, 32), (">= 32 px", 32, np.inf))
 
@@ -125,8 +124,7 @@ def main() -> int:
         Path(a.json).write_text(json.dumps({"data": a.data, "frames": a.frames, "contrast": a.contrast,
                                             "weights": a.weights, "bands": table}, indent=1))
     if a.png and tiles:
-        Path(a.png).parent.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(a.png, tile_grid(tiles, 8))
+        write_grid(a.png, tiles, 8)
         print(f"grid (label green, visible extent blue, detector red): {a.png}")
     return 0
 

@@ -20,7 +20,6 @@ import sys
 from collections import Counter
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -28,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from drone_agent.data.okutama import DataSet, read_frame  # noqa: E402
 from drone_agent.perception.nms import iou_matrix  # noqa: E402
 from drone_agent.perception.pipeline import Perception  # noqa: E402
-from drone_agent.training.tiles import box_tile, tile_grid  # noqa: E402
+from drone_agent.training.tiles import box_tile, write_grid  # noqa: E402
 
 NEAR_MISS = (0.2, 0.5)
 
@@ -87,8 +86,7 @@ def main() -> int:
               f"height median {np.median(hr):.2f} ({np.quantile(hr, 0.1):.2f}-{np.quantile(hr, 0.9):.2f})")
         print("by action:", ", ".join(f"{k} {v}" for k, v in Counter(m[2] for m in misses).most_common()))
     if a.png and tiles:
-        Path(a.png).parent.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(a.png, tile_grid(tiles, 8))
+        write_grid(a.png, tiles, 8)
         print(f"near-miss grid (truth green, best box red): {a.png}")
     return 0
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 
@@ -32,3 +34,9 @@ def tile_grid(tiles: list[np.ndarray], cols: int) -> np.ndarray:
     blank = np.zeros_like(tiles[0])
     rows = [tiles[k: k + cols] for k in range(0, len(tiles), cols)]
     return np.vstack([np.hstack(r + [blank] * (cols - len(r))) for r in rows])
+
+
+def write_grid(path, tiles: list[np.ndarray], cols: int) -> None:
+    """``tile_grid(tiles, cols)`` written to ``path`` (its folder made if missing)."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), tile_grid(tiles, cols))
