@@ -269,7 +269,7 @@ class ActivityRuntime:
         if upd.duplicate.any():  # second boxes on tracked people: not reported
             own = ~upd.duplicate
             boxes, scores = boxes[own], scores[own]
-            upd = TrackUpdate(upd.track[own], upd.key[own], upd.died, upd.prev_xyxy[own], upd.duplicate[own])
+            upd = TrackUpdate(upd.track[own], upd.key[own], upd.died, upd.duplicate[own])
         if self.net.config.ego_motion and shift_xy is not None:
             move = np.tile(np.asarray(shift_xy, np.float64).reshape(2), 2)
             self.last_xyxy = {k: b + move for k, b in self.last_xyxy.items()}

@@ -65,7 +65,6 @@ class TrackUpdate:
     track: np.ndarray        # (N,) int64 per detection: track id, -1 while tentative
     key: np.ndarray          # (N,) int64 per detection: the track's key (>= 0; -1 for a duplicate)
     died: tuple[int, ...]    # keys of the tracks that ended this frame
-    prev_xyxy: np.ndarray    # (N, 4) the track's previous observed box (the detection's own box for a new track)
     duplicate: np.ndarray    # (N,) bool: a second box on a tracked person (``duplicate_ios``): no track, key -1
 
 
@@ -95,7 +94,6 @@ class Tracker:
                 trk.xyxy = trk.xyxy + move
         n = len(boxes)
         det_track = np.zeros(n, dtype=np.int64)
-        prev = boxes.copy()
         matched_det = np.zeros(n, dtype=bool)
         matched_trk = np.zeros(len(self._tracks), dtype=bool)
         held = np.zeros(n, dtype=bool)  # matched to a confirmed track
@@ -107,7 +105,6 @@ class Tracker:
                 if iou[r, c] < self.config.iou_gate:
                     continue
                 trk = self._tracks[r]
-                prev[c] = trk.xyxy
                 self._observe(trk, boxes[c])
                 det_track[c] = trk.key
                 matched_det[c] = matched_trk[r] = True
@@ -135,7 +132,7 @@ class Tracker:
         self._tracks = survivors
         confirmed = {t.key for t in self._tracks if t.confirmed}
         public = np.array([k if k in confirmed else -1 for k in det_track], dtype=np.int64)
-        return TrackUpdate(track=public, key=det_track, died=tuple(died), prev_xyxy=prev, duplicate=duplicate)
+        return TrackUpdate(track=public, key=det_track, died=tuple(died), duplicate=duplicate)
 
     def _observe(self, trk: _Track, box: np.ndarray) -> None:
         dt = trk.misses + 1

@@ -62,19 +62,15 @@ def test_crossing_paths_keep_ids_with_constant_velocity():
     assert ids_a == {0} and ids_b == {1}
 
 
-def test_prediction_bridges_a_missed_frame_and_reports_the_previous_box():
+def test_prediction_bridges_a_missed_frame():
     wide = lambda x: box(x, w=30.0)  # noqa: E731
     tracker = Tracker(TrackerConfig(min_hits=1, max_misses=3, iou_gate=0.3))
     tracker.update(np.array([wide(0)]))
-    upd = tracker.update(np.array([wide(10)]))
-    assert upd.track.tolist() == [0] and upd.prev_xyxy.tolist() == [list(wide(0))]
+    assert tracker.update(np.array([wide(10)])).track.tolist() == [0]
     tracker.update(np.zeros((0, 4)))
     upd = tracker.update(np.array([wide(30)]))  # IoU 0.2 with the last box: matched only through the prediction
     assert upd.track.tolist() == [0]
-    assert upd.prev_xyxy.tolist() == [list(wide(10))]
-    new = tracker.update(np.array([wide(40), wide(500)]))
-    assert new.track.tolist() == [0, 1]
-    assert new.prev_xyxy[1].tolist() == list(wide(500))  # a new track's previous box is its own
+    assert tracker.update(np.array([wide(40), wide(500)])).track.tolist() == [0, 1]
 
 
 @pytest.mark.parametrize("kwargs", [{"iou_gate": 0.0}, {"min_hits": 0}, {"max_misses": 0}, {"velocity_gain": 1.5}])
