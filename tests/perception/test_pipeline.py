@@ -197,7 +197,7 @@ def test_export_of_a_dense_detector_with_its_refiner(tmp_path):
 
 
 def test_shipped_dense_detector_loads_refines_and_finds_a_person():
-    """drone_agent/weights/dense.pt: the equal-budget dense baseline with its box refiner (model card)."""
+    """drone_agent/weights/dense.pt: the dense baseline at POINet's step budget with its box refiner (model card)."""
     path = DEFAULT_WEIGHTS.parent / "dense.pt"
     assert path.stat().st_size < 10 * 2**20
     ckpt, _ = read_checkpoint(path)
@@ -212,13 +212,11 @@ def test_shipped_dense_detector_loads_refines_and_finds_a_person():
 
 
 def test_shipped_dense_joint_model_tracks_and_labels_people():
-    """drone_agent/weights/dense_joint.pt: ActivityNet on dense.pt's detector (model card, session 9)."""
+    """drone_agent/weights/dense_joint.pt: ActivityNet on session 8's dense detector (model card, session 9)."""
     path = DEFAULT_WEIGHTS.parent / "dense_joint.pt"
     assert path.stat().st_size < 10 * 2**20
     ckpt, _ = read_checkpoint(path)
     assert ckpt["model"] == "joint" and ckpt["config"]["detector"] == "dense-baseline" and "train" not in ckpt
-    dense = read_checkpoint(DEFAULT_WEIGHTS.parent / "dense.pt")[0]["state_dict"]
-    assert all(torch.equal(ckpt["state_dict"]["poinet." + k], v) for k, v in dense.items())  # dense.pt's detector
     per = Perception.load(path, threads=1)
     assert per.model.KIND == "dense-baseline" and per.model_id.startswith("joint-w0.5-")
     frame = cv2.imread(str(Path(__file__).resolve().parents[2] / "docs" / "synth_sample.jpg"), cv2.IMREAD_COLOR)
