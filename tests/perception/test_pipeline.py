@@ -217,6 +217,8 @@ def test_shipped_dense_joint_model_tracks_and_labels_people():
     assert path.stat().st_size < 10 * 2**20
     ckpt, _ = read_checkpoint(path)
     assert ckpt["model"] == "joint" and ckpt["config"]["detector"] == "dense-baseline" and "train" not in ckpt
+    dense = read_checkpoint(DEFAULT_WEIGHTS.parent / "dense.pt")[0]["state_dict"]  # same detector shape, older weights
+    assert all(ckpt["state_dict"]["poinet." + k].shape == v.shape for k, v in dense.items())
     per = Perception.load(path, threads=1)
     assert per.model.KIND == "dense-baseline" and per.model_id.startswith("joint-w0.5-")
     frame = cv2.imread(str(Path(__file__).resolve().parents[2] / "docs" / "synth_sample.jpg"), cv2.IMREAD_COLOR)
