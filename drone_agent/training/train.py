@@ -321,6 +321,10 @@ def quick_validation(model: nn.Module, task: Task, val_data: str, frames: int) -
 
 
 def main(args) -> int:
+    # Subnormal floats (below 1.2e-38) make CPU arithmetic many times slower, and training drifts into them:
+    # in session 12 the box refiner's steps slowed 2-4x after about 1,500 steps. Flushed to zero, the same run
+    # kept its speed and its losses came out the same to 4 decimals (model card, "Session 12").
+    torch.set_flush_denormal(True)
     if args.stage == "joint":
         from drone_agent.training.joint import train_joint
 

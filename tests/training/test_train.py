@@ -84,6 +84,17 @@ def _train(data, out, *extra):
                      "--workers", "0", "--threads", "1", "--log-every", "1", "--no-progress", *extra])
 
 
+def test_training_flushes_subnormal_floats(tiny_data, tmp_path):
+    try:
+        torch.set_flush_denormal(False)  # other tests' training runs set it
+        tiny = torch.tensor([1e-40])
+        assert float(tiny * 1.0) > 0  # a subnormal float, kept
+        assert _train(tiny_data, tmp_path / "w.pt", "--max-steps", "1") == 0
+        assert float(tiny * 1.0) == 0.0  # flushed to zero by the training run
+    finally:
+        torch.set_flush_denormal(False)  # the default, for the other tests
+
+
 def test_train_checkpoint_resume_and_curve(tiny_data, tmp_path):
     out = tmp_path / "w.pt"
     assert _train(tiny_data, out, "--max-steps", "2", "--lr", "1e-3") == 0
