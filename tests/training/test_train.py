@@ -85,8 +85,9 @@ def _train(data, out, *extra):
 
 
 def test_training_flushes_subnormal_floats(tiny_data, tmp_path):
+    if not torch.set_flush_denormal(False):  # other tests' training runs set it
+        pytest.skip("this CPU cannot flush subnormal floats")
     try:
-        torch.set_flush_denormal(False)  # other tests' training runs set it
         tiny = torch.tensor([1e-40])
         assert float(tiny * 1.0) > 0  # a subnormal float, kept
         assert _train(tiny_data, tmp_path / "w.pt", "--max-steps", "1") == 0
