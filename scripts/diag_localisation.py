@@ -4,7 +4,8 @@ For N frames per video of a labelled set, runs a checkpoint's detector (any kind
 its detector's boxes, before tracking) and, for every visible person, takes the best IoU of any
 box, at any score:
 
-- prints recall at IoU 0.1 / 0.3 / 0.5 / 0.7 (any score) by person height and for occluded people;
+- prints recall at IoU 0.1 / 0.3 / 0.5 / 0.7 (any score) by person height, for occluded people, for
+  people whose box overlaps another person's (more than TOUCH of its area) and by primary action;
 - writes a grid PNG of people whose best box has IoU in [0.2, 0.5) (a near miss: found, but placed
   or sized wrongly), ground truth green, best box red, with the IoU and the person's first action;
 - prints how those near-miss boxes differ from the truth (median width and height ratio).
@@ -24,12 +25,25 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from common.actions import PRIMARY  # noqa: E402
 from drone_agent.data.okutama import DataSet, read_frame  # noqa: E402
 from drone_agent.perception.nms import iou_matrix  # noqa: E402
 from drone_agent.perception.pipeline import Perception  # noqa: E402
 from drone_agent.training.tiles import box_tile, write_grid  # noqa: E402
 
 NEAR_MISS = (0.2, 0.5)
+TOUCH = 0.1  # share of a person's box covered by another person's box
+
+
+def covered_by_others(truth: np.ndarray) -> np.ndarray:
+    """(N,) the largest share of each box's area that one other box covers."""
+    if len(truth) < 2:
+        return np.zeros(len(truth))
+    lo, hi = np.maximum(truth[:, None, :2], truth[None, :, :2]), np.minimum(truth[:, None, 2:], truth[None, :, 2:])
+    inter = np.clip(hi - lo, 0, None).prod(axis=2)
+    np.fill_diagonal(inter, 0)
+    area = np.clip(truth[:, 2:] - truth[:, :2], 1e-6, None).prod(axis=1)
+    return inter.max(axis=1) / area
 
 
 def main() -> int:
@@ -47,7 +61,7 @@ def main() -> int:
     if not data.videos:
         print(f"expected test-split videos in {a.data}, got none", file=sys.stderr)
         return 2
-    rows, tiles, misses = [], [], []  # rows: (height, occluded, best IoU)
+    rows, tiles, misses = [], [], []  # rows: (height, occluded, best IoU, touching, primary)
     for video in data.videos:
         for f in np.linspace(0, len(video.frame_paths) - 1, a.frames).astype(int):
             people = [lb for lb in video.labels.get(int(f), ()) if not lb.lost]
@@ -57,10 +71,11 @@ def main() -> int:
             boxes = per.detect_raw(img).to_frame()
             truth = np.asarray([lb.xyxy for lb in people], np.float32)
             iou = iou_matrix(truth, boxes) if len(boxes) else np.zeros((len(truth), 1))
+            touching = covered_by_others(truth) > TOUCH
             for i, lb in enumerate(people):
                 j, best = int(iou[i].argmax()), float(iou[i].max())
                 height = truth[i, 3] - truth[i, 1]
-                rows.append((height, lb.occluded, best))
+                rows.append((height, lb.occluded, best, touching[i], -1 if lb.primary is None else lb.primary))
                 if not (NEAR_MISS[0] <= best < NEAR_MISS[1] and height >= a.min_height):
                     continue
                 g, b = truth[i], boxes[j]
@@ -75,7 +90,10 @@ def main() -> int:
     print(f"{a.weights} on {a.data}, {a.frames} frames per video: {len(r)} people ({r[:, 1].mean():.1%} occluded)")
     print(f"{'people':>14s} {'n':>6s}" + "".join(f"  IoU>={t:.1f}" for t in (0.1, 0.3, 0.5, 0.7)))
     groups = [("all", r[:, 0] >= 0), ("< 16 px", r[:, 0] < 16), ("16-32 px", (r[:, 0] >= 16) & (r[:, 0] < 32)),
-              (">= 32 px", r[:, 0] >= 32), ("occluded", r[:, 1] == 1)]
+              (">= 32 px", r[:, 0] >= 32), ("occluded", r[:, 1] == 1),
+              ("touching", r[:, 3] == 1), ("apart", r[:, 3] == 0)]
+    for c, name in enumerate(PRIMARY):
+        groups += [(name, r[:, 4] == c), (f"{name} touching"[:14], (r[:, 4] == c) & (r[:, 3] == 1))]
     for name, m in groups:
         if m.any():
             print(f"{name:>14s} {int(m.sum()):6d}" + "".join(f"  {np.mean(r[m, 2] >= t):8.3f}" for t in (0.1, 0.3, 0.5, 0.7)))

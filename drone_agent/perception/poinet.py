@@ -48,6 +48,7 @@ class POINetConfig:
     refiner_passes: int = 1  # refinement passes at inference
     refiner_score_weight: float = 1.0  # a in score = box score^(1 - a) x predicted IoU^a
     refiner_nms_iou: float = 1.0  # NMS after a scoring refiner (1 = none)
+    refiner_split: float = 0.0  # boxes this elongated (long / short side) are also proposed as two halves (0 = off)
 
     @property
     def feat_channels(self) -> int:  # channels of F_t

@@ -9,6 +9,10 @@ shift over the square's side, log width and height ratios. With ``score=True`` a
 the refined box will have with its person (a second-stage score, as in IoU-Net): ``Perception``
 then ranks boxes by it and drops the duplicates it exposes (NMS), so the box generator may
 propose more boxes than it could rank alone. ``refine_boxes`` may run several passes.
+
+Two people side by side often come out of the box generator as one elongated box. With
+``refiner_split`` set, every box at least that elongated is also proposed as its two halves along
+its longer side, in training and at inference, and the refiner and its score sort them out.
 """
 
 from __future__ import annotations
@@ -121,9 +125,32 @@ def rescore(config, boxes_map: np.ndarray, scores: np.ndarray, iou: np.ndarray |
     return boxes_map[keep], scores[keep]
 
 
+def split_proposals(boxes: np.ndarray, scores: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:
+    """The boxes (N, 4) and scores (N,), then the two halves along the longer side of every box
+    whose longer side is at least ``ratio`` times its shorter (a half keeps its box's score).
+    ``ratio`` 0 (or below 1) adds nothing."""
+    boxes = np.asarray(boxes, np.float32).reshape(-1, 4)
+    scores = np.asarray(scores, np.float32).reshape(-1)
+    if ratio < 1.0 or len(boxes) == 0:
+        return boxes, scores
+    w, h = boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]
+    wide = w >= ratio * np.maximum(h, 1e-6)
+    tall = ~wide & (h >= ratio * np.maximum(w, 1e-6))
+    halves = []
+    for pick, lo, hi in ((wide, 0, 2), (tall, 1, 3)):
+        b = boxes[pick]
+        mid = 0.5 * (b[:, lo] + b[:, hi])
+        first, second = b.copy(), b.copy()
+        first[:, hi], second[:, lo] = mid, mid
+        halves += [(first, scores[pick]), (second, scores[pick])]
+    return (np.concatenate([boxes] + [b for b, _ in halves]).astype(np.float32),
+            np.concatenate([scores] + [s for _, s in halves]).astype(np.float32))
+
+
 def second_look(refiner: BoxRefiner, config, features: Tensor, seg_prob: np.ndarray, image: Tensor, boxes_map: np.ndarray,
                 scores: np.ndarray, stride: int) -> tuple[np.ndarray, np.ndarray]:
-    """The refiner on one image's decoded boxes (map cells) and scores: ``config.refiner_passes``
-    passes of ``refine_boxes``, then ``rescore``."""
+    """The refiner on one image's decoded boxes (map cells) and scores, with ``split_proposals`` at
+    ``config.refiner_split``: ``config.refiner_passes`` passes of ``refine_boxes``, then ``rescore``."""
+    boxes_map, scores = split_proposals(boxes_map, scores, config.refiner_split)
     refined, iou = refine_boxes(refiner, features, seg_prob, image, boxes_map, stride, config.refiner_passes)
     return rescore(config, refined, scores, iou)

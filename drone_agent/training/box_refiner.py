@@ -37,7 +37,7 @@ from drone_agent.perception.joint_pipeline import detector_part
 from drone_agent.perception.pipeline import (
     DEFAULT_INPUT_WH, Perception, build_detector, decode_detector, file_sha256, read_checkpoint,
 )
-from drone_agent.perception.refine import apply_deltas, box_iou_pairs, target_deltas
+from drone_agent.perception.refine import apply_deltas, box_iou_pairs, split_proposals, target_deltas
 
 log = logging.getLogger(__name__)
 
@@ -71,7 +71,8 @@ def collect_examples(per: Perception, paths: list[str], boxes: list[np.ndarray],
         x, scale_xy = per.prepare(frame)
         with torch.no_grad():
             out = per.model(x)
-        found, _, seg = decode_detector(per.model, out, per.box_cfg)
+        found, found_scores, seg = decode_detector(per.model, out, per.box_cfg)
+        found, _ = split_proposals(found, found_scores, per.model.config.refiner_split)
         seg = torch.from_numpy(seg)[None, None]
         truth = (boxes[i] * np.array([scale_xy[0], scale_xy[1]] * 2, np.float32)).astype(np.float64)
         props = np.concatenate([found.astype(np.float64) * per.stride, _jitter(truth, rng)])
@@ -124,7 +125,8 @@ def train_box_refiner(args) -> int:
     ckpt, path = read_checkpoint(args.init)
     kind, det_state = detector_part(ckpt, str(path))
     config = {**ckpt["config"], "box_refiner": True, "refiner_score": bool(args.refiner_score),
-              "refiner_hidden": args.refiner_hidden, "refiner_image_crop": args.refiner_image_crop}
+              "refiner_hidden": args.refiner_hidden, "refiner_image_crop": args.refiner_image_crop,
+              "refiner_split": args.refiner_split}
     net = build_detector(kind, config)
     det_state = {k: v for k, v in det_state.items() if not k.startswith("box_refiner.")}  # a refiner is retrained
     missing, unexpected = net.load_state_dict(det_state, strict=False)
@@ -179,6 +181,7 @@ def train_box_refiner(args) -> int:
         "box_refiner": {
             "command": " ".join(["drone-agent"] + sys.argv[1:]), "data": data_meta, "frames": min(frames, len(paths)),
             "examples": n, "matched": int(ex["matched"].sum()), "steps": step, "score": bool(args.refiner_score),
+            "split": args.refiner_split,
             "decoder": box_cfg.decoder, "collect_s": round(collect_s, 1), "train_s": round(train_s, 1),
             "batch": batch, "lr": args.lr, "init": {"path": str(path), "sha256": file_sha256(path)}, "curve": curve,
             "saved_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),

@@ -96,7 +96,8 @@ def _export_refiner(model, x: Tensor, out: Path, opset: int, check: bool) -> dic
                               dynamic_axes={"boxes": {0: "n"}, **{k: {0: "n"} for k in outputs}})
         entry = {"file": path.name, "inputs": list(REFINER_INPUTS), "outputs": outputs, "passes": cfg.refiner_passes,
                  "score_weight": cfg.refiner_score_weight if cfg.refiner_score else None,
-                 "nms_iou": cfg.refiner_nms_iou if cfg.refiner_score else None}
+                 "nms_iou": cfg.refiner_nms_iou if cfg.refiner_score else None,
+                 "split": cfg.refiner_split}  # perception/refine.py: split_proposals before the refiner
         if check:
             boxes = some_boxes(11)  # not the traced count: the box axis is dynamic
             entry["max_abs_diff"] = _check(path, dict(zip(REFINER_INPUTS, maps + (boxes,))), graph(*maps, boxes))

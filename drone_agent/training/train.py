@@ -76,6 +76,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--refiner-hidden", type=int, default=128, help="box-refiner stage: width of the refiner's MLPs")
     p.add_argument("--refiner-image-crop", type=int, default=16, choices=(8, 16, 32, 64),
                    help="box-refiner stage: side of the refiner's image crops")
+    p.add_argument("--refiner-split", type=float, default=0.0,
+                   help="box-refiner stage: also propose the two halves of every box at least this elongated "
+                        "(long / short side), in training and at inference; 0 = off")
     p.add_argument("--decoder", choices=("corners", "moments", "both"), default=None,
                    help="box-refiner stage: the box generator's decoder for the training proposals (default: --init's; "
                         "the written checkpoint keeps --init's box settings)")

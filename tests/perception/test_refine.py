@@ -1,11 +1,14 @@
 """POINet's box refiner: deltas round-trip, identity at init, the score head, the second look."""
 
 import numpy as np
+import pytest
 import torch
 
 from drone_agent.perception.pipeline import Perception, read_checkpoint
 from drone_agent.perception.poinet import POINet, POINetConfig
-from drone_agent.perception.refine import BoxRefiner, apply_deltas, box_iou_pairs, refine_boxes, second_look, target_deltas
+from drone_agent.perception.refine import (
+    BoxRefiner, apply_deltas, box_iou_pairs, refine_boxes, second_look, split_proposals, target_deltas,
+)
 
 torch.set_num_threads(1)
 
@@ -71,3 +74,25 @@ def test_the_score_weight_mixes_the_box_score_in():
     empty, s0 = second_look(net.box_refiner, net.config, out["features"], seg, x, np.zeros((0, 4), np.float32),
                             np.zeros((0,), np.float32), 4)
     assert empty.shape == (0, 4) and s0.shape == (0,)
+
+
+def test_split_proposals_adds_the_halves_of_elongated_boxes_only():
+    boxes = np.array([[0, 0, 20, 10], [0, 0, 10, 10], [5, 0, 9, 16]], np.float32)  # wide 2:1, square, tall 4:1
+    scores = np.array([0.9, 0.8, 0.7], np.float32)
+    out, s = split_proposals(boxes, scores, 1.6)
+    assert np.array_equal(out[:3], boxes) and np.array_equal(s[:3], scores)
+    assert sorted(map(tuple, out[3:].tolist())) == [(0, 0, 10, 10), (5, 0, 9, 8), (5, 8, 9, 16), (10, 0, 20, 10)]
+    assert sorted(s[3:].tolist()) == pytest.approx([0.7, 0.7, 0.9, 0.9])
+    for ratio in (0.0, 4.5):  # off, or nothing that elongated
+        same, s2 = split_proposals(boxes, scores, ratio)
+        assert np.array_equal(same, boxes) and np.array_equal(s2, scores)
+    empty, s3 = split_proposals(np.zeros((0, 4), np.float32), np.zeros((0,), np.float32), 1.6)
+    assert empty.shape == (0, 4) and s3.shape == (0,)
+
+
+def test_second_look_refines_the_split_halves_too():
+    net, x, out, seg = _scoring_net(refiner_split=1.6)  # fresh refiner: identity deltas, NMS off
+    boxes = np.array([[2.0, 2.0, 10.0, 6.0]], np.float32)
+    kept, scores = second_look(net.box_refiner, net.config, out["features"], seg, x, boxes, np.array([0.5], np.float32), 4)
+    assert sorted(map(tuple, kept.tolist())) == [(2.0, 2.0, 6.0, 6.0), (2.0, 2.0, 10.0, 6.0), (6.0, 2.0, 10.0, 6.0)]
+    assert scores.shape == (3,)

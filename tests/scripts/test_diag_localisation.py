@@ -50,3 +50,12 @@ def test_jittered_boxes_are_near_misses_drawn_in_the_grid(monkeypatch, data_root
     recall = [float(v) for v in line.split()[2:]]
     assert rc == 0 and recall == sorted(recall, reverse=True) and recall[3] < 1.0
     assert "near misses" in out and cv2.imread(str(tmp_path / "grid.png")) is not None
+
+
+def test_covered_by_others_is_the_largest_share_one_other_box_covers():
+    import numpy as np
+
+    boxes = np.array([[0, 0, 10, 10], [5, 0, 15, 10], [100, 100, 104, 104], [101, 101, 103, 103]], float)
+    share = diag.covered_by_others(boxes)
+    assert share == pytest.approx([0.5, 0.5, 0.25, 1.0])
+    assert diag.covered_by_others(boxes[:1]).tolist() == [0.0]

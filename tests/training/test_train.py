@@ -252,9 +252,10 @@ def test_box_refiner_stage_with_a_score_head_and_another_decoder(tiny_data, tmp_
     assert _train(tiny_data, det, "--max-steps", "2") == 0
     out = tmp_path / "ref.pt"
     assert _train(tiny_data, out, "--stage", "box-refiner", "--init", str(det), "--max-steps", "3", "--max-frames", "4",
-                  "--refiner-score", "--decoder", "both") == 0
+                  "--refiner-score", "--decoder", "both", "--refiner-split", "1.4") == 0
     ckpt = read_checkpoint(out)[0]
-    assert ckpt["config"]["refiner_score"] is True
+    assert ckpt["config"]["refiner_score"] is True and ckpt["config"]["refiner_split"] == 1.4
+    assert ckpt["meta"]["box_refiner"]["split"] == 1.4
     assert ckpt["config"]["box"] == read_checkpoint(det)[0]["config"]["box"]  # --decoder is for the training proposals
     assert ckpt["meta"]["box_refiner"]["score"] is True and ckpt["meta"]["box_refiner"]["decoder"] == "both"
     assert 0 < ckpt["meta"]["box_refiner"]["matched"] <= ckpt["meta"]["box_refiner"]["examples"]
