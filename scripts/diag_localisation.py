@@ -88,15 +88,15 @@ def main() -> int:
         return 1
     r = np.asarray(rows, float)
     print(f"{a.weights} on {a.data}, {a.frames} frames per video: {len(r)} people ({r[:, 1].mean():.1%} occluded)")
-    print(f"{'people':>14s} {'n':>6s}" + "".join(f"  IoU>={t:.1f}" for t in (0.1, 0.3, 0.5, 0.7)))
+    print(f"{'people':>17s} {'n':>6s}" + "".join(f"  IoU>={t:.1f}" for t in (0.1, 0.3, 0.5, 0.7)))
     groups = [("all", r[:, 0] >= 0), ("< 16 px", r[:, 0] < 16), ("16-32 px", (r[:, 0] >= 16) & (r[:, 0] < 32)),
               (">= 32 px", r[:, 0] >= 32), ("occluded", r[:, 1] == 1),
               ("touching", r[:, 3] == 1), ("apart", r[:, 3] == 0)]
     for c, name in enumerate(PRIMARY):
-        groups += [(name, r[:, 4] == c), (f"{name} touching"[:14], (r[:, 4] == c) & (r[:, 3] == 1))]
+        groups += [(name, r[:, 4] == c), (f"{name} touching", (r[:, 4] == c) & (r[:, 3] == 1))]
     for name, m in groups:
         if m.any():
-            print(f"{name:>14s} {int(m.sum()):6d}" + "".join(f"  {np.mean(r[m, 2] >= t):8.3f}" for t in (0.1, 0.3, 0.5, 0.7)))
+            print(f"{name:>17s} {int(m.sum()):6d}" + "".join(f"  {np.mean(r[m, 2] >= t):8.3f}" for t in (0.1, 0.3, 0.5, 0.7)))
     if misses:
         wr, hr = (np.asarray([m[k] for m in misses]) for k in (0, 1))
         print(f"near misses (best IoU {NEAR_MISS[0]}-{NEAR_MISS[1]}, >= {a.min_height:g} px): {len(misses)}; "

@@ -136,15 +136,13 @@ def split_proposals(boxes: np.ndarray, scores: np.ndarray, ratio: float) -> tupl
     w, h = boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]
     wide = w >= ratio * np.maximum(h, 1e-6)
     tall = ~wide & (h >= ratio * np.maximum(w, 1e-6))
-    halves = []
-    for pick, lo, hi in ((wide, 0, 2), (tall, 1, 3)):
-        b = boxes[pick]
-        mid = 0.5 * (b[:, lo] + b[:, hi])
-        first, second = b.copy(), b.copy()
-        first[:, hi], second[:, lo] = mid, mid
-        halves += [(first, scores[pick]), (second, scores[pick])]
-    return (np.concatenate([boxes] + [b for b, _ in halves]).astype(np.float32),
-            np.concatenate([scores] + [s for _, s in halves]).astype(np.float32))
+    out_boxes, out_scores = [boxes], [scores]
+    for pick, lo, hi in ((wide, 0, 2), (tall, 1, 3)):  # cut at the middle of x (wide) or y (tall)
+        first, second = boxes[pick], boxes[pick]  # boolean indexing copies
+        first[:, hi] = second[:, lo] = 0.5 * (first[:, lo] + first[:, hi])
+        out_boxes += [first, second]
+        out_scores += [scores[pick]] * 2
+    return np.concatenate(out_boxes), np.concatenate(out_scores)
 
 
 def second_look(refiner: BoxRefiner, config, features: Tensor, seg_prob: np.ndarray, image: Tensor, boxes_map: np.ndarray,

@@ -7,6 +7,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import cv2
+import numpy as np
 import pytest
 
 from drone_agent.data.okutama import DataSet
@@ -53,8 +54,6 @@ def test_jittered_boxes_are_near_misses_drawn_in_the_grid(monkeypatch, data_root
 
 
 def test_covered_by_others_is_the_largest_share_one_other_box_covers():
-    import numpy as np
-
     boxes = np.array([[0, 0, 10, 10], [5, 0, 15, 10], [100, 100, 104, 104], [101, 101, 103, 103]], float)
     share = diag.covered_by_others(boxes)
     assert share == pytest.approx([0.5, 0.5, 0.25, 1.0])
