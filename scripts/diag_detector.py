@@ -89,7 +89,7 @@ def main() -> int:
             if refiner is not None:
                 b, s = decoded["predS+predR"]
                 refined, iou = refine_boxes(refiner, out["features"], seg, x, b, stride, det.model.config.refiner_passes)
-                decoded["+refiner"] = rescore(det.model.config, refined, s, iou)
+                decoded["+refiner"] = rescore(det.model.config, refined, np.repeat(s, refiner.hypotheses), iou)
                 if len(b) and len(bnet):
                     iou_before += _iou_matrix(b.astype(np.float64) * stride, bnet.astype(np.float64))[0].max(axis=1).tolist()
                     iou_after += _iou_matrix(refined.astype(np.float64) * stride, bnet.astype(np.float64))[0].max(axis=1).tolist()

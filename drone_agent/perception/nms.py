@@ -35,11 +35,14 @@ def ios_matrix(a_xyxy: np.ndarray, b_xyxy: np.ndarray) -> np.ndarray:
     return np.where(small > 0, inter / np.where(small > 0, small, 1.0), 0.0)
 
 
-def nms(xyxy: np.ndarray, scores: np.ndarray, iou_thr: float = 0.5, score_thr: float = 0.0) -> np.ndarray:
+def nms(xyxy: np.ndarray, scores: np.ndarray, iou_thr: float = 0.5, score_thr: float = 0.0,
+        groups: np.ndarray | None = None) -> np.ndarray:
     """Indices (K,) int64 of the boxes kept, by decreasing score.
 
     A box is dropped when its score is below score_thr or it overlaps a kept, higher-scored box
-    with IoU > iou_thr. Ties keep the lower index first (stable sort).
+    with IoU > iou_thr. Ties keep the lower index first (stable sort). With ``groups`` (N,) a kept
+    box drops only boxes of other groups (set NMS: the boxes one proposal predicted for different
+    people stay together).
     """
     xyxy = np.asarray(xyxy, dtype=np.float64).reshape(-1, 4)
     scores = np.asarray(scores, dtype=np.float64).reshape(-1)
@@ -51,12 +54,18 @@ def nms(xyxy: np.ndarray, scores: np.ndarray, iou_thr: float = 0.5, score_thr: f
     order = order[scores[order] >= score_thr]
     if len(order) == 0:
         return np.zeros((0,), dtype=np.int64)
-    iou = iou_matrix(xyxy[order], xyxy[order])
+    over = iou_matrix(xyxy[order], xyxy[order]) > iou_thr
+    if groups is not None:
+        g = np.asarray(groups).reshape(-1)
+        if len(g) != len(xyxy):
+            raise ConfigError(f"expected one group per box, got {len(g)} groups for {len(xyxy)} boxes")
+        g = g[order]
+        over &= g[:, None] != g[None, :]
     suppressed = np.zeros(len(order), dtype=bool)
     keep = []
     for i in range(len(order)):
         if suppressed[i]:
             continue
         keep.append(order[i])
-        suppressed |= iou[i] > iou_thr
+        suppressed |= over[i]
     return np.asarray(keep, dtype=np.int64)

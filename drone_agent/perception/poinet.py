@@ -49,6 +49,8 @@ class POINetConfig:
     refiner_score_weight: float = 1.0  # a in score = box score^(1 - a) x predicted IoU^a
     refiner_nms_iou: float = 1.0  # NMS after a scoring refiner (1 = none)
     refiner_split: float = 0.0  # boxes this elongated (long / short side) are also proposed as two halves (0 = off)
+    refiner_hypotheses: int = 1  # boxes the refiner predicts from each box (2: a pair of touching people; one pass)
+    refiner_set_nms: bool = False  # the hypotheses of one box do not suppress each other in the refiner's NMS
 
     @property
     def feat_channels(self) -> int:  # channels of F_t
@@ -132,7 +134,8 @@ class Trunk(nn.Module):
         self.neck = MultiScaleNeck(self.backbone.channels, config.lateral_channels, config.stride,
                                    top_down=config.neck == "fpn")
         self.box_refiner = (BoxRefiner(config.feat_channels, config.refiner_hidden, config.refiner_score,
-                                       config.refiner_image_crop) if config.box_refiner else None)
+                                       config.refiner_image_crop, config.refiner_hypotheses)
+                            if config.box_refiner else None)
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 

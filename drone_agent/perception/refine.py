@@ -13,6 +13,13 @@ propose more boxes than it could rank alone. ``refine_boxes`` may run several pa
 Two people side by side often come out of the box generator as one elongated box. With
 ``refiner_split`` set, every box at least that elongated is also proposed as its two halves along
 its longer side, in training and at inference, and the refiner and its score sort them out.
+
+With ``hypotheses`` = 2 (``refiner_hypotheses``) the refiner predicts two boxes and two scores
+from each proposal, as in "Detection in Crowded Scenes: One Proposal, Multiple Predictions"
+(Chu et al., CVPR 2020): a proposal around two touching people may then return both. Training
+pairs the two predictions with the proposal's two nearest people in whichever order costs less
+(the paper's EMD loss); a proposal with one person nearby trains its other prediction's score
+towards 0. Both predictions of every proposal then go to ``rescore`` with the rest.
 """
 
 from __future__ import annotations
@@ -41,17 +48,20 @@ def _mlp(c_in: int, hidden: int, c_out: int) -> nn.Sequential:
 
 
 class BoxRefiner(nn.Module):
-    def __init__(self, feat_channels: int, hidden: int = 128, score: bool = False, image_crop: int = 16):
+    def __init__(self, feat_channels: int, hidden: int = 128, score: bool = False, image_crop: int = 16,
+                 hypotheses: int = 1):
         super().__init__()
         if image_crop not in (8, 16, 32, 64):
             raise ValueError(f"expected an image crop side of 8, 16, 32 or 64, got {image_crop}")
-        self.image_crop = image_crop
+        if hypotheses not in (1, 2):
+            raise ValueError(f"expected 1 or 2 refiner hypotheses, got {hypotheses}")
+        self.image_crop, self.hypotheses = image_crop, hypotheses
         self.maps = _branch(feat_channels + 1, (32, 32))  # F_t + S, 8 x 8 -> 4 x 4
         self.image = _branch(3, (16,) + (32,) * (image_crop.bit_length() - 3))  # RGB, image_crop^2 -> 4 x 4
-        self.mlp = _mlp(2 * 32 * 16 + 2, hidden, 4)
+        self.mlp = _mlp(2 * 32 * 16 + 2, hidden, 4 * hypotheses)
         nn.init.zeros_(self.mlp[-1].weight)  # starts as the identity
         nn.init.zeros_(self.mlp[-1].bias)
-        self.score = _mlp(2 * 32 * 16 + 2, hidden, 1) if score else None
+        self.score = _mlp(2 * 32 * 16 + 2, hidden, hypotheses) if score else None
 
     def inputs(self, features: Tensor, seg_prob: Tensor, image: Tensor, boxes_px: Tensor, batch_idx: Tensor,
                stride: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -64,10 +74,17 @@ class BoxRefiner(nn.Module):
         return maps, img, torch.log(wh / float(stride)), sq
 
     def forward(self, maps: Tensor, img: Tensor, log_wh: Tensor) -> tuple[Tensor, Tensor | None]:
-        """Corrections (N, 4): dx, dy (over the square's side), log w ratio, log h ratio; and the
-        logits (N,) of the refined boxes' IoU with their people (None without a score head)."""
+        """Corrections (N, K, 4) for K = ``hypotheses``: dx, dy (over the square's side), log w ratio,
+        log h ratio; and the logits (N, K) of the refined boxes' IoU with their people (None
+        without a score head)."""
         z = torch.cat([self.maps(maps).flatten(1), self.image(img).flatten(1), log_wh], dim=1)
-        return self.mlp(z), (self.score(z)[:, 0] if self.score is not None else None)
+        return self.mlp(z).view(-1, self.hypotheses, 4), (self.score(z) if self.score is not None else None)
+
+
+def apply_hypotheses(boxes_px: Tensor, squares: Tensor, deltas: Tensor) -> Tensor:
+    """(N * K, 4): the K corrections (N, K, 4) of every box, applied; box i's come at rows i * K ..."""
+    k = deltas.shape[1]
+    return apply_deltas(boxes_px.repeat_interleave(k, 0), squares.repeat_interleave(k, 0), deltas.reshape(-1, 4))
 
 
 def apply_deltas(boxes_px: Tensor, squares: Tensor, deltas: Tensor) -> Tensor:
@@ -96,32 +113,36 @@ def box_iou_pairs(a: Tensor, b: Tensor) -> Tensor:
 @torch.no_grad()
 def refine_boxes(refiner: BoxRefiner, features: Tensor, seg_prob: np.ndarray, image: Tensor, boxes_map, stride: int,
                  passes: int = 1) -> tuple[np.ndarray, np.ndarray | None]:
-    """(refined boxes (N, 4) in map cells, predicted IoU (N,) or None without a score head), numpy
-    float32, for one image's boxes in map cells after ``passes`` passes (the score is the last
-    pass's); features (1, C, h, w), seg_prob (h, w) (S as the box generator saw it), image (1, 3, H, W)."""
+    """(refined boxes (N * K, 4) in map cells, predicted IoU (N * K,) or None without a score head),
+    numpy float32, for one image's boxes in map cells after ``passes`` passes (the score is the last
+    pass's; box i's K hypotheses come at rows i * K ..., and a refiner with K > 1 makes one pass);
+    features (1, C, h, w), seg_prob (h, w) (S as the box generator saw it), image (1, 3, H, W)."""
     if len(boxes_map) == 0:
         return boxes_map, (np.zeros((0,), np.float32) if refiner.score is not None else None)
     b = torch.as_tensor(np.asarray(boxes_map, np.float32)) * stride
     idx = torch.zeros(len(b), dtype=torch.int64)
     seg = torch.from_numpy(np.ascontiguousarray(seg_prob, np.float32))[None, None]
     logits = None
-    for _ in range(max(1, passes)):
+    for _ in range(max(1, passes) if refiner.hypotheses == 1 else 1):
         maps, img, log_wh, sq = refiner.inputs(features, seg, image, b, idx, stride)
         deltas, logits = refiner(maps, img, log_wh)
-        b = apply_deltas(b, sq, deltas)
-    iou = None if logits is None else torch.sigmoid(logits).numpy().astype(np.float32)
+        b = apply_hypotheses(b, sq, deltas)
+    iou = None if logits is None else torch.sigmoid(logits).reshape(-1).numpy().astype(np.float32)
     return (b / stride).numpy().astype(np.float32), iou
 
 
 def rescore(config, boxes_map: np.ndarray, scores: np.ndarray, iou: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
     """Refined boxes ranked as a POINetConfig says: without a score head (iou None) as they were;
     with one, score = box score^(1 - a) x predicted IoU^a (a = ``refiner_score_weight``), then NMS
-    at ``refiner_nms_iou``. Boxes and scores, float32."""
+    at ``refiner_nms_iou`` (with ``refiner_set_nms``, the K = ``refiner_hypotheses`` boxes of one box in,
+    consecutive rows, do not drop each other). Boxes and scores, float32."""
     if iou is None:
         return boxes_map, scores
     a = config.refiner_score_weight
     scores = (np.clip(scores, 1e-6, 1.0) ** (1.0 - a) * iou ** a).astype(np.float32)
-    keep = nms(boxes_map, scores, config.refiner_nms_iou)
+    k = config.refiner_hypotheses
+    groups = np.arange(len(scores)) // k if k > 1 and config.refiner_set_nms else None
+    keep = nms(boxes_map, scores, config.refiner_nms_iou, groups=groups)
     return boxes_map[keep], scores[keep]
 
 
@@ -151,4 +172,4 @@ def second_look(refiner: BoxRefiner, config, features: Tensor, seg_prob: np.ndar
     ``config.refiner_split``: ``config.refiner_passes`` passes of ``refine_boxes``, then ``rescore``."""
     boxes_map, scores = split_proposals(boxes_map, scores, config.refiner_split)
     refined, iou = refine_boxes(refiner, features, seg_prob, image, boxes_map, stride, config.refiner_passes)
-    return rescore(config, refined, scores, iou)
+    return rescore(config, refined, np.repeat(scores, refiner.hypotheses), iou)

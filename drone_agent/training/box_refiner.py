@@ -58,11 +58,14 @@ def _jitter(boxes: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 def collect_examples(per: Perception, paths: list[str], boxes: list[np.ndarray], frames: int, seed: int,
                      progress: bool = False) -> dict:
     """Examples over ``frames`` frames spread over the set: "maps", "imgs" (crops, float16), "sizes"
-    (log box sizes), "boxes", "squares", "truth" (the paired person), "targets" (the corrections
-    to it) and "matched" (the box overlaps that person at IoU >= MATCH_IOU)."""
+    (log box sizes), "boxes", "squares", "truth" (the paired person: the one the box overlaps
+    most), "targets" (the corrections to it) and "matched" (the box overlaps that person at IoU >=
+    MATCH_IOU); for a refiner with two hypotheses also "truth2", "targets2" and "matched2" of the
+    person it overlaps second most."""
     refiner = per.model.box_refiner
     rng = np.random.default_rng(seed)
-    parts: dict[str, list] = {k: [] for k in ("maps", "imgs", "sizes", "boxes", "squares", "truth", "targets", "matched")}
+    keys = ("maps", "imgs", "sizes", "boxes", "squares", "truth", "targets", "matched")
+    parts: dict[str, list] = {k: [] for k in keys + (("truth2", "targets2", "matched2") if refiner.hypotheses > 1 else ())}
     picks = np.linspace(0, len(paths) - 1, min(frames, len(paths))).astype(int)
     for i in tqdm(picks, desc="box refiner examples", unit="frame", disable=not progress, mininterval=5.0):
         frame = cv2.imread(paths[i], cv2.IMREAD_COLOR)
@@ -80,16 +83,23 @@ def collect_examples(per: Perception, paths: list[str], boxes: list[np.ndarray],
             continue
         people = truth if len(truth) else NOBODY
         iou = _iou_matrix(props, people)[0]
-        best = iou.argmax(axis=1)
-        pair = people[best]
-        matched = iou[np.arange(len(props)), best] >= MATCH_IOU
+        order = np.argsort(-iou, axis=1, kind="stable")
+        rows = np.arange(len(props))
+        best = order[:, 0]
+        matched = iou[rows, best] >= MATCH_IOU
         matched[len(found):] = len(truth) > 0  # the jittered copies
         b = torch.as_tensor(props, dtype=torch.float32)
-        t = torch.as_tensor(pair, dtype=torch.float32)
+        t = torch.as_tensor(people[best], dtype=torch.float32)
         with torch.no_grad():
             m, im, lw, sq = refiner.inputs(out["features"], seg, x, b, torch.zeros(len(b), dtype=torch.int64), per.stride)
-        for k, v in (("maps", m.half()), ("imgs", im.half()), ("sizes", lw), ("boxes", b), ("squares", sq), ("truth", t),
-                     ("targets", target_deltas(b, sq, t)), ("matched", torch.as_tensor(matched))):
+        new = [("maps", m.half()), ("imgs", im.half()), ("sizes", lw), ("boxes", b), ("squares", sq), ("truth", t),
+               ("targets", target_deltas(b, sq, t)), ("matched", torch.as_tensor(matched))]
+        if refiner.hypotheses > 1:
+            second = order[:, 1] if len(people) > 1 else best
+            t2 = torch.as_tensor(people[second], dtype=torch.float32)
+            matched2 = (iou[rows, second] >= MATCH_IOU) & (len(people) > 1)
+            new += [("truth2", t2), ("targets2", target_deltas(b, sq, t2)), ("matched2", torch.as_tensor(matched2))]
+        for k, v in new:
             parts[k].append(v)
     if not parts["maps"]:
         raise ConfigError("expected training frames with boxes or people for --stage box-refiner, got none")
@@ -100,8 +110,12 @@ def collect_examples(per: Perception, paths: list[str], boxes: list[np.ndarray],
 
 
 def refiner_loss(refiner, ex: dict, idx: Tensor) -> Tensor:
-    """Smooth L1 on the corrections of the matched boxes, plus the score head's cross-entropy."""
+    """Smooth L1 on the corrections of the matched boxes, plus the score head's cross-entropy
+    (with two hypotheses: ``pair_loss``)."""
     deltas, logits = refiner(ex["maps"][idx].float(), ex["imgs"][idx].float(), ex["sizes"][idx])
+    if refiner.hypotheses > 1:
+        return pair_loss(deltas, logits, ex, idx)
+    deltas, logits = deltas[:, 0], (None if logits is None else logits[:, 0])
     matched = ex["matched"][idx]
     if bool(matched.any()):
         loss = F.smooth_l1_loss(deltas[matched], ex["targets"][idx][matched], beta=0.05)
@@ -112,6 +126,37 @@ def refiner_loss(refiner, ex: dict, idx: Tensor) -> Tensor:
             refined = apply_deltas(ex["boxes"][idx], ex["squares"][idx], deltas)
             iou = box_iou_pairs(refined, ex["truth"][idx])
         loss = loss + SCORE_LOSS_WEIGHT * F.binary_cross_entropy_with_logits(logits, iou)
+    return loss
+
+
+def pair_loss(deltas: Tensor, logits: Tensor | None, ex: dict, idx: Tensor) -> Tensor:
+    """Two hypotheses per box (N, 2, 4) against the box's two nearest people: each box takes the
+    pairing (hypothesis 0 -> person 1, 1 -> 2, or the swap) of lower cost, then the same smooth L1
+    over matched pairs and cross-entropy of the predicted IoU as with one hypothesis. A hypothesis
+    paired with no second person (``matched2`` false) trains its score towards 0 only."""
+    boxes, squares = ex["boxes"][idx], ex["squares"][idx]
+    targets = torch.stack([ex["targets"][idx], ex["targets2"][idx]], dim=1)  # (N, person, 4)
+    truth = torch.stack([ex["truth"][idx], ex["truth2"][idx]], dim=1)
+    matched = torch.stack([ex["matched"][idx], ex["matched2"][idx]], dim=1).float()  # (N, person)
+    swaps = (torch.tensor([0, 1]), torch.tensor([1, 0]))  # hypothesis for person 1, 2
+    l1 = torch.stack([(F.smooth_l1_loss(deltas[:, h], targets, beta=0.05, reduction="none").mean(2) * matched)
+                      for h in swaps], dim=1)  # (N, pairing, person)
+    if logits is not None:
+        with torch.no_grad():
+            refined = [apply_deltas(boxes, squares, deltas[:, k]) for k in range(2)]
+            iou = torch.stack([torch.stack([box_iou_pairs(refined[h], truth[:, p]) for p, h in enumerate(hs)], dim=1)
+                               for hs in swaps], dim=1)  # (N, pairing, person)
+            iou[:, :, 1] *= matched[:, None, 1]  # no second person: towards 0
+        bce = torch.stack([F.binary_cross_entropy_with_logits(logits[:, h], iou[:, i], reduction="none")
+                           for i, h in enumerate(swaps)], dim=1)
+    else:
+        bce = torch.zeros_like(l1)
+    cost = l1.sum(2) + SCORE_LOSS_WEIGHT * bce.sum(2)  # (N, pairing)
+    pick = cost.detach().argmin(dim=1)
+    rows = torch.arange(len(pick))
+    loss = l1[rows, pick].sum() / matched.sum().clamp(min=1.0)
+    if logits is not None:
+        loss = loss + SCORE_LOSS_WEIGHT * bce[rows, pick].mean()
     return loss
 
 
@@ -126,7 +171,7 @@ def train_box_refiner(args) -> int:
     kind, det_state = detector_part(ckpt, str(path))
     config = {**ckpt["config"], "box_refiner": True, "refiner_score": bool(args.refiner_score),
               "refiner_hidden": args.refiner_hidden, "refiner_image_crop": args.refiner_image_crop,
-              "refiner_split": args.refiner_split}
+              "refiner_split": args.refiner_split, "refiner_hypotheses": args.refiner_hypotheses}
     net = build_detector(kind, config)
     det_state = {k: v for k, v in det_state.items() if not k.startswith("box_refiner.")}  # a refiner is retrained
     missing, unexpected = net.load_state_dict(det_state, strict=False)
@@ -181,7 +226,7 @@ def train_box_refiner(args) -> int:
         "box_refiner": {
             "command": " ".join(["drone-agent"] + sys.argv[1:]), "data": data_meta, "frames": min(frames, len(paths)),
             "examples": n, "matched": int(ex["matched"].sum()), "steps": step, "score": bool(args.refiner_score),
-            "split": args.refiner_split,
+            "split": args.refiner_split, "hypotheses": args.refiner_hypotheses,
             "decoder": box_cfg.decoder, "collect_s": round(collect_s, 1), "train_s": round(train_s, 1),
             "batch": batch, "lr": args.lr, "init": {"path": str(path), "sha256": file_sha256(path)}, "curve": curve,
             "saved_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),

@@ -14,9 +14,10 @@ A checkpoint with a box refiner also gets ``<out stem>.refiner.onnx``: one refin
 one image's boxes. Inputs "features" (1, C, h, w) and "seg_prob" (1, 1, h, w) (sigmoid of
 "seg_logits", as the box generator saw it) from the first graph, the same "image", and "boxes"
 (N, 4, input pixels, x0 y0 x1 y1, N >= 1; for the dense baseline "seg_prob" is the sigmoid of
-"obj_logits"); outputs "refined" (N, 4, input pixels) and, with a score
-head, "iou" (N,): the predicted IoU of each refined box with its person, which ranks the boxes
-(score = box score^(1 - a) x iou^a, then NMS; a and the NMS IoU are in the sidecar). It is checked
+"obj_logits"); outputs "refined" (N * K, 4, input pixels; K = the sidecar's
+"hypotheses", box i's K boxes at rows i * K ...) and, with a score head, "iou" (N * K,): the
+predicted IoU of each refined box with its person, which ranks the boxes (score = box score^(1 - a)
+x iou^a, with each box in's score repeated K times, then NMS; a and the NMS IoU are in the sidecar). It is checked
 against torch the same way, on more boxes than it was traced with.
 """
 
@@ -34,7 +35,7 @@ from torch import Tensor
 from common.errors import ConfigError, WeightsError
 from drone_agent.perception.joint_pipeline import detector_part
 from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, build_detector, file_sha256, fuse_conv_bn, load_state, read_checkpoint
-from drone_agent.perception.refine import apply_deltas
+from drone_agent.perception.refine import apply_hypotheses
 
 
 REFINER_INPUTS = ("features", "seg_prob", "image", "boxes")
@@ -56,8 +57,8 @@ class RefinerGraph(torch.nn.Module):
         idx = torch.zeros_like(boxes[:, 0], dtype=torch.int64)
         maps, img, log_wh, squares = self.refiner.inputs(features, seg_prob, image, boxes, idx, self.stride)
         deltas, logits = self.refiner(maps, img, log_wh)
-        refined = apply_deltas(boxes, squares, deltas)
-        return (refined,) if logits is None else (refined, torch.sigmoid(logits))
+        refined = apply_hypotheses(boxes, squares, deltas)  # box i's K hypotheses at rows i * K ...
+        return (refined,) if logits is None else (refined, torch.sigmoid(logits).reshape(-1))
 
 
 def _check(path: Path, inputs: dict, ref) -> float:
@@ -93,11 +94,13 @@ def _export_refiner(model, x: Tensor, out: Path, opset: int, check: bool) -> dic
             warnings.simplefilter("ignore")
             torch.onnx.export(graph, maps + (some_boxes(5),), str(path), dynamo=False, input_names=list(REFINER_INPUTS),
                               output_names=outputs, opset_version=max(opset, 16),  # grid_sample needs opset 16
-                              dynamic_axes={"boxes": {0: "n"}, **{k: {0: "n"} for k in outputs}})
+                              dynamic_axes={"boxes": {0: "n"}, **{k: {0: "n_out"} for k in outputs}})
         entry = {"file": path.name, "inputs": list(REFINER_INPUTS), "outputs": outputs, "passes": cfg.refiner_passes,
                  "score_weight": cfg.refiner_score_weight if cfg.refiner_score else None,
                  "nms_iou": cfg.refiner_nms_iou if cfg.refiner_score else None,
-                 "split": cfg.refiner_split}  # perception/refine.py: split_proposals before the refiner
+                 "split": cfg.refiner_split,  # perception/refine.py: split_proposals before the refiner
+                 "hypotheses": cfg.refiner_hypotheses,  # boxes out per box in
+                 "set_nms": cfg.refiner_set_nms}  # the hypotheses of one box in do not drop each other
         if check:
             boxes = some_boxes(11)  # not the traced count: the box axis is dynamic
             entry["max_abs_diff"] = _check(path, dict(zip(REFINER_INPUTS, maps + (boxes,))), graph(*maps, boxes))

@@ -49,3 +49,14 @@ def test_bad_input():
         nms(np.zeros((2, 4)), np.zeros(3))
     with pytest.raises(ConfigError):
         nms(np.zeros((1, 4)), np.zeros(1), iou_thr=1.5)
+    with pytest.raises(ConfigError, match="group"):
+        nms(np.zeros((2, 4)), np.zeros(2), groups=np.zeros(3))
+
+
+def test_set_nms_keeps_the_boxes_of_one_group_together():
+    boxes = np.array([[0, 0, 10, 10], [1, 0, 11, 10], [0, 1, 10, 11], [30, 0, 40, 10]], np.float32)  # 0-2 overlap
+    scores = np.array([0.9, 0.8, 0.7, 0.6], np.float32)
+    assert nms(boxes, scores, 0.5).tolist() == [0, 3]
+    # boxes 0 and 1 came from one proposal: 1 survives 0; box 2 (another proposal) still goes, dropped by 0
+    assert nms(boxes, scores, 0.5, groups=np.array([0, 0, 1, 2])).tolist() == [0, 1, 3]
+    assert nms(boxes, scores, 0.5, groups=np.arange(4)).tolist() == [0, 3]  # one box per group: plain NMS

@@ -15,6 +15,7 @@ from drone_agent.perception.pipeline import (
     DEFAULT_INPUT_WH, DEFAULT_WEIGHTS, Perception, build_detector, checkpoint_dict, network_size, read_checkpoint,
 )
 from drone_agent.perception.poinet import POINetConfig
+from drone_agent.perception.refine import BoxRefiner, refine_boxes
 
 torch.set_num_threads(1)
 SMALL = POINetConfig(width=0.5, lateral_channels=4, head_channels=4)
@@ -148,16 +149,19 @@ def test_export_of_the_shipped_joint_weights_takes_its_detector(tmp_path):
     assert side["model_id"].startswith("joint-") and side["max_abs_diff"] < 1e-3
 
 
-def test_export_with_a_scoring_refiner_gives_the_same_boxes_through_onnxruntime(tmp_path):
+@pytest.mark.parametrize("hypotheses", [1, 2])
+def test_export_with_a_scoring_refiner_gives_the_same_boxes_through_onnxruntime(tmp_path, hypotheses):
     import onnxruntime as ort
 
     from drone_agent.perception.boxes import generate_boxes
     from drone_agent.perception.refine import rescore
 
     config = {**SMALL.to_dict(), "box_refiner": True, "refiner_score": True, "refiner_nms_iou": 0.5,
+              "refiner_hypotheses": hypotheses,
               "input_wh": [128, 96], "box": BoxConfig(decoder="moments", moment_threshold=0.5).to_dict()}
     torch.manual_seed(0)
-    net = build_detector("poinet", config)
+    net = build_detector("poinet", {**config, "refiner_hypotheses": 1})  # the same draws for S either way
+    net.box_refiner = BoxRefiner(net.config.feat_channels, score=True, hypotheses=hypotheses)
     with torch.no_grad():  # blobs of S, and a refiner that moves boxes (it starts as the identity)
         net.seg_head[-1].bias.fill_(0.0)
         net.seg_head[-1].weight.normal_(0, 3e4)  # a random net's S is flat: make it vary
@@ -167,6 +171,7 @@ def test_export_with_a_scoring_refiner_gives_the_same_boxes_through_onnxruntime(
     assert cli_main(["export", "--weights", str(tmp_path / "r.pt"), "--out", str(out)]) == 0
     side = json.loads((tmp_path / "r.onnx.json").read_text())["box_refiner"]
     assert side["file"] == "r.refiner.onnx" and side["outputs"] == ["refined", "iou"] and side["max_abs_diff"] < 1e-3
+    assert side["hypotheses"] == hypotheses
 
     frame = np.random.default_rng(3).integers(0, 255, (96, 128, 3), np.uint8)
     per = Perception.load(tmp_path / "r.pt", threads=1)
@@ -179,10 +184,15 @@ def test_export_with_a_scoring_refiner_gives_the_same_boxes_through_onnxruntime(
     assert len(boxes) >= 2
     refined, iou = ort.InferenceSession(str(tmp_path / side["file"])).run(
         None, {"features": features, "seg_prob": seg, "image": image, "boxes": boxes * per.stride})
-    got, got_scores = rescore(per.model.config, refined / per.stride, scores, iou)
-    assert not np.allclose(refined / per.stride, boxes, atol=1e-3)  # the refiner did move them
-    np.testing.assert_allclose(got, raw.boxes_map, atol=1e-3)
-    np.testing.assert_allclose(got_scores, raw.scores, atol=1e-3)
+    assert refined.shape == (hypotheses * len(boxes), 4) and iou.shape == (hypotheses * len(boxes),)
+    assert not np.allclose(refined[::hypotheses] / per.stride, boxes, atol=1e-3)  # the refiner did move them
+    want, want_iou = refine_boxes(per.model.box_refiner, torch.from_numpy(features), seg[0, 0], x, boxes, per.stride)
+    np.testing.assert_allclose(refined / per.stride, want, atol=1e-3)
+    np.testing.assert_allclose(iou, want_iou, atol=1e-3)
+    if hypotheses == 1:  # (two random hypotheses make near-duplicates that NMS may keep or drop on a rounding)
+        got, got_scores = rescore(per.model.config, refined / per.stride, scores, iou)
+        np.testing.assert_allclose(got, raw.boxes_map, atol=1e-3)
+        np.testing.assert_allclose(got_scores, raw.scores, atol=1e-3)
 
 
 def test_export_of_a_dense_detector_with_its_refiner(tmp_path):

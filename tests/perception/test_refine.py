@@ -6,9 +6,11 @@ import torch
 
 from drone_agent.perception.pipeline import Perception, read_checkpoint
 from drone_agent.perception.poinet import POINet, POINetConfig
+from drone_agent.perception.crops import expand_square
 from drone_agent.perception.refine import (
-    BoxRefiner, apply_deltas, box_iou_pairs, refine_boxes, second_look, split_proposals, target_deltas,
+    REFINE_EXPAND, BoxRefiner, apply_deltas, box_iou_pairs, refine_boxes, second_look, split_proposals, target_deltas,
 )
+from drone_agent.training.box_refiner import pair_loss
 
 torch.set_num_threads(1)
 
@@ -96,3 +98,63 @@ def test_second_look_refines_the_split_halves_too():
     kept, scores = second_look(net.box_refiner, net.config, out["features"], seg, x, boxes, np.array([0.5], np.float32), 4)
     assert sorted(map(tuple, kept.tolist())) == [(2.0, 2.0, 6.0, 6.0), (2.0, 2.0, 10.0, 6.0), (6.0, 2.0, 10.0, 6.0)]
     assert scores.shape == (3,)
+
+
+def test_a_two_hypothesis_refiner_returns_two_boxes_for_each():
+    net, x, out, seg = _scoring_net(refiner_hypotheses=2, refiner_nms_iou=1.0)  # fresh: both hypotheses are the identity
+    boxes = np.array([[2.0, 3.0, 6.0, 9.0], [10.0, 1.0, 12.5, 4.0]], np.float32)
+    refined, iou = refine_boxes(net.box_refiner, out["features"], seg, x, boxes, 4, passes=3)
+    assert np.allclose(refined, boxes[[0, 0, 1, 1]], atol=1e-5) and iou.shape == (4,)
+    kept, scores = second_look(net.box_refiner, net.config, out["features"], seg, x, boxes, np.array([0.9, 0.8], np.float32), 4)
+    assert kept.shape == (4, 4) and scores.shape == (4,)
+    with torch.no_grad():  # hypothesis 1 moves its box right by a quarter of the square's side
+        net.box_refiner.mlp[-1].bias[4] = 0.25
+    refined, _ = refine_boxes(net.box_refiner, out["features"], seg, x, boxes[:1], 4)
+    side = 2.0 * 6.0  # REFINE_EXPAND x the longer side, in map cells
+    assert np.allclose(refined, [boxes[0], boxes[0] + [0.25 * side, 0, 0.25 * side, 0]], atol=1e-4)
+    assert POINet(POINetConfig(box_refiner=True)).box_refiner.hypotheses == 1
+    with pytest.raises(ValueError, match="hypotheses"):
+        BoxRefiner(8, hypotheses=3)
+
+
+def _pair_examples(boxes, truth, truth2, matched2):
+    sq = expand_square(boxes, REFINE_EXPAND)
+    return {"boxes": boxes, "squares": sq, "truth": truth, "truth2": truth2, "targets": target_deltas(boxes, sq, truth),
+            "targets2": target_deltas(boxes, sq, truth2), "matched": torch.ones(len(boxes), dtype=torch.bool),
+            "matched2": torch.as_tensor(matched2)}
+
+
+def test_pair_loss_takes_the_cheaper_pairing_and_trains_a_lone_second_score_to_zero():
+    boxes = torch.tensor([[0.0, 0.0, 20.0, 20.0], [40.0, 0.0, 50.0, 20.0]])
+    truth = torch.tensor([[0.0, 0.0, 10.0, 20.0], [40.0, 0.0, 50.0, 20.0]])
+    truth2 = torch.tensor([[10.0, 0.0, 20.0, 20.0], [40.0, 0.0, 50.0, 20.0]])  # the second box has one person
+    ex = _pair_examples(boxes, truth, truth2, [True, False])
+    idx = torch.arange(2)
+    # box 0: hypothesis 0 finds the second person, 1 the first (the swap); box 1: hypothesis 0 is exact
+    deltas = torch.stack([torch.stack([ex["targets2"][0], ex["targets"][0]]),
+                          torch.stack([ex["targets"][1], ex["targets"][1] + 0.3])])
+    assert float(pair_loss(deltas, None, ex, idx)) == pytest.approx(0.0, abs=1e-6)
+    unswapped = torch.stack([deltas[0].flip(0), deltas[1]])
+    assert float(pair_loss(unswapped, None, ex, idx)) == pytest.approx(0.0, abs=1e-6)  # the other pairing is as good
+    off = deltas.clone()
+    off[0, 0, 0] += 0.2
+    assert float(pair_loss(off, None, ex, idx)) > 0.01
+    # scores: right when box 0's both hypotheses are sure (IoU 1) and box 1's second is sure it is nobody
+    big = 30.0
+    logits = torch.tensor([[big, big], [big, -big]])
+    assert float(pair_loss(deltas, logits, ex, idx)) < 1e-3
+    assert float(pair_loss(deltas, torch.tensor([[big, big], [big, big]]), ex, idx)) > 0.5  # a duplicate scored high
+
+
+def test_set_nms_keeps_both_hypotheses_of_a_box():
+    from dataclasses import replace
+
+    from drone_agent.perception.refine import rescore
+
+    config = POINetConfig(box_refiner=True, refiner_score=True, refiner_hypotheses=2, refiner_nms_iou=0.5)
+    boxes = np.array([[0, 0, 10, 10], [1, 0, 11, 10], [0, 1, 10, 11], [30, 0, 40, 10]], np.float32)  # two boxes in, two out each
+    scores, iou = np.ones(4, np.float32), np.array([0.9, 0.8, 0.7, 0.6], np.float32)
+    kept, _ = rescore(config, boxes, scores, iou)
+    assert kept.tolist() == boxes[[0]].tolist() + boxes[[3]].tolist()
+    kept, s = rescore(replace(config, refiner_set_nms=True), boxes, scores, iou)
+    assert kept.tolist() == boxes[[0, 1, 3]].tolist() and np.allclose(s, [0.9, 0.8, 0.6])

@@ -267,6 +267,23 @@ def test_box_refiner_stage_with_a_score_head_and_another_decoder(tiny_data, tmp_
     assert det_out.xyxy.shape[1] == 4 and np.all((det_out.conf >= 0) & (det_out.conf <= 1))
 
 
+def test_box_refiner_stage_with_two_hypotheses(tiny_data, tmp_path):
+    det = tmp_path / "det.pt"
+    assert _train(tiny_data, det, "--max-steps", "2") == 0
+    out = tmp_path / "ref2.pt"
+    assert _train(tiny_data, out, "--stage", "box-refiner", "--init", str(det), "--max-steps", "3", "--max-frames", "4",
+                  "--refiner-score", "--refiner-hypotheses", "2") == 0
+    ckpt = read_checkpoint(out)[0]
+    assert ckpt["config"]["refiner_hypotheses"] == 2 and ckpt["meta"]["box_refiner"]["hypotheses"] == 2
+    assert ckpt["state_dict"]["box_refiner.mlp.2.weight"].shape[0] == 8
+    per = Perception.load(out, threads=1)
+    assert per.model.box_refiner.hypotheses == 2
+    frame = np.zeros((64, 96, 3), np.uint8)
+    frame[20:40, 30:36] = 200
+    det_out = per(frame)
+    assert det_out.xyxy.shape[1] == 4 and np.all((det_out.conf >= 0) & (det_out.conf <= 1))
+
+
 def test_box_refiner_stage_on_the_dense_baseline(tiny_data, tmp_path, monkeypatch):
     import drone_agent.perception.pipeline as pipeline
 
