@@ -14,6 +14,7 @@ from drone_agent.perception.boxes import BoxConfig
 from drone_agent.perception.pipeline import (
     DEFAULT_INPUT_WH, DEFAULT_WEIGHTS, Perception, build_detector, checkpoint_dict, network_size, read_checkpoint,
 )
+from drone_agent.perception.nms import iou_matrix
 from drone_agent.perception.poinet import POINetConfig
 from drone_agent.perception.refine import BoxRefiner, refine_boxes
 
@@ -204,6 +205,23 @@ def test_export_of_a_dense_detector_with_its_refiner(tmp_path):
     side = json.loads((tmp_path / "d.onnx.json").read_text())
     assert side["outputs"] == ["features", "obj_logits", "ctr_logits", "ltrb"] and side["max_abs_diff"] < 1e-3
     assert side["box_refiner"]["outputs"] == ["refined", "iou"] and side["box_refiner"]["max_abs_diff"] < 1e-3
+
+
+def test_shipped_poinet_detector_refines_with_two_hypotheses_and_finds_people():
+    """drone_agent/weights/poinet.pt: POINet v4 with session 14's two-hypothesis refiner and set NMS (model card)."""
+    path = DEFAULT_WEIGHTS.parent / "poinet.pt"
+    assert path.stat().st_size < 10 * 2**20
+    ckpt, _ = read_checkpoint(path)
+    assert ckpt["model"] == "poinet" and ckpt["config"]["refiner_hypotheses"] == 2 and ckpt["config"]["refiner_set_nms"]
+    per = Perception.load(path, threads=1)
+    assert per.model.box_refiner.hypotheses == 2
+    frame = cv2.imread(str(Path(__file__).resolve().parents[2] / "docs" / "synth_sample.jpg"), cv2.IMREAD_COLOR)
+    det = per(frame)
+    assert (det.conf > 0.5).sum() >= 10 and np.all((det.conf >= 0) & (det.conf <= 1))
+    strong = det.xyxy[det.conf > 0.3]
+    iou = iou_matrix(strong, strong)
+    np.fill_diagonal(iou, 0)
+    assert iou.max() <= 0.5  # set NMS keeps no confident duplicates
 
 
 def test_shipped_dense_detector_loads_refines_and_finds_a_person():
