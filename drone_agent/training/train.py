@@ -82,6 +82,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--refiner-hypotheses", type=int, default=1, choices=(1, 2),
                    help="box-refiner stage: boxes the refiner predicts from each box; 2 lets a box around two touching "
                         "people return both (trained with the pairing of lower cost, as CrowdDet's EMD loss)")
+    p.add_argument("--refiner-set-nms", action="store_true",
+                   help="box-refiner stage: the boxes the refiner predicts from one box do not suppress each other "
+                        "in its NMS (set NMS; with --refiner-hypotheses 2)")
     p.add_argument("--decoder", choices=("corners", "moments", "both"), default=None,
                    help="box-refiner stage: the box generator's decoder for the training proposals (default: --init's; "
                         "the written checkpoint keeps --init's box settings)")

@@ -272,9 +272,10 @@ def test_box_refiner_stage_with_two_hypotheses(tiny_data, tmp_path):
     assert _train(tiny_data, det, "--max-steps", "2") == 0
     out = tmp_path / "ref2.pt"
     assert _train(tiny_data, out, "--stage", "box-refiner", "--init", str(det), "--max-steps", "3", "--max-frames", "4",
-                  "--refiner-score", "--refiner-hypotheses", "2") == 0
+                  "--refiner-score", "--refiner-hypotheses", "2", "--refiner-set-nms") == 0
     ckpt = read_checkpoint(out)[0]
     assert ckpt["config"]["refiner_hypotheses"] == 2 and ckpt["meta"]["box_refiner"]["hypotheses"] == 2
+    assert ckpt["config"]["refiner_set_nms"] is True
     assert ckpt["state_dict"]["box_refiner.mlp.2.weight"].shape[0] == 8
     per = Perception.load(out, threads=1)
     assert per.model.box_refiner.hypotheses == 2
