@@ -19,7 +19,8 @@ from each proposal, as in "Detection in Crowded Scenes: One Proposal, Multiple P
 (Chu et al., CVPR 2020): a proposal around two touching people may then return both. Training
 pairs the two predictions with the proposal's two nearest people in whichever order costs less
 (the paper's EMD loss); a proposal with one person nearby trains its other prediction's score
-towards 0. Both predictions of every proposal then go to ``rescore`` with the rest.
+towards 0. Both predictions of every proposal then go to ``rescore`` with the rest (with
+``refiner_set_nms``, the two do not suppress each other there: set NMS).
 """
 
 from __future__ import annotations
