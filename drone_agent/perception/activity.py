@@ -262,14 +262,14 @@ class ActivityRuntime:
         if len(boxes) > self.config.max_boxes:
             top = np.argsort(-scores, kind="stable")[: self.config.max_boxes]
             boxes, scores = boxes[top], scores[top]
-        upd = self.tracker.update(boxes, shift_xy)
+        upd = self.tracker.update(boxes, shift_xy, scores)
         self.states.drop(upd.died)
         for k in upd.died:
             self.last_xyxy.pop(k, None)
-        if upd.duplicate.any():  # second boxes on tracked people: not reported
-            own = ~upd.duplicate
+        if upd.dropped.any():  # second boxes on tracked people, faint boxes no track took: not reported
+            own = ~upd.dropped
             boxes, scores = boxes[own], scores[own]
-            upd = TrackUpdate(upd.track[own], upd.key[own], upd.died, upd.duplicate[own])
+            upd = TrackUpdate(upd.track[own], upd.key[own], upd.died, upd.dropped[own])
         if self.net.config.ego_motion and shift_xy is not None:
             move = np.tile(np.asarray(shift_xy, np.float64).reshape(2), 2)
             self.last_xyxy = {k: b + move for k, b in self.last_xyxy.items()}

@@ -12,6 +12,12 @@ of the observed centre displacement); width and height stay at the last observed
 the camera's global image shift since the last frame (``update(..., shift_xy)``, ``ego_motion``
 on), every track first moves with the ground, so the velocity is the person's own and a drone
 that pans or drifts does not pull its boxes away from their tracks.
+
+Association in two stages when ``birth_score`` > 0 and the boxes' scores are given (as ByteTrack,
+Zhang et al., ECCV 2022): the boxes scoring at least ``birth_score`` are matched first, then the
+tracks left over are matched to the lower-scored boxes. A low-scored box can carry a track on
+through a weak frame but starts none: a faint second box on a person (a detector that proposes two
+boxes from each box makes many) would otherwise become a second track and take the person over.
 """
 
 from __future__ import annotations
@@ -34,6 +40,7 @@ class TrackerConfig:
     ego_motion: bool = True     # move the tracks by the image shift given to update() before matching
     duplicate_ios: float = 0.0  # > 0: an unmatched box overlapping a confirmed track's box of this frame by at least
     #                             this (intersection over the smaller area) is a duplicate: no track, dropped (0 = off)
+    birth_score: float = 0.0    # > 0: boxes scoring under this only continue tracks (second stage), start none (0 = off)
 
     def __post_init__(self) -> None:
         if not 0.0 < self.iou_gate <= 1.0:
@@ -44,6 +51,8 @@ class TrackerConfig:
             raise ConfigError(f"expected velocity_gain in (0, 1], got {self.velocity_gain}")
         if not 0.0 <= self.duplicate_ios <= 1.0:
             raise ConfigError(f"expected duplicate_ios in [0, 1], got {self.duplicate_ios}")
+        if not 0.0 <= self.birth_score <= 1.0:
+            raise ConfigError(f"expected birth_score in [0, 1], got {self.birth_score}")
 
 
 @dataclass(slots=True)
@@ -63,9 +72,10 @@ class _Track:
 @dataclass(frozen=True)
 class TrackUpdate:
     track: np.ndarray        # (N,) int64 per detection: track id, -1 while tentative
-    key: np.ndarray          # (N,) int64 per detection: the track's key (>= 0; -1 for a duplicate)
+    key: np.ndarray          # (N,) int64 per detection: the track's key (>= 0; -1 when dropped)
     died: tuple[int, ...]    # keys of the tracks that ended this frame
-    duplicate: np.ndarray    # (N,) bool: a second box on a tracked person (``duplicate_ios``): no track, key -1
+    dropped: np.ndarray      # (N,) bool: no track, key -1, not to be reported: a second box on a tracked person
+    #                          (``duplicate_ios``) or a box under ``birth_score`` that no track took
 
 
 class Tracker:
@@ -84,15 +94,19 @@ class Tracker:
     def live_keys(self) -> tuple[int, ...]:
         return tuple(t.key for t in self._tracks)
 
-    def update(self, xyxy: np.ndarray, shift_xy: np.ndarray | None = None) -> TrackUpdate:
+    def update(self, xyxy: np.ndarray, shift_xy: np.ndarray | None = None, scores: np.ndarray | None = None) -> TrackUpdate:
         """Associate this frame's boxes (N, 4) with the live tracks. shift_xy: the global image
-        shift (dx, dy) since the previous frame (a static ground point at p is now at p + shift)."""
+        shift (dx, dy) since the previous frame (a static ground point at p is now at p + shift);
+        scores (N,): the boxes' detector scores (used with ``birth_score``)."""
         boxes = np.asarray(xyxy, dtype=np.float64).reshape(-1, 4)
         if shift_xy is not None and self.config.ego_motion:
             move = np.tile(np.asarray(shift_xy, np.float64).reshape(2), 2)
             for trk in self._tracks:
                 trk.xyxy = trk.xyxy + move
         n = len(boxes)
+        low = np.zeros(n, dtype=bool)
+        if self.config.birth_score > 0 and scores is not None:
+            low = np.asarray(scores, np.float64).reshape(n) < self.config.birth_score
         det_track = np.zeros(n, dtype=np.int64)
         matched_det = np.zeros(n, dtype=bool)
         matched_trk = np.zeros(len(self._tracks), dtype=bool)
@@ -100,15 +114,20 @@ class Tracker:
         if n and self._tracks:
             predicted = np.stack([t.predicted() for t in self._tracks])
             iou = iou_matrix(predicted, boxes)
-            rows, cols = linear_sum_assignment(-iou)
-            for r, c in zip(rows, cols):
-                if iou[r, c] < self.config.iou_gate:
+            for stage in (np.flatnonzero(~low), np.flatnonzero(low)):
+                free = np.flatnonzero(~matched_trk)
+                if not len(stage) or not len(free):
                     continue
-                trk = self._tracks[r]
-                self._observe(trk, boxes[c])
-                det_track[c] = trk.key
-                matched_det[c] = matched_trk[r] = True
-                held[c] = trk.confirmed
+                sub = iou[np.ix_(free, stage)]
+                for r, c in zip(*linear_sum_assignment(-sub)):
+                    if sub[r, c] < self.config.iou_gate:
+                        continue
+                    t, d = free[r], stage[c]
+                    trk = self._tracks[t]
+                    self._observe(trk, boxes[d])
+                    det_track[d] = trk.key
+                    matched_det[d] = matched_trk[t] = True
+                    held[d] = trk.confirmed
         died = []
         survivors = []
         for trk, hit in zip(self._tracks, matched_trk):
@@ -118,12 +137,12 @@ class Tracker:
                     died.append(trk.key)
                     continue
             survivors.append(trk)
-        duplicate = np.zeros(n, dtype=bool)
+        dropped = ~matched_det & low
         if self.config.duplicate_ios > 0 and held.any() and not matched_det.all():
             free = np.flatnonzero(~matched_det)
-            duplicate[free] = ios_matrix(boxes[free], boxes[held]).max(axis=1) >= self.config.duplicate_ios
-            det_track[duplicate] = -1
-        for c in np.flatnonzero(~matched_det & ~duplicate):
+            dropped[free] |= ios_matrix(boxes[free], boxes[held]).max(axis=1) >= self.config.duplicate_ios
+        det_track[dropped] = -1
+        for c in np.flatnonzero(~matched_det & ~dropped):
             trk = _Track(key=self._next_key, xyxy=boxes[c].copy())
             trk.confirmed = self.config.min_hits <= 1
             self._next_key += 1
@@ -132,7 +151,7 @@ class Tracker:
         self._tracks = survivors
         confirmed = {t.key for t in self._tracks if t.confirmed}
         public = np.array([k if k in confirmed else -1 for k in det_track], dtype=np.int64)
-        return TrackUpdate(track=public, key=det_track, died=tuple(died), duplicate=duplicate)
+        return TrackUpdate(track=public, key=det_track, died=tuple(died), dropped=dropped)
 
     def _observe(self, trk: _Track, box: np.ndarray) -> None:
         dt = trk.misses + 1

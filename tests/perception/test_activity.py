@@ -105,6 +105,19 @@ def test_runtime_drops_second_boxes_on_tracked_people():
         assert sorted(out.track.tolist()) == list(range(want))
 
 
+
+def test_runtime_reports_no_faint_box_that_no_track_took():
+    torch.manual_seed(0)
+    net = ActivityNet(ActivityConfig(feat_channels=4, hidden=8, enc_channels=4))
+    feats = torch.randn(1, 4, 32, 32)
+    person, faint = np.array([20.0, 20.0, 30.0, 40.0]), np.array([80.0, 80.0, 90.0, 100.0])
+    for birth, want in ((0.0, 2), (0.3, 1)):
+        rt = ActivityRuntime(net, RuntimeConfig(tracker=TrackerConfig(min_hits=1, birth_score=birth), min_conf=0.0))
+        out = rt(feats, np.stack([person, faint]), np.array([0.9, 0.1]))
+        assert len(out.xyxy) == want and len(rt.states) == want
+    out = rt(feats, np.stack([person + 1.0]), np.array([0.1]))  # a faint box still carries the person's track
+    assert out.track.tolist() == [0] and len(rt.states) == 1
+
 def test_runtime_blends_the_detector_score_into_conf():
     feats = torch.randn(1, 4, 32, 32)
     boxes = np.array([[20.0, 20.0, 30.0, 40.0], [80.0, 80.0, 90.0, 100.0]])

@@ -34,7 +34,7 @@ def test_tracker_table(name, cfg, frames, ids, died):
         upd = tracker.update(np.array(boxes, dtype=np.float32).reshape(-1, 4))
         assert upd.track.tolist() == want_ids
         assert upd.died == want_died
-        assert np.all(upd.key >= 0) and upd.key.dtype == np.int64 and not upd.duplicate.any()
+        assert np.all(upd.key >= 0) and upd.key.dtype == np.int64 and not upd.dropped.any()
         confirmed = upd.track >= 0
         assert np.array_equal(upd.track[confirmed], upd.key[confirmed])
 
@@ -100,14 +100,36 @@ def test_a_second_box_on_a_confirmed_track_is_a_duplicate_without_a_track():
         tracker = Tracker(TrackerConfig(min_hits=1, duplicate_ios=ios))
         tracker.update(np.array([person]))
         upd = tracker.update(np.array([person, upper]))
-        assert upd.duplicate.tolist() == [False, want] and upd.track[0] == 0
+        assert upd.dropped.tolist() == [False, want] and upd.track[0] == 0
         assert (upd.key[1] == -1) == want and len(tracker.live_keys) == (1 if want else 2)
     # next to a tentative track, or apart from the tracked box, a box starts its own track
     tentative = Tracker(TrackerConfig(min_hits=3, duplicate_ios=0.7))
     tentative.update(np.array([person]))
-    assert not tentative.update(np.array([person, upper])).duplicate.any()
+    assert not tentative.update(np.array([person, upper])).dropped.any()
     apart = Tracker(TrackerConfig(min_hits=1, duplicate_ios=0.7))
     apart.update(np.array([person]))
-    assert not apart.update(np.array([person, box(8.0)])).duplicate.any()  # touching neighbour: IoS 0.2
+    assert not apart.update(np.array([person, box(8.0)])).dropped.any()  # touching neighbour: IoS 0.2
     with pytest.raises(ConfigError):
         TrackerConfig(duplicate_ios=1.5)
+
+
+def test_birth_score_matches_strong_boxes_first_and_lets_faint_boxes_start_no_track():
+    person = box(0.0)
+    faint_twin, strong_shifted = box(0.5), box(3.0)  # IoU with the track's box: 0.90 and 0.54
+    for birth, want_box in ((0.0, 0), (0.3, 1)):
+        tracker = Tracker(TrackerConfig(min_hits=1, birth_score=birth))
+        tracker.update(np.array([person]), scores=np.array([0.9]))
+        upd = tracker.update(np.array([faint_twin, strong_shifted]), scores=np.array([0.05, 0.8]))
+        assert upd.track[want_box] == 0  # without the two stages the faint twin takes the track
+        assert upd.dropped.tolist() == ([False, False] if birth == 0 else [True, False])
+        assert len(tracker.live_keys) == (2 if birth == 0 else 1)
+    # a faint box alone carries the track on, and a faint box away from every track starts none
+    tracker = Tracker(TrackerConfig(min_hits=1, birth_score=0.3))
+    tracker.update(np.array([person]), scores=np.array([0.9]))
+    upd = tracker.update(np.array([box(1.0), box(100.0)]), scores=np.array([0.1, 0.1]))
+    assert upd.track.tolist() == [0, -1] and upd.dropped.tolist() == [False, True] and upd.key[1] == -1
+    assert tracker.live_keys == (0,)
+    # without scores the setting is inert (the training clips' tracker passes none)
+    assert not Tracker(TrackerConfig(min_hits=1, birth_score=0.3)).update(np.array([person])).dropped.any()
+    with pytest.raises(ConfigError):
+        TrackerConfig(birth_score=-0.1)
