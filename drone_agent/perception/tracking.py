@@ -18,6 +18,9 @@ Zhang et al., ECCV 2022): the boxes scoring at least ``birth_score`` are matched
 tracks left over are matched to the lower-scored boxes. A low-scored box can carry a track on
 through a weak frame but starts none: a faint second box on a person (a detector that proposes two
 boxes from each box makes many) would otherwise become a second track and take the person over.
+With ``duplicate_ios`` too, this mode also keeps a person from holding two tracks: a faint box that
+is a copy of a box taken in the first stage carries no track, and new tracks are started strongest
+first, none on a copy of a box taken this frame or of a stronger newborn's box.
 """
 
 from __future__ import annotations
@@ -104,9 +107,10 @@ class Tracker:
             for trk in self._tracks:
                 trk.xyxy = trk.xyxy + move
         n = len(boxes)
-        low = np.zeros(n, dtype=bool)
-        if self.config.birth_score > 0 and scores is not None:
-            low = np.asarray(scores, np.float64).reshape(n) < self.config.birth_score
+        dup = self.config.duplicate_ios
+        two_stage = self.config.birth_score > 0 and scores is not None
+        score = np.zeros(n) if scores is None else np.asarray(scores, np.float64).reshape(n)
+        low = score < self.config.birth_score if two_stage else np.zeros(n, dtype=bool)
         det_track = np.zeros(n, dtype=np.int64)
         matched_det = np.zeros(n, dtype=bool)
         matched_trk = np.zeros(len(self._tracks), dtype=bool)
@@ -114,7 +118,9 @@ class Tracker:
         if n and self._tracks:
             predicted = np.stack([t.predicted() for t in self._tracks])
             iou = iou_matrix(predicted, boxes)
-            for stage in (np.flatnonzero(~low), np.flatnonzero(low)):
+            for second, stage in ((False, np.flatnonzero(~low)), (True, np.flatnonzero(low))):
+                if second and dup > 0 and len(stage) and matched_det.any():  # no copies of a box taken first
+                    stage = stage[ios_matrix(boxes[stage], boxes[matched_det]).max(axis=1) < dup]
                 free = np.flatnonzero(~matched_trk)
                 if not len(stage) or not len(free):
                     continue
@@ -138,9 +144,15 @@ class Tracker:
                     continue
             survivors.append(trk)
         dropped = ~matched_det & low
-        if self.config.duplicate_ios > 0 and held.any() and not matched_det.all():
-            free = np.flatnonzero(~matched_det)
-            dropped[free] |= ios_matrix(boxes[free], boxes[held]).max(axis=1) >= self.config.duplicate_ios
+        free = np.flatnonzero(~matched_det & ~low)
+        if dup > 0 and len(free) and two_stage:  # newborns strongest first, none on a taken box or a stronger newborn's
+            taken = list(boxes[matched_det])
+            for c in free[np.argsort(-score[free], kind="stable")]:
+                dropped[c] = bool(taken) and ios_matrix(boxes[c:c + 1], np.array(taken)).max() >= dup
+                if not dropped[c]:
+                    taken.append(boxes[c])
+        elif dup > 0 and len(free) and held.any():
+            dropped[free] = ios_matrix(boxes[free], boxes[held]).max(axis=1) >= dup
         det_track[dropped] = -1
         for c in np.flatnonzero(~matched_det & ~dropped):
             trk = _Track(key=self._next_key, xyxy=boxes[c].copy())

@@ -133,3 +133,21 @@ def test_birth_score_matches_strong_boxes_first_and_lets_faint_boxes_start_no_tr
     assert not Tracker(TrackerConfig(min_hits=1, birth_score=0.3)).update(np.array([person])).dropped.any()
     with pytest.raises(ConfigError):
         TrackerConfig(birth_score=-0.1)
+
+
+def test_birth_score_keeps_one_track_per_person():
+    person, twin = box(0.0), box(1.0)  # IoU 0.82
+    cfg = TrackerConfig(min_hits=2, duplicate_ios=0.3, birth_score=0.2)
+    # two strong boxes on one person in its first frame: one newborn, the stronger
+    tracker = Tracker(cfg)
+    upd = tracker.update(np.array([twin, person]), scores=np.array([0.3, 0.7]))
+    assert upd.dropped.tolist() == [True, False] and len(tracker.live_keys) == 1
+    # a faint copy of the box track 0 took does not carry track 1 on (IoU 0.33 with it, IoS 0.7 with track 0's box)
+    for ios, want in ((0.0, [0, 1]), (0.3, [0, -1])):
+        tracker = Tracker(TrackerConfig(min_hits=1, duplicate_ios=ios, birth_score=0.2))
+        tracker.update(np.array([person, box(8.0)]), scores=np.array([0.7, 0.7]))  # tracks 0 and 1, IoS 0.2
+        upd = tracker.update(np.array([person, box(3.0)]), scores=np.array([0.7, 0.05]))  # track 1's person gone
+        assert upd.track.tolist() == want and upd.dropped.tolist() == [False, ios > 0]
+    # without birth_score both newborns live (the old rule compares with confirmed tracks only)
+    old = Tracker(TrackerConfig(min_hits=2, duplicate_ios=0.3))
+    assert not old.update(np.array([twin, person]), scores=np.array([0.3, 0.7])).dropped.any()
