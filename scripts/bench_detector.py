@@ -89,11 +89,15 @@ def main() -> int:
         with torch.inference_mode():
             perception.model(x)
 
+    def net_traced():
+        perception.network(x)
+
     res = {
         "model": perception.model_id, "threads": args.threads, "input": list(x.shape),
         "machine": f"{platform.machine()} {platform.processor() or ''} {torch.get_num_threads()} torch threads, torch {torch.__version__}".strip(),
         "network_eager_inference_mode": stats(timed(net_eager, args.runs, args.warmup)),
         "network_fused_channels_last": stats(timed(net_fused, args.runs, args.warmup)),
+        "network_traced": stats(timed(net_traced, args.runs, args.warmup)),
         "perception_call": stats(timed(lambda: perception(frame), args.runs, args.warmup)),
     }
     if args.onnx:

@@ -5,13 +5,18 @@ Stages are named methods (after torchvision's detection models): ``prepare`` (re
 mapping back to frame pixels (``boxes.map_boxes_to_frame``). ``__call__`` chains them. A
 "joint" checkpoint (tracks + actions) extends this class; it reuses ``detect_raw``.
 
-For inference the network's conv + BN pairs are fused and it runs channels-last (NHWC).
+For inference the network's conv + BN pairs are fused and it runs channels-last (NHWC), then
+``network`` traces it once per input shape with TorchScript, freezes it and runs
+``torch.jit.optimize_for_inference`` on it, which lets oneDNN fuse each convolution with its
+ReLU6 (about a fifth less time for the network on this project's CPU). Where tracing fails the
+eager network runs, with a logged warning.
 """
 
 from __future__ import annotations
 
 import hashlib
 import logging
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -123,6 +128,18 @@ def _pad_to(n: int) -> int:
     return -(-n // NET_MULTIPLE) * NET_MULTIPLE
 
 
+class _TupleOutputs(nn.Module):
+    """A detector whose forward returns its outputs as a tuple in ``OUTPUTS`` order (TorchScript traces tuples)."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, x: Tensor) -> tuple[Tensor, ...]:
+        out = self.model(x)
+        return tuple(out[k] for k in self.model.OUTPUTS)
+
+
 @dataclass(frozen=True)
 class RawDetections:
     """Output of the detector stage, before mapping to frame pixels."""
@@ -154,6 +171,7 @@ class Perception:
         self.channels_last = optimise
         self.model = model
         self.stride = int(model.config.stride)
+        self._traced: dict[tuple[int, ...], torch.jit.ScriptModule] | None = {} if optimise else None
 
     @classmethod
     def load(cls, weights: str | Path | None = None, threads: int = 2) -> "Perception":
@@ -191,10 +209,34 @@ class Perception:
             x = x.contiguous(memory_format=torch.channels_last)
         return x, (rw / w, rh / h)
 
+    def network(self, x: Tensor) -> dict[str, Tensor]:
+        """The detector network's outputs for ``prepare``'s x (no gradients): the traced, frozen and
+        optimised network of x's shape when ``optimise`` is on (traced at its first use), else eager."""
+        if self._traced is None:
+            with torch.inference_mode():
+                return self.model(x)
+        key = tuple(x.shape)
+        if key not in self._traced:
+            self._traced[key] = self._trace(x)
+        fn = self._traced[key]
+        with torch.inference_mode():
+            return self.model(x) if fn is None else dict(zip(self.model.OUTPUTS, fn(x)))
+
+    def _trace(self, x: Tensor) -> torch.jit.ScriptModule | None:
+        try:
+            with torch.no_grad(), warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # TracerWarnings about the input checks, constant here
+                fn = torch.jit.optimize_for_inference(torch.jit.freeze(torch.jit.trace(_TupleOutputs(self.model).eval(), x)))
+                fn(x)
+            return fn
+        except Exception as exc:  # noqa: BLE001 - any failure to trace leaves the eager network, which is exact
+            why = str(exc).splitlines()[0][:200] if str(exc) else type(exc).__name__
+            log.warning("running the detector network eagerly for input %s: tracing it failed (%s)", tuple(x.shape), why)
+            return None
+
     def detect_raw(self, frame_bgr: np.ndarray) -> RawDetections:
         x, scale_xy = self.prepare(frame_bgr)
-        with torch.inference_mode():
-            out = self.model(x)
+        out = self.network(x)
         boxes_map, scores, seg = decode_detector(self.model, out, self.box_cfg)
         if getattr(self.model, "box_refiner", None) is not None:
             boxes_map, scores = second_look(self.model.box_refiner, self.model.config, out["features"], seg, x,

@@ -69,7 +69,8 @@ class BoxRefiner(nn.Module):
         """(map crops (N, C + 1, 8, 8), image crops (N, 3, image_crop, image_crop), log box size (N, 2), squares (N, 4))
         for boxes in input pixels; features (B, C, h, w), seg_prob (B, 1, h, w), image (B, 3, H, W) in [0, 1]."""
         sq = expand_square(boxes_px, REFINE_EXPAND)
-        maps = crop_features(torch.cat([features, seg_prob], dim=1), sq, batch_idx, stride, 8)
+        # crop F_t and S apart and join the crops: joining the whole maps first copies them every frame
+        maps = torch.cat([crop_features(features, sq, batch_idx, stride, 8), crop_features(seg_prob, sq, batch_idx, stride, 8)], 1)
         img = crop_features(image, sq, batch_idx, 1, self.image_crop) - 0.5
         wh = (boxes_px[:, 2:] - boxes_px[:, :2]).clamp(min=1.0)
         return maps, img, torch.log(wh / float(stride)), sq

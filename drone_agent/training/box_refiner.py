@@ -72,8 +72,7 @@ def collect_examples(per: Perception, paths: list[str], boxes: list[np.ndarray],
         if frame is None:
             continue
         x, scale_xy = per.prepare(frame)
-        with torch.no_grad():
-            out = per.model(x)
+        out = per.network(x)
         found, found_scores, seg = decode_detector(per.model, out, per.box_cfg)
         found, _ = split_proposals(found, found_scores, per.model.config.refiner_split)
         seg = torch.from_numpy(seg)[None, None]

@@ -97,8 +97,28 @@ def test_fused_channels_last_equals_eager(ckpt):
     x, _ = fast.prepare(frame)
     with torch.inference_mode():
         a, b = fast.model(x), eager(x.contiguous())
+    traced = fast.network(x)  # TorchScript, frozen and optimised for inference
+    assert list(fast._traced) == [tuple(x.shape)] and fast._traced[tuple(x.shape)] is not None
     for k in ("features", "seg_logits", "reg"):
         assert torch.allclose(a[k], b[k], atol=1e-4), k
+        assert torch.allclose(traced[k], b[k], atol=1e-4), k
+
+
+def test_a_network_that_cannot_be_traced_runs_eagerly(ckpt, monkeypatch, caplog):
+    def fail(*args, **kwargs):
+        raise RuntimeError("no tracing here")
+
+    monkeypatch.setattr(torch.jit, "trace", fail)
+    p = Perception.load(ckpt, threads=1)
+    frame = np.random.default_rng(2).integers(0, 255, (96, 128, 3), dtype=np.uint8)
+    with caplog.at_level("WARNING"):
+        det = p(frame)
+        p(frame)
+    assert sum("tracing it failed (no tracing here)" in r.getMessage() for r in caplog.records) == 1  # once per shape
+    x, _ = p.prepare(frame)
+    with torch.inference_mode():
+        want = p.model(x)
+    assert torch.equal(p.network(x)["seg_logits"], want["seg_logits"]) and len(det.xyxy) == len(p(frame).xyxy)
 
 
 def test_detect_raw_gives_features_for_the_action_stage(ckpt):
