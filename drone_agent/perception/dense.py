@@ -44,7 +44,8 @@ class DenseBaseline(Trunk):
     def forward(self, x: Tensor) -> dict[str, Tensor]:
         f_t = self.features(x)
         cls = self.cls_head(f_t)
-        return {"features": f_t, "obj_logits": cls[:, :1], "ctr_logits": cls[:, 1:], "ltrb": torch.exp(self.box_head(f_t).clamp(max=6.0))}
+        # log ltrb clamped on both sides: TorchScript's inference fusion fails on a clamp with only an upper bound
+        return {"features": f_t, "obj_logits": cls[:, :1], "ctr_logits": cls[:, 1:], "ltrb": torch.exp(self.box_head(f_t).clamp(-20.0, 6.0))}
 
 
 def decode_dense(out: dict[str, Tensor]) -> tuple[np.ndarray, np.ndarray]:

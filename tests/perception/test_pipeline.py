@@ -257,6 +257,11 @@ def test_shipped_dense_detector_loads_refines_and_finds_a_person():
     h, w = frame.shape[:2]
     assert (det.conf > 0.5).sum() >= 10 and np.all((det.conf >= 0) & (det.conf <= 1))  # 20 on this sample scene
     assert np.all(det.xyxy[:, 2] <= w + 1) and np.all(det.xyxy[:, 3] <= h + 1)
+    x, _ = per.prepare(frame)
+    assert per._traced[tuple(x.shape)] is not None  # the dense network traces too
+    with torch.inference_mode():
+        eager = per.model(x)
+    assert all(torch.allclose(v, eager[k], atol=1e-4, rtol=1e-4) for k, v in per.network(x).items())
 
 
 def test_shipped_dense_joint_model_tracks_and_labels_people():
