@@ -171,7 +171,8 @@ class Perception:
         self.channels_last = optimise
         self.model = model
         self.stride = int(model.config.stride)
-        self._traced: dict[tuple[int, ...], torch.jit.ScriptModule] | None = {} if optimise else None
+        self.trace = optimise  # False: ``network`` runs the eager network (for comparisons)
+        self._traced: dict[tuple[int, ...], torch.jit.ScriptModule | None] = {}
 
     @classmethod
     def load(cls, weights: str | Path | None = None, threads: int = 2) -> "Perception":
@@ -211,8 +212,8 @@ class Perception:
 
     def network(self, x: Tensor) -> dict[str, Tensor]:
         """The detector network's outputs for ``prepare``'s x (no gradients): the traced, frozen and
-        optimised network of x's shape when ``optimise`` is on (traced at its first use), else eager."""
-        if self._traced is None:
+        optimised network of x's shape when ``trace`` is on (traced at its first use), else eager."""
+        if not self.trace:
             with torch.inference_mode():
                 return self.model(x)
         key = tuple(x.shape)
