@@ -227,8 +227,12 @@ class Perception:
         try:
             with torch.no_grad(), warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # TracerWarnings about the input checks, constant here
-                fn = torch.jit.optimize_for_inference(torch.jit.freeze(torch.jit.trace(_TupleOutputs(self.model).eval(), x)))
-                fn(x)
+                traced = torch.jit.trace(_TupleOutputs(self.model).eval(), x, check_trace=False)  # checked below, once
+                fn = torch.jit.optimize_for_inference(torch.jit.freeze(traced))
+                got, want = fn(x), self.model(x)
+            for name, a in zip(self.model.OUTPUTS, got):
+                if not torch.allclose(a, want[name], atol=1e-3, rtol=1e-3):
+                    raise RuntimeError(f"its {name} differ from the eager network's by up to {float((a - want[name]).abs().max()):.3g}")
             return fn
         except Exception as exc:  # noqa: BLE001 - any failure to trace leaves the eager network, which is exact
             why = str(exc).splitlines()[0][:200] if str(exc) else type(exc).__name__

@@ -104,6 +104,18 @@ def test_fused_channels_last_equals_eager(ckpt):
         assert torch.allclose(traced[k], b[k], atol=1e-4), k
 
 
+def test_a_traced_network_that_differs_from_the_eager_one_is_not_used(ckpt, monkeypatch, caplog):
+    real = torch.jit.optimize_for_inference
+    monkeypatch.setattr(torch.jit, "optimize_for_inference", lambda m: (lambda x: tuple(t + 1.0 for t in real(m)(x))))
+    p = Perception.load(ckpt, threads=1)
+    x, _ = p.prepare(np.zeros((96, 128, 3), np.uint8))
+    with caplog.at_level("WARNING"):
+        out = p.network(x)
+    assert p._traced[tuple(x.shape)] is None and any("differ from the eager" in r.getMessage() for r in caplog.records)
+    with torch.inference_mode():
+        assert torch.equal(out["reg"], p.model(x)["reg"])
+
+
 def test_a_network_that_cannot_be_traced_runs_eagerly(ckpt, monkeypatch, caplog):
     def fail(*args, **kwargs):
         raise RuntimeError("no tracing here")
