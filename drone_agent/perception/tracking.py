@@ -143,16 +143,7 @@ class Tracker:
                     died.append(trk.key)
                     continue
             survivors.append(trk)
-        dropped = ~matched_det & low
-        free = np.flatnonzero(~matched_det & ~low)
-        if dup > 0 and len(free) and two_stage:  # newborns strongest first, none on a taken box or a stronger newborn's
-            taken = list(boxes[matched_det])
-            for c in free[np.argsort(-score[free], kind="stable")]:
-                dropped[c] = bool(taken) and ios_matrix(boxes[c:c + 1], np.array(taken)).max() >= dup
-                if not dropped[c]:
-                    taken.append(boxes[c])
-        elif dup > 0 and len(free) and held.any():
-            dropped[free] = ios_matrix(boxes[free], boxes[held]).max(axis=1) >= dup
+        dropped = self._dropped(boxes, score, low, matched_det, held, two_stage)
         det_track[dropped] = -1
         for c in np.flatnonzero(~matched_det & ~dropped):
             trk = _Track(key=self._next_key, xyxy=boxes[c].copy())
@@ -164,6 +155,24 @@ class Tracker:
         confirmed = {t.key for t in self._tracks if t.confirmed}
         public = np.array([k if k in confirmed else -1 for k in det_track], dtype=np.int64)
         return TrackUpdate(track=public, key=det_track, died=tuple(died), dropped=dropped)
+
+    def _dropped(self, boxes: np.ndarray, score: np.ndarray, low: np.ndarray, matched: np.ndarray, held: np.ndarray,
+                 two_stage: bool) -> np.ndarray:
+        """(N,) bool: the unmatched boxes that start no track: faint ones (two stages) and, with
+        ``duplicate_ios``, copies of a box a confirmed track took (one stage) or, in two stages, of
+        any box taken this frame or a stronger newborn's."""
+        dup = self.config.duplicate_ios
+        dropped = ~matched & low
+        free = np.flatnonzero(~matched & ~low)
+        if dup > 0 and len(free) and two_stage:  # newborns strongest first
+            taken = list(boxes[matched])
+            for c in free[np.argsort(-score[free], kind="stable")]:
+                dropped[c] = bool(taken) and ios_matrix(boxes[c:c + 1], np.array(taken)).max() >= dup
+                if not dropped[c]:
+                    taken.append(boxes[c])
+        elif dup > 0 and len(free) and held.any():
+            dropped[free] = ios_matrix(boxes[free], boxes[held]).max(axis=1) >= dup
+        return dropped
 
     def _observe(self, trk: _Track, box: np.ndarray) -> None:
         dt = trk.misses + 1
