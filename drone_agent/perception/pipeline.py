@@ -41,6 +41,7 @@ MODEL_KINDS = ("poinet", "joint", "dense-baseline")
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "default.pt"
 DEFAULT_INPUT_WH = (960, 544)  # native network input; frames are resized to fit, keeping aspect
 NET_MULTIPLE = 32
+MAX_TRACED_SHAPES = 4  # traced networks kept (one per input shape)
 
 
 def file_sha256(path: Path) -> str:
@@ -218,6 +219,8 @@ class Perception:
                 return self.model(x)
         key = tuple(x.shape)
         if key not in self._traced:
+            if len(self._traced) >= MAX_TRACED_SHAPES:  # a source whose frame size keeps changing: bound the memory
+                self._traced.clear()
             self._traced[key] = self._trace(x)
         fn = self._traced[key]
         with torch.inference_mode():

@@ -14,6 +14,7 @@ from drone_agent.perception.boxes import BoxConfig
 from drone_agent.perception.pipeline import (
     DEFAULT_INPUT_WH, DEFAULT_WEIGHTS, Perception, build_detector, checkpoint_dict, network_size, read_checkpoint,
 )
+from drone_agent.perception import pipeline as pipeline_module
 from drone_agent.perception.nms import iou_matrix
 from drone_agent.perception.poinet import POINetConfig
 from drone_agent.perception.refine import BoxRefiner, refine_boxes
@@ -102,6 +103,18 @@ def test_fused_channels_last_equals_eager(ckpt):
     for k in ("features", "seg_logits", "reg"):
         assert torch.allclose(a[k], b[k], atol=1e-4), k
         assert torch.allclose(traced[k], b[k], atol=1e-4), k
+
+
+def test_traced_networks_are_kept_for_a_bounded_number_of_shapes(ckpt, monkeypatch):
+    monkeypatch.setattr(pipeline_module, "MAX_TRACED_SHAPES", 2)
+    p = Perception.load(ckpt, threads=1)
+    shapes = []
+    for h in (64, 96, 128):
+        frame = np.zeros((h, 128, 3), np.uint8)
+        p(frame)
+        shapes.append(tuple(p.prepare(frame)[0].shape))
+        assert len(p._traced) <= 2 and shapes[-1] in p._traced
+    assert len(set(shapes)) == 3
 
 
 def test_a_traced_network_that_differs_from_the_eager_one_is_not_used(ckpt, monkeypatch, caplog):
