@@ -17,7 +17,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -36,8 +35,7 @@ def stage_boxes(per: Perception, frame: np.ndarray) -> list[np.ndarray]:
     """The boxes (frame pixels) after each of STAGES for one frame."""
     net = per.model
     x, scale_xy = per.prepare(frame)
-    with torch.inference_mode():
-        out = net(x)
+    out = per.network(x)  # as Perception runs it
     boxes, scores, seg = decode_detector(net, out, per.box_cfg)
     split, split_scores = split_proposals(boxes, scores, net.config.refiner_split)
     refined, iou = refine_boxes(net.box_refiner, out["features"], seg, x, split, per.stride, net.config.refiner_passes)

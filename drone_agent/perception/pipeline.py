@@ -8,7 +8,7 @@ mapping back to frame pixels (``boxes.map_boxes_to_frame``). ``__call__`` chains
 For inference the network's conv + BN pairs are fused and it runs channels-last (NHWC), then
 ``network`` traces it once per input shape with TorchScript, freezes it and runs
 ``torch.jit.optimize_for_inference`` on it, which lets oneDNN fuse each convolution with its
-ReLU6 (about a fifth less time for the network on this project's CPU). Where tracing fails the
+ReLU6 (about a tenth less time for the network at 2 threads on this project's CPU, a sixth at 1). Where tracing fails the
 eager network runs, with a logged warning.
 """
 
