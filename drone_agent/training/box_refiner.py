@@ -12,7 +12,9 @@
    of the score head against the IoU the refined box (its own prediction, held fixed) has with
    that person, 0 for boxes on no one. Adam at ``--lr``, batches of ``--batch``, cosine decay over
    ``--time-budget-min`` (or ``--epochs`` passes). Everything else in the checkpoint stays as it
-   was, a joint model's ActivityNet included.
+   was, a joint model's ActivityNet included. With ``--refiner-continue`` the refiner of --init
+   (its settings and weights) trains on instead of a new one, e.g. on scenes it has not seen: the
+   examples of one run must fit in memory, so this is how a refiner sees more scenes than that.
 """
 
 from __future__ import annotations
@@ -168,14 +170,19 @@ def train_box_refiner(args) -> int:
     torch.manual_seed(args.seed)
     ckpt, path = read_checkpoint(args.init)
     kind, det_state = detector_part(ckpt, str(path))
-    config = {**ckpt["config"], "box_refiner": True, "refiner_score": bool(args.refiner_score),
-              "refiner_hidden": args.refiner_hidden, "refiner_image_crop": args.refiner_image_crop,
-              "refiner_split": args.refiner_split, "refiner_hypotheses": args.refiner_hypotheses,
-              "refiner_set_nms": bool(args.refiner_set_nms)}
+    if args.refiner_continue:  # the refiner of --init, settings and weights, trains on
+        if not ckpt["config"].get("box_refiner"):
+            raise ConfigError(f"expected a checkpoint with a box refiner for --refiner-continue, got none in {path}")
+        config = dict(ckpt["config"])
+    else:
+        config = {**ckpt["config"], "box_refiner": True, "refiner_score": bool(args.refiner_score),
+                  "refiner_hidden": args.refiner_hidden, "refiner_image_crop": args.refiner_image_crop,
+                  "refiner_split": args.refiner_split, "refiner_hypotheses": args.refiner_hypotheses,
+                  "refiner_set_nms": bool(args.refiner_set_nms)}
+        det_state = {k: v for k, v in det_state.items() if not k.startswith("box_refiner.")}  # a new refiner
     net = build_detector(kind, config)
-    det_state = {k: v for k, v in det_state.items() if not k.startswith("box_refiner.")}  # a refiner is retrained
     missing, unexpected = net.load_state_dict(det_state, strict=False)
-    if unexpected or any(not k.startswith("box_refiner.") for k in missing):
+    if unexpected or any(args.refiner_continue or not k.startswith("box_refiner.") for k in missing):
         raise WeightsError(f"expected the weights of a {kind} in {path}, got missing {missing[:4]}, unexpected {unexpected[:4]}")
     refiner = net.box_refiner
     box_cfg = BoxConfig.from_dict({**config.get("box", {}), **({"decoder": args.decoder} if args.decoder else {})})
@@ -225,11 +232,12 @@ def train_box_refiner(args) -> int:
         **ckpt.get("meta", {}),
         "box_refiner": {
             "command": " ".join(["drone-agent"] + sys.argv[1:]), "data": data_meta, "frames": min(frames, len(paths)),
-            "examples": n, "matched": int(ex["matched"].sum()), "steps": step, "score": bool(args.refiner_score),
-            "split": args.refiner_split, "hypotheses": args.refiner_hypotheses,
+            "examples": n, "matched": int(ex["matched"].sum()), "steps": step, "score": bool(config["refiner_score"]),
+            "split": config.get("refiner_split", 0.0), "hypotheses": config.get("refiner_hypotheses", 1),
             "decoder": box_cfg.decoder, "collect_s": round(collect_s, 1), "train_s": round(train_s, 1),
             "batch": batch, "lr": args.lr, "init": {"path": str(path), "sha256": file_sha256(path)}, "curve": curve,
             "saved_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            **({"continued": ckpt["meta"]["box_refiner"]} if args.refiner_continue and "box_refiner" in ckpt.get("meta", {}) else {}),
         },
     }
     out = {**{k: v for k, v in ckpt.items() if k != "train"}, "config": config, "state_dict": state, "meta": meta}

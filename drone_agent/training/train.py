@@ -85,6 +85,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--refiner-set-nms", action="store_true",
                    help="box-refiner stage: the boxes the refiner predicts from one box do not suppress each other "
                         "in its NMS (set NMS; with --refiner-hypotheses 2)")
+    p.add_argument("--refiner-continue", action="store_true",
+                   help="box-refiner stage: go on training --init's refiner (with its settings: the other --refiner-* "
+                        "options are ignored) instead of a new one, e.g. on scenes it has not seen")
     p.add_argument("--decoder", choices=("corners", "moments", "both"), default=None,
                    help="box-refiner stage: the box generator's decoder for the training proposals (default: --init's; "
                         "the written checkpoint keeps --init's box settings)")

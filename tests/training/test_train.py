@@ -285,6 +285,31 @@ def test_box_refiner_stage_with_two_hypotheses(tiny_data, tmp_path):
     assert det_out.xyxy.shape[1] == 4 and np.all((det_out.conf >= 0) & (det_out.conf <= 1))
 
 
+def test_box_refiner_stage_continues_a_refiner(tiny_data, tmp_path):
+    det = tmp_path / "det.pt"
+    assert _train(tiny_data, det, "--max-steps", "2") == 0
+    with pytest.raises(ConfigError, match="--refiner-continue"):
+        _train(tiny_data, tmp_path / "x.pt", "--stage", "box-refiner", "--init", str(det), "--refiner-continue")
+    first = tmp_path / "ref1.pt"
+    assert _train(tiny_data, first, "--stage", "box-refiner", "--init", str(det), "--max-steps", "3", "--max-frames", "4",
+                  "--refiner-score", "--refiner-hypotheses", "2") == 0
+    # no steps: the refiner comes out as it went in, with its settings, whatever the other --refiner-* options say
+    kept = tmp_path / "kept.pt"
+    assert _train(tiny_data, kept, "--stage", "box-refiner", "--init", str(first), "--max-steps", "0", "--max-frames", "4",
+                  "--refiner-continue", "--refiner-hypotheses", "1") == 0
+    a, b = read_checkpoint(first)[0], read_checkpoint(kept)[0]
+    assert b["config"] == a["config"] and b["config"]["refiner_hypotheses"] == 2
+    assert all(torch.equal(v, b["state_dict"][k]) for k, v in a["state_dict"].items())
+    assert b["meta"]["box_refiner"]["continued"]["steps"] == 3 and b["meta"]["box_refiner"]["hypotheses"] == 2
+    # a new refiner in the same run would not start from those weights
+    fresh = tmp_path / "fresh.pt"
+    assert _train(tiny_data, fresh, "--stage", "box-refiner", "--init", str(first), "--max-steps", "0", "--max-frames", "4",
+                  "--refiner-score", "--refiner-hypotheses", "2") == 0
+    c = read_checkpoint(fresh)[0]
+    assert any(not torch.equal(v, c["state_dict"][k]) for k, v in a["state_dict"].items() if k.startswith("box_refiner."))
+    assert "continued" not in c["meta"]["box_refiner"]
+
+
 def test_box_refiner_stage_on_the_dense_baseline(tiny_data, tmp_path, monkeypatch):
     import drone_agent.perception.pipeline as pipeline
 
