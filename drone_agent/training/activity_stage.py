@@ -8,7 +8,7 @@ ActivityNet's encoder would receive for each box (``ActivityNet.crop``: the M x 
 plus the attention channel) with the box, its previous box moved by the camera's image shift,
 and its targets. The box sequences are the joint stage's (``joint.ClipSequences``): jittered
 ground-truth tracks, shifted ground-truth boxes, drifting background boxes and the detector's
-own boxes tracked as at inference, cut into chunks of ``--chunk`` frames per video. Training
+own boxes tracked as at inference (with the birth and duplicate rules of --init's runtime, if it has one), cut into chunks of ``--chunk`` frames per video. Training
 then draws windows of ``--clip-len`` consecutive observations of a sequence, ``--batch`` at a
 time, and runs encoder + BNLSTM + heads with the joint loss's action and confidence terms.
 
@@ -35,9 +35,11 @@ from common.errors import ConfigError
 from drone_agent.perception.activity import ActivityNet, GlobalShift, frame_context
 from drone_agent.perception.joint_pipeline import runtime_config_from_dict
 from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, Perception, file_sha256, network_size, read_checkpoint
+from drone_agent.perception.tracking import TrackerConfig
 from drone_agent.training.clips import FrameTruth
 from drone_agent.training.joint import (
     ClipSequences, JointLossConfig, JointModel, _build_model, _opt, joint_checkpoint, match_targets, save_loss_curve,
+    training_tracker,
 )
 
 log = logging.getLogger(__name__)
@@ -77,9 +79,11 @@ def _frame_truth(labels, scale_xy: tuple[float, float]) -> FrameTruth:
 
 
 def build_cache(model: JointModel, box_cfg, input_wh, dataset, chunk: int, loss_cfg: JointLossConfig,
-                seed: int = 0, threads: int = 2, max_frames: int | None = None, progress: bool = True) -> ActivityCache:
+                seed: int = 0, threads: int = 2, max_frames: int | None = None, progress: bool = True,
+                tracker: TrackerConfig = TrackerConfig(min_hits=1)) -> ActivityCache:
     """Run the frozen detector over every frame of ``dataset`` (in order, per video) and keep the
-    encoder inputs of the joint stage's box sequences (chunks of ``chunk`` frames)."""
+    encoder inputs of the joint stage's box sequences (chunks of ``chunk`` frames; the detector's
+    boxes tracked by ``tracker``)."""
     from tqdm import tqdm
 
     from drone_agent.data.okutama import read_frame
@@ -102,7 +106,7 @@ def build_cache(model: JointModel, box_cfg, input_wh, dataset, chunk: int, loss_
                 (rw, rh), _ = network_size((images[0].shape[1], images[0].shape[0]), det.input_wh)
                 scales = [(rw / img.shape[1], rh / img.shape[0]) for img in images]
                 truth = [_frame_truth(video.labels.get(f, ()), sc) for f, sc in zip(frames, scales)]
-                seqs = ClipSequences([tuple(truth)], (rw, rh), loss_cfg, np.random.default_rng([seed, v, c0]))
+                seqs = ClipSequences([tuple(truth)], (rw, rh), loss_cfg, np.random.default_rng([seed, v, c0]), tracker)
                 prev_box: dict[tuple, np.ndarray] = {}
                 for t, img in enumerate(images):
                     move = np.tile(shift(img) * np.asarray(scales[t]), 2)
@@ -222,6 +226,8 @@ def train_activity(args) -> int:
     torch.set_num_threads(threads)
     torch.manual_seed(args.seed)
     init, init_path = read_checkpoint(args.init)
+    runtime = runtime_config_from_dict(init["config"].get("runtime"))  # a joint --init keeps its tuned settings
+    tracker = training_tracker(runtime)
     model, detector_config = _build_model(args, init)
     model.eval()
     net = model.activity
@@ -243,16 +249,17 @@ def train_activity(args) -> int:
     a = model.activity.config
     cache_seed = args.seed if getattr(args, "cache_seed", None) is None else int(args.cache_seed)
     key = {"format": 3, "init_sha256": file_sha256(init_path), "chunk": int(args.chunk), "seed": cache_seed, "max_frames": max_frames,
-           "crop_size": a.crop_size, "alpha_e": a.alpha_e, "sigma_scale": list(a.sigma_scale), "stride": a.stride}
+           "crop_size": a.crop_size, "alpha_e": a.alpha_e, "sigma_scale": list(a.sigma_scale), "stride": a.stride,
+           "duplicate_ios": tracker.duplicate_ios, "birth_score": tracker.birth_score}
     cache_path = Path(args.cache) if getattr(args, "cache", None) else None
     cache = cached(cache_path, {**key, "data": str(Path(args.data).resolve())}, lambda: build_cache(
-        model, box_cfg, input_wh, dataset, int(args.chunk), loss_cfg, cache_seed, threads, max_frames, progress))
+        model, box_cfg, input_wh, dataset, int(args.chunk), loss_cfg, cache_seed, threads, max_frames, progress, tracker))
     val = None
     if getattr(args, "val_data", None):
         val_path = None if cache_path is None else cache_path.with_name(cache_path.stem + ".val" + cache_path.suffix)
         val_set = DataSet.open(args.val_data, split="test")
         val = cached(val_path, {**key, "data": str(Path(args.val_data).resolve())}, lambda: build_cache(
-            model, box_cfg, input_wh, val_set, int(args.chunk), loss_cfg, cache_seed, threads, max_frames, progress))
+            model, box_cfg, input_wh, val_set, int(args.chunk), loss_cfg, cache_seed, threads, max_frames, progress, tracker))
         val_idx = sample_windows(val, VAL_WINDOWS, length, np.random.default_rng([cache_seed, 1]))
     cache_s = time.time() - t0
     log.info("activity cache: %d observations in %d sequences (%.0f MB) in %.0f s",
@@ -318,7 +325,6 @@ def train_activity(args) -> int:
                 val_curve=[{k: h[k] for k in ("step", "val_loss", "val_primary", "val_secondary", "val_conf")}
                            for h in history if "val_loss" in h],
                 saved_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
-    runtime = runtime_config_from_dict(init["config"].get("runtime"))  # a joint --init keeps its tuned settings
     torch.save(joint_checkpoint(model, detector_config, runtime, meta), out)
     save_loss_curve(history, out.with_name(out.stem + "_curve.png"), "ActivityNet pre-training (POINet frozen)")
     print(f"wrote {out} ({len(history)} steps, {time.time() - t0:.0f} s, of which the cache {cache_s:.0f} s)")

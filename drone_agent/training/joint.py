@@ -92,10 +92,11 @@ def _jitter(xyxy: np.ndarray, track_noise: np.ndarray, frame_noise: np.ndarray) 
 class ClipSequences:
     """The box sequences of one batch of clips, frame by frame (see the module docstring)."""
 
-    def __init__(self, truth: list[tuple[FrameTruth, ...]], window_wh: tuple[int, int], cfg: JointLossConfig, rng: np.random.Generator):
+    def __init__(self, truth: list[tuple[FrameTruth, ...]], window_wh: tuple[int, int], cfg: JointLossConfig, rng: np.random.Generator,
+                 tracker: TrackerConfig = TrackerConfig(min_hits=1)):
         self.truth, self.cfg, self.rng = truth, cfg, rng
         self.window_wh = window_wh
-        self.trackers = [Tracker(TrackerConfig(min_hits=1)) for _ in truth]
+        self.trackers = [Tracker(tracker) for _ in truth]
         self.track_noise: dict[tuple, np.ndarray] = {}
         self.negatives = [self._draw_negatives(clip) for clip in truth]
 
@@ -148,12 +149,19 @@ class ClipSequences:
             add(b, neg0 + np.concatenate([vel, vel], 1) * t, [("neg", b, k) for k in range(len(neg0))])
             pred_xyxy, pred_score = predicted[b]
             top = np.argsort(-pred_score, kind="stable")[: cfg.max_pred]
-            upd = self.trackers[b].update(pred_xyxy[top], None if shifts is None else shifts[b])
-            add(b, pred_xyxy[top], [("det", b, int(k)) for k in upd.key])
+            upd = self.trackers[b].update(pred_xyxy[top], None if shifts is None else shifts[b], pred_score[top])
+            kept = ~upd.dropped  # boxes the runtime's tracker would not report carry no sequence either
+            add(b, pred_xyxy[top][kept], [("det", b, int(k)) for k in upd.key[kept]])
             ended.extend(("det", b, int(k)) for k in upd.died)
         if not boxes:
             return np.zeros((0, 4)), np.zeros(0, np.int64), [], ended
         return np.concatenate(boxes), np.asarray(bidx, np.int64), keys, ended
+
+
+def training_tracker(runtime: RuntimeConfig) -> TrackerConfig:
+    """The tracker of the detector's box sequences in training: a track from its first box on, with the
+    runtime's rules for which boxes start or carry none (``birth_score``, ``duplicate_ios``)."""
+    return TrackerConfig(min_hits=1, duplicate_ios=runtime.tracker.duplicate_ios, birth_score=runtime.tracker.birth_score)
 
 
 def match_targets(xyxy: np.ndarray, bidx: np.ndarray, truth_t: list[FrameTruth], match_iou: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -177,6 +185,7 @@ def match_targets(xyxy: np.ndarray, bidx: np.ndarray, truth_t: list[FrameTruth],
 def joint_loss(
     model: JointModel, images: Tensor, truth: list[tuple[FrameTruth, ...]], cfg: JointLossConfig,
     det_loss_fn: DetLossFn, box_fn: BoxFn, rng: np.random.Generator, freeze_detector: bool = False,
+    tracker: TrackerConfig = TrackerConfig(min_hits=1),
 ) -> tuple[Tensor, dict[str, float]]:
     """The joint loss of a batch: images (B, T, 3, H, W), truth per clip and frame.
 
@@ -185,7 +194,7 @@ def joint_loss(
     b_size, t_len = images.shape[:2]
     window_wh = (images.shape[-1], images.shape[-2])
     stride = model.poinet.config.stride
-    seqs = ClipSequences(truth, window_wh, cfg, rng)
+    seqs = ClipSequences(truth, window_wh, cfg, rng, tracker)
     states = TrackStates(model.activity.config.hidden)
     prev_box: dict[tuple, np.ndarray] = {}
     ego = model.activity.config.motion and model.activity.config.ego_motion
@@ -496,6 +505,7 @@ def train_joint(args) -> int:
         "train_bn": bool(args.train_bn), "frozen_frac": float(getattr(args, "frozen_frac", 0.0) or 0.0), "seed": args.seed, "threads": torch.get_num_threads(), "torch": str(torch.__version__),
     }
     runtime = runtime_config_from_dict(init["config"].get("runtime"))  # a joint --init keeps its tuned settings
+    tracker = training_tracker(runtime)
     t_start = time.time()
     last_save = t_start
     skipped = 0
@@ -540,7 +550,7 @@ def train_joint(args) -> int:
         for k, (images, truth) in enumerate(loader, start=first_batch):
             rng = np.random.default_rng([args.seed, epoch, k])
             frozen = in_frozen_phase()
-            loss, parts = joint_loss(model, images, truth, loss_cfg, det_loss_fn, box_fn, rng, freeze_detector=frozen)
+            loss, parts = joint_loss(model, images, truth, loss_cfg, det_loss_fn, box_fn, rng, freeze_detector=frozen, tracker=tracker)
             parts["frozen"] = int(frozen)
             position["batch"] = k + 1
             if not math.isfinite(parts["loss"]):

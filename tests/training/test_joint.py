@@ -9,8 +9,12 @@ from torch import nn
 from common.errors import ConfigError, WeightsError
 from drone_agent.perception.activity import ActivityConfig, ActivityNet
 from drone_agent.perception.boxes import BoxConfig, generate_boxes
+from drone_agent.perception.joint_pipeline import runtime_config_from_dict
+from drone_agent.perception.tracking import TrackerConfig
 from drone_agent.training.clips import FrameTruth
-from drone_agent.training.joint import ClipSequences, JointLossConfig, JointModel, joint_loss, make_optimizer, match_targets
+from drone_agent.training.joint import (
+    ClipSequences, JointLossConfig, JointModel, joint_loss, make_optimizer, match_targets, training_tracker,
+)
 from drone_agent.training.targets import encode_targets
 
 torch.set_num_threads(1)
@@ -151,6 +155,25 @@ def test_detector_tracks_take_out_the_camera_shift():
         keys[with_shift] = seen
     assert len(set(keys[True])) == 1
     assert len(set(keys[False])) == 3
+
+
+def test_detector_sequences_follow_the_runtime_tracker_rules():
+    """With the runtime's birth_score, a faint box on nobody's track starts no sequence (it is not reported
+    at inference either); a faint box on a live track continues it. Off (the default), every box has one."""
+    clips = [(FrameTruth.empty(),) * 2]
+    cfg = JointLossConfig(negatives=0, shifted=0)
+    strong, faint = np.array([[10.0, 10.0, 20.0, 30.0]]), np.array([[60.0, 10.0, 70.0, 30.0]])
+    frame0 = (np.concatenate([strong, faint]), np.array([0.9, 0.05]))
+    frame1 = (strong + 1.0, np.array([0.05]))
+    rt = runtime_config_from_dict({"tracker": {"birth_score": 0.2, "duplicate_ios": 0.5, "min_hits": 3}})
+    tracker = training_tracker(rt)
+    assert tracker.min_hits == 1 and tracker.birth_score == 0.2 and tracker.duplicate_ios == 0.5
+    for trk, n0 in ((tracker, 1), (TrackerConfig(min_hits=1), 2)):
+        seqs = ClipSequences(clips, (128, 64), cfg, np.random.default_rng(0), trk)
+        boxes0, _, keys0, _ = seqs.boxes_at(0, [frame0])
+        _, _, keys1, _ = seqs.boxes_at(1, [frame1])
+        assert len(keys0) == n0 and keys1 == keys0[:1]
+        np.testing.assert_allclose(boxes0[0], strong[0])
 
 
 def test_joint_loss_feeds_the_refiner_boxes_when_the_detector_has_a_refiner(monkeypatch):
