@@ -8,8 +8,8 @@ ActivityNet's encoder would receive for each box (``ActivityNet.crop``: the M x 
 plus the attention channel) with the box, its previous box moved by the camera's image shift,
 and its targets. The box sequences are the joint stage's (``joint.ClipSequences``): jittered
 ground-truth tracks, shifted ground-truth boxes, drifting background boxes and the detector's
-own boxes tracked as at inference (with the birth and duplicate rules of --init's runtime, if it has one), cut into chunks of ``--chunk`` frames per video. Training
-then draws windows of ``--clip-len`` consecutive observations of a sequence, ``--batch`` at a
+own boxes tracked as at inference (with the birth and duplicate rules of --init's runtime, if it
+has one), cut into chunks of ``--chunk`` frames per video. Training then draws windows of ``--clip-len`` consecutive observations of a sequence, ``--batch`` at a
 time, and runs encoder + BNLSTM + heads with the joint loss's action and confidence terms.
 
 The output is a joint checkpoint (POINet unchanged); ``--stage joint --init`` it to fine-tune
