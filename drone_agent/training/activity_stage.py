@@ -9,8 +9,9 @@ plus the attention channel) with the box, its previous box moved by the camera's
 and its targets. The box sequences are the joint stage's (``joint.ClipSequences``): jittered
 ground-truth tracks, shifted ground-truth boxes, drifting background boxes and the detector's
 own boxes tracked as at inference (with the birth and duplicate rules of --init's runtime, if it
-has one), cut into chunks of ``--chunk`` frames per video. Training then draws windows of ``--clip-len`` consecutive observations of a sequence, ``--batch`` at a
-time, and runs encoder + BNLSTM + heads with the joint loss's action and confidence terms.
+has one), cut into chunks of ``--chunk`` frames per video. Training then draws windows of
+``--clip-len`` consecutive observations of a sequence, ``--batch`` at a time, and runs encoder +
+BNLSTM + heads with the joint loss's action and confidence terms.
 
 The output is a joint checkpoint (POINet unchanged); ``--stage joint --init`` it to fine-tune
 everything together, gradients through the detector as the paper does.
@@ -38,8 +39,8 @@ from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, Perception, file_s
 from drone_agent.perception.tracking import TrackerConfig
 from drone_agent.training.clips import FrameTruth
 from drone_agent.training.joint import (
-    ClipSequences, JointLossConfig, JointModel, _build_model, _opt, joint_checkpoint, match_targets, save_loss_curve,
-    training_tracker,
+    SEQUENCE_TRACKER, ClipSequences, JointLossConfig, JointModel, _build_model, _opt, joint_checkpoint, match_targets,
+    save_loss_curve, training_tracker,
 )
 
 log = logging.getLogger(__name__)
@@ -80,7 +81,7 @@ def _frame_truth(labels, scale_xy: tuple[float, float]) -> FrameTruth:
 
 def build_cache(model: JointModel, box_cfg, input_wh, dataset, chunk: int, loss_cfg: JointLossConfig,
                 seed: int = 0, threads: int = 2, max_frames: int | None = None, progress: bool = True,
-                tracker: TrackerConfig = TrackerConfig(min_hits=1)) -> ActivityCache:
+                tracker: TrackerConfig = SEQUENCE_TRACKER) -> ActivityCache:
     """Run the frozen detector over every frame of ``dataset`` (in order, per video) and keep the
     encoder inputs of the joint stage's box sequences (chunks of ``chunk`` frames; the detector's
     boxes tracked by ``tracker``)."""

@@ -26,7 +26,7 @@ import logging
 import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -89,11 +89,14 @@ def _jitter(xyxy: np.ndarray, track_noise: np.ndarray, frame_noise: np.ndarray) 
     return np.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], 1)
 
 
+SEQUENCE_TRACKER = TrackerConfig(min_hits=1)  # the detector's box sequences: a track from its first box on
+
+
 class ClipSequences:
     """The box sequences of one batch of clips, frame by frame (see the module docstring)."""
 
     def __init__(self, truth: list[tuple[FrameTruth, ...]], window_wh: tuple[int, int], cfg: JointLossConfig, rng: np.random.Generator,
-                 tracker: TrackerConfig = TrackerConfig(min_hits=1)):
+                 tracker: TrackerConfig = SEQUENCE_TRACKER):
         self.truth, self.cfg, self.rng = truth, cfg, rng
         self.window_wh = window_wh
         self.trackers = [Tracker(tracker) for _ in truth]
@@ -161,7 +164,7 @@ class ClipSequences:
 def training_tracker(runtime: RuntimeConfig) -> TrackerConfig:
     """The tracker of the detector's box sequences in training: a track from its first box on, with the
     runtime's rules for which boxes start or carry none (``birth_score``, ``duplicate_ios``)."""
-    return TrackerConfig(min_hits=1, duplicate_ios=runtime.tracker.duplicate_ios, birth_score=runtime.tracker.birth_score)
+    return replace(SEQUENCE_TRACKER, duplicate_ios=runtime.tracker.duplicate_ios, birth_score=runtime.tracker.birth_score)
 
 
 def match_targets(xyxy: np.ndarray, bidx: np.ndarray, truth_t: list[FrameTruth], match_iou: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -185,7 +188,7 @@ def match_targets(xyxy: np.ndarray, bidx: np.ndarray, truth_t: list[FrameTruth],
 def joint_loss(
     model: JointModel, images: Tensor, truth: list[tuple[FrameTruth, ...]], cfg: JointLossConfig,
     det_loss_fn: DetLossFn, box_fn: BoxFn, rng: np.random.Generator, freeze_detector: bool = False,
-    tracker: TrackerConfig = TrackerConfig(min_hits=1),
+    tracker: TrackerConfig = SEQUENCE_TRACKER,
 ) -> tuple[Tensor, dict[str, float]]:
     """The joint loss of a batch: images (B, T, 3, H, W), truth per clip and frame.
 
