@@ -4,7 +4,8 @@
 
 Reports the network alone and the full Perception call (network + box generator + mapping):
 mean, 2 sigma and median over --runs timed runs after --warmup runs; eager unfused vs BN-fused
-channels-last. Frames: a real data set frame if --frame is given, else uniform noise. With
+channels-last; for a checkpoint written by ``drone-agent quantize``, also its int8 network and the
+Perception call with the float network. Frames: a real data set frame if --frame is given, else uniform noise. With
 ``--onnx``, also the network exported by ``drone-agent export`` (at the same input size) under
 onnxruntime's CPU provider with --threads intra-op threads.
 """
@@ -77,7 +78,8 @@ def main() -> int:
     eager = build_detector(ckpt["model"], ckpt["config"])
     load_state(eager, ckpt["state_dict"], str(path))
     eager.eval()
-    perception = Perception.load(args.weights, threads=args.threads)
+    perception = Perception.load(args.weights, threads=args.threads)  # int8 where the file has it: as shipped
+    float_perception = Perception.load(args.weights, threads=args.threads, int8=False)
     x, _ = perception.prepare(frame)
     x_nchw = x.contiguous()
 
@@ -87,19 +89,19 @@ def main() -> int:
 
     def net_fused():
         with torch.inference_mode():
-            perception.model(x)
-
-    def net_traced():
-        perception.network(x)
+            float_perception.model(x)
 
     res = {
         "model": perception.model_id, "threads": args.threads, "input": list(x.shape),
         "machine": f"{platform.machine()} {platform.processor() or ''} {torch.get_num_threads()} torch threads, torch {torch.__version__}".strip(),
         "network_eager_inference_mode": stats(timed(net_eager, args.runs, args.warmup)),
         "network_fused_channels_last": stats(timed(net_fused, args.runs, args.warmup)),
-        "network_traced": stats(timed(net_traced, args.runs, args.warmup)),
-        "perception_call": stats(timed(lambda: perception(frame), args.runs, args.warmup)),
+        "network_traced": stats(timed(lambda: float_perception.network(x), args.runs, args.warmup)),
     }
+    if perception.int8 is not None:
+        res["network_int8_traced"] = stats(timed(lambda: perception.network(x), args.runs, args.warmup))
+        res["perception_call_float"] = stats(timed(lambda: float_perception(frame), args.runs, args.warmup))
+    res["perception_call"] = stats(timed(lambda: perception(frame), args.runs, args.warmup))
     if args.onnx:
         res["network_onnxruntime"] = time_onnx(args.weights, x_nchw, args.threads, args.runs, args.warmup)
     print(json.dumps(res, indent=1))

@@ -1,7 +1,7 @@
 """Time the perception pipeline per frame: median, mean and 2 sigma over N runs.
 
     .venv/bin/python scripts/bench_pipeline.py [--weights W.pt] [--threads 2] [--runs 30]
-        [--seed 4] [--min-people 8] [--gt-boxes] [--eager] [--json OUT.json]
+        [--seed 4] [--min-people 8] [--gt-boxes] [--eager] [--float] [--json OUT.json]
 
 Frames: consecutive 960x544 frames of a synthetic SceneStream starting where at least
 ``--min-people`` people are visible (so tracks live across the timed runs). Times three things
@@ -57,9 +57,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--gt-boxes", action="store_true", help="feed the ground-truth boxes instead of the detector's")
     p.add_argument("--json", default=None, help="write the figures here too")
     p.add_argument("--eager", action="store_true", help="run the detector network eagerly, not traced (for comparison)")
+    p.add_argument("--float", action="store_true", help="run the float network of an int8 checkpoint (for comparison)")
     args = p.parse_args(argv)
 
-    perception = Perception.load(args.weights, threads=args.threads)
+    perception = Perception.load(args.weights, threads=args.threads, int8=not args.float)
     perception.trace = not args.eager
     frames = frames_with_people(args.seed, WARMUP + args.runs, args.min_people)
     real_detect = perception.detect_raw
@@ -94,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
             out_boxes.append(len(dets))
     rest = [a - b for a, b in zip(full, det)]
     res = {
-        "model": perception.model_id, "threads": args.threads, "traced": perception.trace, "frame_wh": list(frames[0].image.shape[1::-1]),
+        "model": perception.model_id, "threads": args.threads, "traced": perception.trace, "int8": perception.int8 is not None, "frame_wh": list(frames[0].image.shape[1::-1]),
         "gt_boxes": args.gt_boxes, "people_mean": float(np.mean(people)), "detections_mean": float(np.mean(out_boxes)),
         "full": stats(full), "detector": stats(det), "after_detector": stats(rest),
     }

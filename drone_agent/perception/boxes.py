@@ -239,12 +239,20 @@ def moment_boxes(seg: np.ndarray, cfg: BoxConfig) -> tuple[np.ndarray, np.ndarra
     sx = np.sqrt(np.clip(np.bincount(lab, wgt * xs * xs, n) / sw - mx * mx, 0, None))
     sy = np.sqrt(np.clip(np.bincount(lab, wgt * ys * ys, n) / sw - my * my, 0, None))
     peak = np.zeros(n)
-    np.maximum.at(peak, lab, seg.ravel())
+    fg = lab > 0  # a few per cent of the cells: ufunc.at over all of them took 5 ms a frame
+    np.maximum.at(peak, lab[fg], seg.ravel()[fg])
     # n filled cells have variance (n^2 - 1) / 12: side = sqrt(k^2 var + 1) is exact for k = sqrt(12)
     half_w = 0.5 * np.sqrt((cfg.moment_k * sx) ** 2 + 1.0)[keep]
     half_h = 0.5 * np.sqrt((cfg.moment_k * sy) ** 2 + 1.0)[keep]
     mx, my = mx[keep], my[keep]
     return np.stack([mx - half_w, my - half_h, mx + half_w, my + half_h], axis=1), peak[keep]
+
+
+def _line(a: int, b: int, steps: int) -> np.ndarray:
+    """np.rint(np.linspace(a, b, steps + 1)) as ints, the same values without linspace's overhead."""
+    y = np.arange(steps + 1) * ((b - a) / steps) + a
+    y[-1] = b
+    return np.rint(y).astype(int)
 
 
 def _split_at_peaks(seg: np.ndarray, labels: np.ndarray, n: int, cfg: BoxConfig) -> tuple[np.ndarray, int]:
@@ -268,8 +276,7 @@ def _split_at_peaks(seg: np.ndarray, labels: np.ndarray, n: int, cfg: BoxConfig)
             separated = True
             for j in kept:
                 steps = int(max(abs(py[i] - py[j]), abs(px[i] - px[j]))) + 1
-                ly = np.rint(np.linspace(py[i], py[j], steps + 1)).astype(int)
-                lx = np.rint(np.linspace(px[i], px[j], steps + 1)).astype(int)
+                ly, lx = _line(py[i], py[j], steps), _line(px[i], px[j], steps)
                 if seg[ly, lx].min() > cfg.moment_split_dip * min(seg[py[i], px[i]], seg[py[j], px[j]]):
                     separated = False
                     break

@@ -23,7 +23,8 @@ from torch import nn
 from common.errors import WeightsError
 from drone_agent.perception.activity import ActivityConfig, ActivityNet, ActivityRuntime, GlobalShift, RuntimeConfig
 from drone_agent.perception.boxes import BoxConfig, map_boxes_to_frame
-from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, Perception, build_detector, file_sha256, fuse_conv_bn, load_state
+from drone_agent.perception.pipeline import (DEFAULT_INPUT_WH, Perception, build_detector, file_sha256, fuse_conv_bn,
+                                            int8_network, load_state)
 from drone_agent.perception.poinet import POINet
 from drone_agent.perception.tracking import TrackerConfig
 from drone_agent.perception.types import Detections
@@ -67,8 +68,8 @@ def detector_part(ckpt: dict, where: str) -> tuple[str, dict]:
 class JointPerception(Perception):
     def __init__(self, model: nn.Module, activity: ActivityNet, model_id: str, box_cfg: BoxConfig = BoxConfig(),
                  input_wh: tuple[int, int] = DEFAULT_INPUT_WH, threads: int = 2, runtime: RuntimeConfig = RuntimeConfig(),
-                 optimise: bool = True):
-        super().__init__(model, "joint", model_id, box_cfg, input_wh, threads, optimise)
+                 optimise: bool = True, int8: nn.Module | None = None):
+        super().__init__(model, "joint", model_id, box_cfg, input_wh, threads, optimise, int8)
         activity.eval()
         if optimise:
             fuse_conv_bn(activity)
@@ -77,7 +78,7 @@ class JointPerception(Perception):
         self.shift = GlobalShift()
 
     @classmethod
-    def from_checkpoint(cls, ckpt: dict, path: Path, threads: int = 2) -> "JointPerception":
+    def from_checkpoint(cls, ckpt: dict, path: Path, threads: int = 2, int8: bool = True) -> "JointPerception":
         cfg = ckpt["config"]
         if not isinstance(cfg.get("activity"), dict):
             raise WeightsError(f"expected config['activity'] (ActivityConfig) in the joint checkpoint {path}, got none")
@@ -89,7 +90,7 @@ class JointPerception(Perception):
         load_state(activity, parts["activity"], f"{path} (activity)")
         model_id = f"joint-w{cfg.get('width', '?')}-{file_sha256(path)[:8]}"
         return cls(detector, activity, model_id, BoxConfig.from_dict(cfg.get("box")), tuple(cfg.get("input_wh", DEFAULT_INPUT_WH)),
-                   threads, runtime_config_from_dict(cfg.get("runtime")))
+                   threads, runtime_config_from_dict(cfg.get("runtime")), int8=int8_network(ckpt, detector, path, int8))
 
     def reset(self) -> None:
         """New video: drop the tracks and their recurrent state."""

@@ -9,7 +9,8 @@ For inference the network's conv + BN pairs are fused and it runs channels-last 
 ``network`` traces it once per input shape with TorchScript, freezes it and runs
 ``torch.jit.optimize_for_inference`` on it, which lets oneDNN fuse each convolution with its
 ReLU6 (about a tenth less time for the network at 2 threads on this project's CPU, a sixth at 1). Where tracing fails the
-eager network runs, with a logged warning.
+eager network runs, with a logged warning. A checkpoint written by ``drone-agent quantize`` carries an
+int8 network (quantize.py), which then runs in place of the float one, traced and frozen the same way.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from common.errors import WeightsError
 from drone_agent.perception.boxes import BoxConfig, generate_boxes, map_boxes_to_frame
 from drone_agent.perception.dense import DenseBaseline, DenseBaselineConfig, decode_dense
 from drone_agent.perception.poinet import POINet, POINetConfig
+from drone_agent.perception.quantize import TupleOutputs, load_int8
 from drone_agent.perception.refine import second_look
 from drone_agent.perception.types import Detections
 
@@ -94,6 +96,14 @@ def decode_detector(model: nn.Module, out: dict[str, Tensor], box_cfg: BoxConfig
     return boxes_map, scores, person
 
 
+def int8_network(ckpt: dict, model: nn.Module, path: Path, wanted: bool = True) -> nn.Module | None:
+    """The checkpoint's int8 network for its (unfused, float) detector ``model``, if it has one and
+    ``wanted``; None otherwise, or where it cannot run here (quantize.load_int8 logs why)."""
+    if not wanted or "int8" not in ckpt:
+        return None
+    return load_int8(model, ckpt["int8"], str(path))
+
+
 def load_state(model: nn.Module, state_dict: dict, where: str) -> None:
     try:
         model.load_state_dict(state_dict, strict=True)
@@ -129,18 +139,6 @@ def _pad_to(n: int) -> int:
     return -(-n // NET_MULTIPLE) * NET_MULTIPLE
 
 
-class _TupleOutputs(nn.Module):
-    """A detector whose forward returns its outputs as a tuple in ``OUTPUTS`` order (TorchScript traces tuples)."""
-
-    def __init__(self, model: nn.Module):
-        super().__init__()
-        self.model = model
-
-    def forward(self, x: Tensor) -> tuple[Tensor, ...]:
-        out = self.model(x)
-        return tuple(out[k] for k in self.model.OUTPUTS)
-
-
 @dataclass(frozen=True)
 class RawDetections:
     """Output of the detector stage, before mapping to frame pixels."""
@@ -158,7 +156,8 @@ class RawDetections:
 
 class Perception:
     def __init__(self, model: nn.Module, kind: str, model_id: str, box_cfg: BoxConfig = BoxConfig(),
-                 input_wh: tuple[int, int] = DEFAULT_INPUT_WH, threads: int = 2, optimise: bool = True):
+                 input_wh: tuple[int, int] = DEFAULT_INPUT_WH, threads: int = 2, optimise: bool = True,
+                 int8: nn.Module | None = None):
         self.kind = kind
         self.model_id = model_id
         self.box_cfg = box_cfg
@@ -172,25 +171,27 @@ class Perception:
         self.channels_last = optimise
         self.model = model
         self.stride = int(model.config.stride)
+        self.int8 = int8  # quantize.load_int8's network, run in place of the float one; None: float
         self.trace = optimise  # False: ``network`` runs the eager network (for comparisons)
         self._traced: dict[tuple[int, ...], torch.jit.ScriptModule | None] = {}
 
     @classmethod
-    def load(cls, weights: str | Path | None = None, threads: int = 2) -> "Perception":
+    def load(cls, weights: str | Path | None = None, threads: int = 2, int8: bool = True) -> "Perception":
+        """The pipeline of a checkpoint; ``int8=False`` runs the float network of a quantised one."""
         ckpt, path = read_checkpoint(weights)
         kind = ckpt["model"]
         if kind == "joint":
             # the joint (tracks + actions) pipeline extends this class in its own module
             from drone_agent.perception.joint_pipeline import JointPerception  # noqa: PLC0415
 
-            return JointPerception.from_checkpoint(ckpt, path, threads)
+            return JointPerception.from_checkpoint(ckpt, path, threads, int8)
         model = build_detector(kind, ckpt["config"])
         load_state(model, ckpt["state_dict"], str(path))
         width = ckpt["config"].get("width", "?")
         model_id = f"{kind}-w{width}-{file_sha256(path)[:8]}"
         box_cfg = BoxConfig.from_dict(ckpt["config"].get("box"))
         input_wh = tuple(ckpt["config"].get("input_wh", DEFAULT_INPUT_WH))
-        return cls(model, kind, model_id, box_cfg, input_wh, threads)
+        return cls(model, kind, model_id, box_cfg, input_wh, threads, int8=int8_network(ckpt, model, path, int8))
 
     def reset(self) -> None:
         """New video: the detector keeps no state between frames (joint pipelines do)."""
@@ -200,13 +201,16 @@ class Perception:
         if not isinstance(frame_bgr, np.ndarray) or frame_bgr.ndim != 3 or frame_bgr.shape[2] != 3:
             got = getattr(frame_bgr, "shape", type(frame_bgr).__name__)
             raise ValueError(f"expected a BGR frame (H, W, 3), got {got}")
+        if frame_bgr.dtype != np.uint8:
+            raise ValueError(f"expected a uint8 BGR frame, got {frame_bgr.dtype}")
         h, w = frame_bgr.shape[:2]
         (rw, rh), scale = network_size((w, h), self.input_wh)
         img = frame_bgr if (rw, rh) == (w, h) else cv2.resize(
             frame_bgr, (rw, rh), interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
-        canvas = np.zeros((_pad_to(rh), _pad_to(rw), 3), np.uint8)
-        canvas[:rh, :rw] = img[:, :, ::-1]
-        x = torch.from_numpy(canvas).permute(2, 0, 1).unsqueeze(0).float().div_(255.0)
+        rgb = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        if (_pad_to(rh), _pad_to(rw)) != (rh, rw):  # zeros below and right
+            rgb = cv2.copyMakeBorder(rgb, 0, _pad_to(rh) - rh, 0, _pad_to(rw) - rw, cv2.BORDER_CONSTANT, value=0)
+        x = torch.from_numpy(rgb).permute(2, 0, 1).unsqueeze(0).float().div_(255.0)  # NHWC in memory
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
         return x, (rw / w, rh / h)
@@ -216,7 +220,7 @@ class Perception:
         optimised network of x's shape when ``trace`` is on (traced at its first use), else eager."""
         if not self.trace:
             with torch.inference_mode():
-                return self.model(x)
+                return self._eager(x)
         key = tuple(x.shape)
         if key not in self._traced:
             if len(self._traced) >= MAX_TRACED_SHAPES:  # a source whose frame size keeps changing: bound the memory
@@ -224,15 +228,20 @@ class Perception:
             self._traced[key] = self._trace(x)
         fn = self._traced[key]
         with torch.inference_mode():
-            return self.model(x) if fn is None else dict(zip(self.model.OUTPUTS, fn(x)))
+            return self._eager(x) if fn is None else dict(zip(self.model.OUTPUTS, fn(x)))
+
+    def _eager(self, x: Tensor) -> dict[str, Tensor]:
+        return self.model(x) if self.int8 is None else dict(zip(self.model.OUTPUTS, self.int8(x)))
 
     def _trace(self, x: Tensor) -> torch.jit.ScriptModule | None:
         try:
             with torch.no_grad(), warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # TracerWarnings about the input checks, constant here
-                traced = torch.jit.trace(_TupleOutputs(self.model).eval(), x, check_trace=False)  # checked below, once
-                fn = torch.jit.optimize_for_inference(torch.jit.freeze(traced))
-                got, want = fn(x), self.model(x)
+                net = TupleOutputs(self.model).eval() if self.int8 is None else self.int8
+                fn = torch.jit.freeze(torch.jit.trace(net, x, check_trace=False))  # checked below, once
+                if self.int8 is None:  # oneDNN's conv + ReLU6 fusion (the int8 graph has its own fused ops)
+                    fn = torch.jit.optimize_for_inference(fn)
+                got, want = fn(x), self._eager(x)
             for name, a in zip(self.model.OUTPUTS, got):
                 if not torch.allclose(a, want[name], atol=1e-3, rtol=1e-3):
                     raise RuntimeError(f"its {name} differ from the eager network's by up to {float((a - want[name]).abs().max()):.3g}")

@@ -21,6 +21,7 @@ import math
 from dataclasses import asdict, dataclass, fields
 
 import torch
+import torch.fx
 import torch.nn.functional as F
 from torch import Tensor, nn
 
@@ -32,6 +33,17 @@ SEG_PRIOR = 0.01  # initial foreground probability of the S head (focal-loss sty
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 NECKS = ("concat", "fpn")
+
+
+def checked_input(x: Tensor) -> Tensor:
+    """x, after checking it is (B, 3, H, W) with H, W multiples of 32. A leaf for FX tracing
+    (``torch.fx.wrap``): the int8 network (quantize.py) keeps the check."""
+    if x.dim() != 4 or x.shape[1] != 3 or x.shape[2] % 32 or x.shape[3] % 32:
+        raise ValueError(f"expected input (B, 3, H, W) with H, W multiples of 32, got {tuple(x.shape)}")
+    return x
+
+
+torch.fx.wrap("checked_input")
 
 
 @dataclass(frozen=True, slots=True)
@@ -141,8 +153,7 @@ class Trunk(nn.Module):
 
     def features(self, x: Tensor) -> Tensor:
         """F_t of x (B, 3, H, W) RGB in [0, 1], H and W multiples of 32."""
-        if x.dim() != 4 or x.shape[1] != 3 or x.shape[2] % 32 or x.shape[3] % 32:
-            raise ValueError(f"expected input (B, 3, H, W) with H, W multiples of 32, got {tuple(x.shape)}")
+        x = checked_input(x)
         return self.neck(self.backbone((x - self.mean) / self.std))
 
 

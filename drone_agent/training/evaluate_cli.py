@@ -1,7 +1,7 @@
 """`drone-agent evaluate`: the paper's tables for a model on a data set split.
 
     drone-agent evaluate --data DIR [--weights W] [--split test] --json OUT
-                         [--predictions-out P.json] [--max-frames N] [--plots DIR]
+                         [--predictions-out P.json] [--max-frames N] [--plots DIR] [--float]
 
 Prints the detection row and the action table, writes the results JSON, the PR curves (PNG,
 next to the JSON unless --plots says where) and, with --predictions-out, COCO results whose
@@ -38,13 +38,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plots", type=Path, default=None, help="folder for the PR-curve PNGs (default: next to --json)")
     parser.add_argument("--label-set", default=LABEL_SETS[0], choices=LABEL_SETS, help="ground-truth label set")
     parser.add_argument("--threads", type=int, default=2, help="inference threads")
+    parser.add_argument("--float", action="store_true",
+                        help="run the float network of a checkpoint that has an int8 one (`drone-agent quantize`)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--bootstrap", type=int, default=0, metavar="N",
                         help="also give 95 %% intervals of det_ap50 / primary_map / secondary_map over N resamples "
                              "of the videos (key \"bootstrap\"; e.g. 200)")
 
 
-def load_perception(weights: Path | None, threads: int):
+def load_perception(weights: Path | None, threads: int, int8: bool = True):
     """Perception.load(weights); _CannotLoad with a one-line reason when it cannot."""
     try:
         from drone_agent.perception.pipeline import Perception
@@ -53,7 +55,7 @@ def load_perception(weights: Path | None, threads: int):
             raise _CannotLoad(f"{NO_WEIGHTS_MESSAGE} (perception pipeline not importable: {exc})") from None
         raise _CannotLoad(f"perception pipeline not importable: {exc}") from None
     try:
-        return Perception.load(weights, threads=threads)
+        return Perception.load(weights, threads=threads, int8=int8)
     except WeightsError as exc:
         if weights is None:
             raise _CannotLoad(f"{NO_WEIGHTS_MESSAGE} ({exc})") from None
@@ -114,7 +116,7 @@ def _write_json(path: Path, obj) -> None:
 
 def main(args: argparse.Namespace) -> int:
     try:
-        perception = load_perception(args.weights, args.threads)
+        perception = load_perception(args.weights, args.threads, int8=not args.float)
     except _CannotLoad as exc:
         print(f"drone-agent evaluate: {exc}", file=sys.stderr)
         return 2
@@ -123,6 +125,7 @@ def main(args: argparse.Namespace) -> int:
         collected = collect(dataset, perception, max_frames=args.max_frames, progress=not args.no_progress)
         results = results_of(collected, str(perception.model_id), args.data, args.split, args.label_set)
         results["weights"] = None if args.weights is None else str(args.weights)
+        results["network"] = "float" if getattr(perception, "int8", None) is None else "int8"
         if args.bootstrap:
             results["bootstrap"] = bootstrap_intervals(collected.gt, collected.pred, args.bootstrap)
         image_ids = _image_ids(collected, args.data, args.split, args.label_set, dataset) if args.predictions_out else None

@@ -151,7 +151,7 @@ def test_cli_writes_json_plots_and_coco(data_root, tmp_path, monkeypatch, capsys
     ds = DataSet.open(data_root, split="test")
     oracle = OraclePerception.from_dataset(ds, OracleConfig(miss_rate=0.1, seed=5), model_id="oracle-v1")
     loaded = []
-    fake_pipeline(monkeypatch, lambda weights=None, threads=2: loaded.append(weights) or oracle)
+    fake_pipeline(monkeypatch, lambda weights=None, threads=2, int8=True: loaded.append(weights) or oracle)
     out = tmp_path / "res" / "eval.json"
     preds = tmp_path / "preds.json"
     rc = cli.main(["evaluate", "--data", str(data_root), "--weights", "w.pt", "--json", str(out),
@@ -214,7 +214,7 @@ NO_WEIGHTS_CASES = [
 @pytest.mark.parametrize("name,how", NO_WEIGHTS_CASES, ids=[c[0] for c in NO_WEIGHTS_CASES])
 def test_cli_without_weights_exits_2(data_root, tmp_path, monkeypatch, capsys, name, how):
     if how == "weights-error":
-        def load(weights=None, threads=2):
+        def load(weights=None, threads=2, int8=True):
             raise WeightsError(f"expected weights at drone_agent/weights/default.pt, got none (asked {weights})")
         fake_pipeline(monkeypatch, load)
     else:
@@ -227,6 +227,6 @@ def test_cli_without_weights_exits_2(data_root, tmp_path, monkeypatch, capsys, n
 
 
 def test_cli_bad_data_exits_2(tmp_path, monkeypatch, capsys):
-    fake_pipeline(monkeypatch, lambda weights=None, threads=2: OraclePerception({}))
+    fake_pipeline(monkeypatch, lambda weights=None, threads=2, int8=True: OraclePerception({}))
     rc = cli.main(["evaluate", "--data", str(tmp_path / "nowhere"), "--weights", "w.pt", "--json", str(tmp_path / "o.json")])
     assert rc == 2 and "expected a data set directory" in capsys.readouterr().err

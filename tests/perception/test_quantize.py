@@ -1,0 +1,104 @@
+"""The int8 detector network: `drone-agent quantize`, loading, and the fallbacks to the float network."""
+
+import logging
+
+import numpy as np
+import pytest
+import torch
+
+from common.errors import WeightsError
+from drone_agent.cli import main as cli_main
+from drone_agent.perception.pipeline import Perception, read_checkpoint
+from tests.perception.test_activity import _joint_checkpoint
+from tests.perception.test_pipeline import write_ckpt
+from tests.training.test_joint import _tiny_dataset
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def quantised(tmp_path_factory):
+    """(float checkpoint, its int8 copy, a 4-frame data set) of a small POINet."""
+    root = tmp_path_factory.mktemp("q")
+    data = _tiny_dataset(root / "d", n_frames=4, wh=(128, 96))
+    src = write_ckpt(root / "w.pt", seg_bias=1.0)
+    assert cli_main(["quantize", "--weights", str(src), "--data", str(data), "--out", str(root / "w8.pt"),
+                     "--frames", "4", "--threads", "1"]) == 0
+    return src, root / "w8.pt", data
+
+
+def _frame(seed=0):
+    return np.random.default_rng(seed).integers(0, 255, (96, 128, 3), dtype=np.uint8)
+
+
+def test_quantize_writes_an_int8_copy_that_runs_near_the_float_network(quantised):
+    src, out, _ = quantised
+    ckpt = read_checkpoint(out)[0]
+    entry = ckpt["int8"]
+    assert entry["backend"] == "x86" and entry["calibration"]["frames"] == 4
+    assert ckpt["state_dict"].keys() == read_checkpoint(src)[0]["state_dict"].keys()  # float weights kept
+    p8, p32 = Perception.load(out, threads=1), Perception.load(out, threads=1, int8=False)
+    assert p8.int8 is not None and p32.int8 is None
+    x, _ = p8.prepare(_frame())
+    a, b = p8.network(x), p32.network(x)
+    assert p8._traced[tuple(x.shape)] is not None  # the int8 graph traced, and the trace matched it
+    assert any(t.dtype == torch.qint8 for t in entry["state_dict"].values() if isinstance(t, torch.Tensor))
+    for k in ("features", "seg_logits", "reg"):
+        assert a[k].dtype == torch.float32 and a[k].shape == b[k].shape
+        err = float((a[k] - b[k]).abs().mean())
+        assert 0 < err < 0.1 * float(b[k].abs().mean()) + 1e-3, k  # quantised, and close
+    assert len(p8(_frame(1))) > 0  # S is near 1 everywhere (seg_bias): the int8 network finds boxes too
+
+
+def test_int8_network_falls_back_to_float_when_it_cannot_run(quantised, tmp_path, caplog):
+    _, out, _ = quantised
+    ckpt = read_checkpoint(out)[0]
+    ckpt["state_dict"]["backbone.features.0.0.weight"] += 0.01  # float weights edited after quantising
+    torch.save(ckpt, tmp_path / "edited.pt")
+    with caplog.at_level(logging.WARNING):
+        assert Perception.load(tmp_path / "edited.pt", threads=1).int8 is None
+    assert "other float weights" in caplog.text
+    ckpt = read_checkpoint(out)[0]
+    ckpt["int8"]["backend"] = "no-such-engine"
+    torch.save(ckpt, tmp_path / "engine.pt")
+    with caplog.at_level(logging.WARNING):
+        p = Perception.load(tmp_path / "engine.pt", threads=1)
+    assert p.int8 is None and "quantised engine" in caplog.text
+    x, _ = p.prepare(_frame())
+    assert p.network(x)["features"].shape[1] == p.model.config.feat_channels  # the float network runs
+
+
+def test_malformed_int8_entries_are_clear_errors(quantised, tmp_path):
+    _, out, _ = quantised
+    ckpt = read_checkpoint(out)[0]
+    ckpt["int8"] = {"backend": "x86"}
+    torch.save(ckpt, tmp_path / "no_state.pt")
+    with pytest.raises(WeightsError, match="int8 entry"):
+        Perception.load(tmp_path / "no_state.pt")
+    ckpt = read_checkpoint(out)[0]
+    ckpt["int8"]["state_dict"].pop(next(iter(ckpt["int8"]["state_dict"])))
+    torch.save(ckpt, tmp_path / "short.pt")
+    with pytest.raises(WeightsError, match="int8 state"):
+        Perception.load(tmp_path / "short.pt")
+
+
+def test_quantize_refuses_to_overwrite_its_input(quantised):
+    src, _, data = quantised
+    from common.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="differ"):
+        cli_main(["quantize", "--weights", str(src), "--data", str(data), "--out", str(src), "--threads", "1"])
+
+
+def test_joint_checkpoint_quantises_its_detector(quantised, tmp_path):
+    from drone_agent.perception.joint_pipeline import JointPerception
+
+    _, _, data = quantised
+    _joint_checkpoint(tmp_path / "joint.pt")
+    assert cli_main(["quantize", "--weights", str(tmp_path / "joint.pt"), "--data", str(data),
+                     "--out", str(tmp_path / "joint8.pt"), "--frames", "2", "--threads", "1"]) == 0
+    p = Perception.load(tmp_path / "joint8.pt", threads=1)
+    assert isinstance(p, JointPerception) and p.int8 is not None
+    for seed in range(3):
+        det = p(_frame(seed))
+        assert det.xyxy.shape[1] == 4 and np.isfinite(det.xyxy).all()
