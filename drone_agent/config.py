@@ -21,6 +21,7 @@ class AgentConfig:
     zenoh: ZenohSettings  # the session: mode, connect endpoints of the router, TLS, lease
     weights: str | None = None  # None: the shipped default weights
     threads: int = 2  # perception threads
+    float_network: bool = False  # run the float network of weights that also hold an int8 one
     max_rate_hz: float = 10.0  # reports per second at most (the bandwidth budget)
     min_conf: float = 0.3  # people below this confidence stay off the report (same default as detect)
     # Fallback pose (and camera mount): used when no MAVLink pose with a GPS fix exists and the

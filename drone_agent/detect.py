@@ -38,6 +38,7 @@ def add_arguments(p) -> None:
     p.add_argument("--min-conf", type=float, default=0.3, help="people below this confidence are left out")
     p.add_argument("--no-images", action="store_true", help="write detections.jsonl only")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--float", action="store_true", help="run the float network of weights that also hold an int8 one")
 
 
 def iter_frames(source: str) -> Iterator[tuple[np.ndarray, str | None]]:
@@ -116,7 +117,7 @@ def main(args) -> int:
         return 2
     out = Path(args.out)
     try:
-        perception = Perception.load(args.weights, threads=args.threads)
+        perception = Perception.load(args.weights, threads=args.threads, int8=not args.float)
         frames = iter_frames(args.source)
         first = next(frames, None)  # fail on an unreadable source before writing anything
         if first is None:

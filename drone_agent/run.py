@@ -188,7 +188,7 @@ def run_agent(config: AgentConfig, stop: threading.Event, *, node=None, clock: C
     counters / close; by default an AgentNode opened here. Returns the exit code.
     """
     factory = load_perception_factory(config.perception_factory)
-    perception = factory(config.weights, threads=config.threads)
+    perception = factory(config.weights, threads=config.threads, **({"int8": False} if config.float_network else {}))
     model_id = str(getattr(perception, "model_id", "unknown"))[:64]
     mount = config.camera_mount()
     source = FrameSource(make_reader(config.source, fps=config.source_fps, epoch_s=config.scene_epoch_s, clock=clock),
@@ -291,6 +291,8 @@ def add_arguments(parser) -> None:
     add_zenoh_arguments(parser)
     parser.add_argument("--weights", help="model weights (default: the shipped drone_agent/weights/default.pt)")
     parser.add_argument("--threads", type=int, default=2, help="perception threads (default 2)")
+    parser.add_argument("--float", action="store_true",
+                        help="run the float detector network of weights that also hold an int8 one (the shipped ones do)")
     parser.add_argument("--max-rate", type=float, default=10.0, metavar="HZ", help="reports per second at most (default 10)")
     parser.add_argument("--min-conf", type=float, default=0.3, help="people below this confidence are left out (default 0.3)")
     pose = parser.add_argument_group("fallback pose and camera mount",
@@ -319,7 +321,7 @@ def add_arguments(parser) -> None:
 def config_from_args(args) -> AgentConfig:
     return AgentConfig(
         uav_id=args.uav_id, source=args.source, zenoh=settings_from_args(args), weights=args.weights,
-        threads=args.threads, max_rate_hz=args.max_rate, min_conf=args.min_conf, lat_deg=args.lat, lon_deg=args.lon,
+        threads=args.threads, float_network=args.float, max_rate_hz=args.max_rate, min_conf=args.min_conf, lat_deg=args.lat, lon_deg=args.lon,
         alt_agl_m=args.alt_agl, heading_deg=args.heading, pitch_deg=args.pitch, hfov_deg=args.hfov,
         fixed_mount=args.fixed_mount,
         mavlink=args.mavlink, baud=args.baud, status_period_s=args.status_period, duration_s=args.duration,

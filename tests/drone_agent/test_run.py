@@ -234,6 +234,7 @@ def test_config_from_args():
     c = config_from_args(args)
     assert (c.uav_id, c.source, c.connect, c.max_rate_hz, c.pitch_deg, c.duration_s) == (
         "d7", "0", ("tcp/10.0.0.1:7447",), 4.0, 60.0, 5.0)
+    assert not c.float_network and config_from_args(parser.parse_args(["--uav-id", "d7", "--source", "0", "--connect", "tcp/10.0.0.1:7447", "--float"])).float_network
     assert c.zenoh.mode == "client" and not c.zenoh.multicast_scouting
     assert c.static_camera_pose((100, 50)) == CameraPose(0.0, 0.0, 30.0, 0.0, 60.0, 70.0, 100, 50)
 
@@ -274,6 +275,25 @@ def test_run_agent_on_a_folder_with_doubles(tmp_path, link_ok, min_conf, people)
     assert node.latest == node.reports[-1]
     statuses = [decode_status(p) for p in node.statuses]
     assert statuses and all(s.model_id == "fake-perception" and s.uav == "d1" for s in statuses)
+
+
+_FACTORY_CALLS: list[dict] = []
+
+
+def recording_factory(weights=None, **kw):
+    """Test double: records how run_agent calls the perception factory, then acts as FakePerception."""
+    _FACTORY_CALLS.append(kw)
+    return FakePerception(weights)
+
+
+@pytest.mark.parametrize("float_network, expect", [(False, {"threads": 2}), (True, {"threads": 2, "int8": False})])
+def test_run_agent_asks_for_the_float_network_only_when_told(float_network, expect):
+    stop = threading.Event()
+    stop.set()
+    _FACTORY_CALLS.clear()
+    config = cfg(source="synthetic:1", perception_factory=f"{__name__}:recording_factory", float_network=float_network)
+    assert run_agent(config, stop, node=FakeNode()) == 0
+    assert _FACTORY_CALLS == [expect]
 
 
 def test_run_agent_stops_on_event():

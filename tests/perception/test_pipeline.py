@@ -259,7 +259,7 @@ def test_shipped_poinet_detector_refines_with_two_hypotheses_and_finds_people():
     ckpt, _ = read_checkpoint(path)
     assert ckpt["model"] == "poinet" and ckpt["config"]["refiner_hypotheses"] == 2 and ckpt["config"]["refiner_set_nms"]
     per = Perception.load(path, threads=1)
-    assert per.model.box_refiner.hypotheses == 2
+    assert per.model.box_refiner.hypotheses == 2 and per.int8 is not None  # shipped with an int8 network (session 17)
     frame = cv2.imread(str(Path(__file__).resolve().parents[2] / "docs" / "synth_sample.jpg"), cv2.IMREAD_COLOR)
     det = per(frame)
     assert (det.conf > 0.5).sum() >= 10 and np.all((det.conf >= 0) & (det.conf <= 1))
@@ -283,10 +283,15 @@ def test_shipped_dense_detector_loads_refines_and_finds_a_person():
     assert (det.conf > 0.5).sum() >= 10 and np.all((det.conf >= 0) & (det.conf <= 1))  # 20 on this sample scene
     assert np.all(det.xyxy[:, 2] <= w + 1) and np.all(det.xyxy[:, 3] <= h + 1)
     x, _ = per.prepare(frame)
-    assert per._traced[tuple(x.shape)] is not None  # the dense network traces too
+    assert per.int8 is not None and per._traced[tuple(x.shape)] is not None  # its int8 network runs, traced
+    with torch.inference_mode():
+        eager = per._eager(x)
+    assert all(torch.allclose(v, eager[k], atol=1e-4, rtol=1e-4) for k, v in per.network(x).items())
+    per = Perception.load(path, threads=1, int8=False)  # the float dense network traces too
     with torch.inference_mode():
         eager = per.model(x)
     assert all(torch.allclose(v, eager[k], atol=1e-4, rtol=1e-4) for k, v in per.network(x).items())
+    assert (per(frame).conf > 0.5).sum() >= 10
 
 
 def test_shipped_dense_joint_model_tracks_and_labels_people():

@@ -6,6 +6,7 @@ import math
 import os
 import random
 import threading
+import time
 
 import pytest
 from pymavlink import mavutil
@@ -215,8 +216,12 @@ def test_stream_requests_link_loss_and_recovery(udp_telemetry):
     try:
         veh.heartbeat()
         wait_for(lambda: tel.status()["link_ok"], what="link up")
-        sent = veh.received(0.3)
-        intervals = {int(m.param1): int(m.param2) for m in sent if m.get_type() == "COMMAND_LONG" and m.command == 511}
+        sent, deadline = [], time.monotonic() + 5.0  # a loaded machine may take longer than one 0.3 s window
+        while time.monotonic() < deadline:
+            sent += veh.received(0.3)
+            intervals = {int(m.param1): int(m.param2) for m in sent if m.get_type() == "COMMAND_LONG" and m.command == 511}
+            if len(intervals) == 3 and len({m.req_stream_id for m in sent if m.get_type() == "REQUEST_DATA_STREAM"}) == 3:
+                break
         assert intervals == {33: 200000, 30: 200000, 24: 200000}
         assert {m.req_stream_id for m in sent if m.get_type() == "REQUEST_DATA_STREAM"} == {6, 10, 2}
         assert any(m.get_type() == "HEARTBEAT" and m.type == 18 for m in sent)  # we announce ourselves
