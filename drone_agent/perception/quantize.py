@@ -59,8 +59,8 @@ class TupleOutputs(nn.Module):
 
 def qconfig_mapping():
     """Per-channel symmetric int8 weights, per-tensor uint8 activations over the full range
-    (``reduce_range`` off: this project's CPU has VNNI, where the full range cannot overflow). The
-    sigmoid of R stays float."""
+    (``reduce_range`` off: on CPUs with VNNI, as this project's, the full range cannot saturate;
+    ``load_int8`` warns on one without). The sigmoid of R stays float."""
     from functools import partial  # noqa: PLC0415
 
     from torch.ao.quantization import QConfig, QConfigMapping  # noqa: PLC0415
@@ -114,6 +114,16 @@ def int8_entry(model: nn.Module, quantised: nn.Module, calibration: dict) -> dic
             "calibration": calibration}
 
 
+def cpu_has_vnni(cpuinfo: str = "/proc/cpuinfo") -> bool | None:
+    """Whether this x86 CPU has VNNI (AVX-512 or AVX), from Linux's cpuinfo flags; None where unknown."""
+    try:
+        with open(cpuinfo, encoding="utf-8", errors="replace") as f:
+            flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), None)
+    except OSError:
+        return None
+    return None if flags is None else bool({"avx512_vnni", "avx_vnni"} & set(flags))
+
+
 def load_int8(model: nn.Module, entry: dict, where: str) -> nn.Module | None:
     """The int8 network stored in a checkpoint's "int8" ``entry`` for the float ``model`` (unfused),
     or None (logged) where it cannot run here. WeightsError for an entry that is malformed."""
@@ -142,4 +152,7 @@ def load_int8(model: nn.Module, entry: dict, where: str) -> nn.Module | None:
     except RuntimeError as exc:
         raise WeightsError(f"expected an int8 state that fits the network of {where}, got: {str(exc)[:400]}") from exc
     log.info("%s: the detector network runs in int8 (%s backend)", where, backend)
+    if cpu_has_vnni() is False:  # the full 8-bit activation range can saturate int16 sums without VNNI
+        log.warning("%s: this CPU has no VNNI, so int8 results may differ from the measured ones; --float runs the "
+                    "float network", where)
     return quantised.eval()

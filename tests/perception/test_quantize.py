@@ -102,3 +102,13 @@ def test_joint_checkpoint_quantises_its_detector(quantised, tmp_path):
     for seed in range(3):
         det = p(_frame(seed))
         assert det.xyxy.shape[1] == 4 and np.isfinite(det.xyxy).all()
+
+
+def test_cpu_vnni_flag_is_read_from_cpuinfo(tmp_path):
+    from drone_agent.perception.quantize import cpu_has_vnni
+
+    (tmp_path / "vnni").write_text("processor : 0\nflags : fpu avx2 avx512f avx512_vnni\n")
+    (tmp_path / "avx2").write_text("processor : 0\nflags : fpu avx2\n")
+    (tmp_path / "arm").write_text("processor : 0\nFeatures : fp asimd\n")
+    assert cpu_has_vnni(str(tmp_path / "vnni")) is True and cpu_has_vnni(str(tmp_path / "avx2")) is False
+    assert cpu_has_vnni(str(tmp_path / "arm")) is None and cpu_has_vnni(str(tmp_path / "none")) is None
