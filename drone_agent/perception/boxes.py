@@ -229,18 +229,19 @@ def moment_boxes(seg: np.ndarray, cfg: BoxConfig) -> tuple[np.ndarray, np.ndarra
     if cfg.moment_split_dip > 0:  # only kept components are split; their parts are kept
         labels, n = _split_at_peaks(seg, np.where(keep[labels], labels, 0), n, cfg)
         keep = np.r_[keep, np.ones(n - len(keep), bool)]
-    h, w = seg.shape
-    lab = labels.ravel()
-    wgt = seg.ravel().astype(np.float64) * (lab > 0)
-    xs = np.tile(np.arange(w) + 0.5, h)
-    ys = np.repeat(np.arange(h) + 0.5, w)
+    # sums over the labelled cells only (a few per cent of the map; the background's label 0 is dropped)
+    cells = np.flatnonzero(labels)
+    lab = labels.ravel()[cells]
+    val = seg.ravel()[cells]
+    wgt = val.astype(np.float64)
+    ys, xs = np.divmod(cells, seg.shape[1])
+    xs, ys = xs + 0.5, ys + 0.5
     sw = np.maximum(np.bincount(lab, wgt, n), 1e-12)
     mx, my = np.bincount(lab, wgt * xs, n) / sw, np.bincount(lab, wgt * ys, n) / sw
     sx = np.sqrt(np.clip(np.bincount(lab, wgt * xs * xs, n) / sw - mx * mx, 0, None))
     sy = np.sqrt(np.clip(np.bincount(lab, wgt * ys * ys, n) / sw - my * my, 0, None))
     peak = np.zeros(n)
-    fg = lab > 0  # a few per cent of the cells: ufunc.at over all of them took 5 ms a frame
-    np.maximum.at(peak, lab[fg], seg.ravel()[fg])
+    np.maximum.at(peak, lab, val)
     # n filled cells have variance (n^2 - 1) / 12: side = sqrt(k^2 var + 1) is exact for k = sqrt(12)
     half_w = 0.5 * np.sqrt((cfg.moment_k * sx) ** 2 + 1.0)[keep]
     half_h = 0.5 * np.sqrt((cfg.moment_k * sy) ** 2 + 1.0)[keep]

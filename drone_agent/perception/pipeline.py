@@ -168,7 +168,9 @@ class Perception:
         if optimise:
             fuse_conv_bn(model)
             model.to(memory_format=torch.channels_last)
-        self.channels_last = optimise
+        # the float network runs channels-last; the int8 one takes NCHW input faster (its normalisation and
+        # quantisation of the input, before the first convolution, run on the plain layout)
+        self.channels_last = optimise and int8 is None
         self.model = model
         self.stride = int(model.config.stride)
         self.int8 = int8  # quantize.load_int8's network, run in place of the float one; None: float
@@ -211,8 +213,7 @@ class Perception:
         if (_pad_to(rh), _pad_to(rw)) != (rh, rw):  # zeros below and right
             rgb = cv2.copyMakeBorder(rgb, 0, _pad_to(rh) - rh, 0, _pad_to(rw) - rw, cv2.BORDER_CONSTANT, value=0)
         x = torch.from_numpy(rgb).permute(2, 0, 1).unsqueeze(0).float().div_(255.0)  # NHWC in memory
-        if self.channels_last:
-            x = x.contiguous(memory_format=torch.channels_last)
+        x = x.contiguous(memory_format=torch.channels_last if self.channels_last else torch.contiguous_format)
         return x, (rw / w, rh / h)
 
     def network(self, x: Tensor) -> dict[str, Tensor]:

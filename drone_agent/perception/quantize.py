@@ -4,10 +4,15 @@
 data set and writes a copy of the checkpoint with an ``"int8"`` entry::
 
     {"backend": "x86", "state_dict": the converted network's state, "float_sha256": fingerprint of
-     the float detector weights it was made from, "calibration": {...}}
+     the float detector weights it was made from, "relu6": "fused", "calibration": {...}}
 
 Only the network (backbone, neck, heads: what ``forward`` runs) is int8, with per-channel
-symmetric weights and per-tensor activations (histogram observer, full 8-bit range). Its outputs
+symmetric weights and per-tensor activations (histogram observer, full 8-bit range).
+``"relu6": "fused"`` (every file since session 18): each convolution followed by ReLU6 runs as one
+int8 conv + ReLU whose output range is capped at 6, so the 8-bit saturation is the clamp at 6. That
+is ReLU6 exactly, with all 256 codes on [0, 6] instead of about half of them spent on the negative
+values the activation removes. An entry without the key (session 17's files) keeps a separate
+int8 ReLU6 after each of those convolutions, as it was calibrated. Its outputs
 come back as float, so the box generator, the box refiner and ActivityNet run as before on a
 dequantised F_t. The float weights stay in ``state_dict``: training from the file, ONNX export
 and ``Perception.load(..., int8=False)`` use them.
@@ -57,18 +62,64 @@ class TupleOutputs(nn.Module):
         return tuple(out[k] for k in self.model.OUTPUTS)
 
 
-def qconfig_mapping():
-    """Per-channel symmetric int8 weights, per-tensor uint8 activations over the full range
-    (``reduce_range`` off: on CPUs with VNNI, as this project's, the full range cannot saturate;
-    ``load_int8`` warns on one without). The sigmoid of R stays float."""
+RELU6_MAX = 6.0
+
+
+def _qconfig(activation_observer):
     from functools import partial  # noqa: PLC0415
 
-    from torch.ao.quantization import QConfig, QConfigMapping  # noqa: PLC0415
-    from torch.ao.quantization.observer import HistogramObserver, PerChannelMinMaxObserver  # noqa: PLC0415
+    from torch.ao.quantization import QConfig  # noqa: PLC0415
+    from torch.ao.quantization.observer import PerChannelMinMaxObserver  # noqa: PLC0415
 
-    qconfig = QConfig(activation=partial(HistogramObserver, reduce_range=False),
-                      weight=partial(PerChannelMinMaxObserver, dtype=torch.qint8, qscheme=torch.per_channel_symmetric))
-    return QConfigMapping().set_global(qconfig).set_object_type(torch.sigmoid, None)
+    return QConfig(activation=partial(activation_observer, reduce_range=False),
+                   weight=partial(PerChannelMinMaxObserver, dtype=torch.qint8, qscheme=torch.per_channel_symmetric))
+
+
+def _capped_observer():
+    """A histogram observer of a ReLU output that sees (and passes on, during calibration) the
+    values clamped at 6: what ReLU6 gives. Its range then ends at 6 or below."""
+    from torch.ao.quantization.observer import HistogramObserver  # noqa: PLC0415
+
+    class ReLU6Observer(HistogramObserver):
+        def forward(self, x: Tensor) -> Tensor:
+            return super().forward(x.clamp(max=RELU6_MAX))
+
+    return ReLU6Observer
+
+
+def qconfig_mapping(capped: Iterable[str] = ()):
+    """Per-channel symmetric int8 weights, per-tensor uint8 activations over the full range
+    (``reduce_range`` off: on CPUs with VNNI, as this project's, the full range cannot saturate;
+    ``load_int8`` warns on one without). The modules named in ``capped`` (convolutions whose ReLU6
+    became a ReLU, ``relu6_as_relu``) observe their outputs clamped at 6. The sigmoid of R stays float."""
+    from torch.ao.quantization import QConfigMapping  # noqa: PLC0415
+    from torch.ao.quantization.observer import HistogramObserver  # noqa: PLC0415
+
+    mapping = QConfigMapping().set_global(_qconfig(HistogramObserver)).set_object_type(torch.sigmoid, None)
+    capped_qconfig = _qconfig(_capped_observer())
+    for name in capped:
+        mapping = mapping.set_module_name(name, capped_qconfig)
+    return mapping
+
+
+def relu6_as_relu(model: nn.Module) -> list[str]:
+    """Replace, in place, each ReLU6 that directly follows a Conv2d (or Conv2d + BatchNorm2d) in an
+    nn.Sequential with a ReLU, so FX fuses it into the convolution; the names of those convolutions."""
+    convs = []
+    for prefix, module in model.named_modules():
+        if not isinstance(module, nn.Sequential):
+            continue
+        names = list(module._modules)
+        for i, name in enumerate(names):
+            if not isinstance(module._modules[name], nn.ReLU6):
+                continue
+            j = i - 1
+            if j >= 0 and isinstance(module._modules[names[j]], nn.BatchNorm2d):
+                j -= 1
+            if j >= 0 and isinstance(module._modules[names[j]], nn.Conv2d):
+                module._modules[name] = nn.ReLU()
+                convs.append(f"{prefix}.{names[j]}" if prefix else names[j])
+    return convs
 
 
 def weights_fingerprint(model: nn.Module) -> str:
@@ -83,12 +134,13 @@ def weights_fingerprint(model: nn.Module) -> str:
     return h.hexdigest()
 
 
-def _prepared(model: nn.Module, example: Tensor):
+def _prepared(model: nn.Module, example: Tensor, fuse_relu6: bool):
     from torch.ao.quantization.quantize_fx import prepare_fx  # noqa: PLC0415
 
     torch.backends.quantized.engine = BACKEND
-    net = TupleOutputs(copy.deepcopy(model).eval())  # the float model is kept as it is
-    return prepare_fx(net, qconfig_mapping(), example_inputs=(example,))
+    net = TupleOutputs(copy.deepcopy(model))  # the float model is kept as it is
+    capped = ["model." + name for name in relu6_as_relu(net.model)] if fuse_relu6 else []
+    return prepare_fx(net.eval(), qconfig_mapping(capped), example_inputs=(example,))
 
 
 def quantise(model: nn.Module, inputs: Iterable[Tensor]) -> nn.Module:
@@ -100,7 +152,7 @@ def quantise(model: nn.Module, inputs: Iterable[Tensor]) -> nn.Module:
     first = next(inputs, None)
     if first is None:
         raise ValueError("expected at least one calibration input, got none")
-    prepared = _prepared(model, first)
+    prepared = _prepared(model, first, fuse_relu6=True)
     with torch.no_grad():
         prepared(first)
         for x in inputs:
@@ -111,7 +163,7 @@ def quantise(model: nn.Module, inputs: Iterable[Tensor]) -> nn.Module:
 def int8_entry(model: nn.Module, quantised: nn.Module, calibration: dict) -> dict:
     """The checkpoint's "int8" entry for ``quantised`` made from ``model``."""
     return {"backend": BACKEND, "state_dict": quantised.state_dict(), "float_sha256": weights_fingerprint(model),
-            "calibration": calibration}
+            "relu6": "fused", "calibration": calibration}
 
 
 def cpu_has_vnni(cpuinfo: str = "/proc/cpuinfo") -> bool | None:
@@ -143,7 +195,10 @@ def load_int8(model: nn.Module, entry: dict, where: str) -> nn.Module | None:
     except ImportError as exc:  # torch.ao's quantisation is deprecated upstream: a later torch may lack it
         log.warning("running the float network of %s: this torch cannot build its int8 network (%s)", where, exc)
         return None
-    prepared = _prepared(model, torch.zeros(1, 3, 64, 64))
+    relu6 = entry.get("relu6", "separate")
+    if relu6 not in ("fused", "separate"):
+        raise WeightsError(f"expected the int8 entry's relu6 to be 'fused' or absent in {where}, got {relu6!r}")
+    prepared = _prepared(model, torch.zeros(1, 3, 64, 64), fuse_relu6=relu6 == "fused")
     with torch.no_grad():
         prepared(torch.rand(1, 3, 64, 64, generator=torch.Generator().manual_seed(0)))  # observers need one pass
     quantised = convert_fx(prepared)
@@ -151,6 +206,9 @@ def load_int8(model: nn.Module, entry: dict, where: str) -> nn.Module | None:
         quantised.load_state_dict(entry["state_dict"], strict=True)
     except RuntimeError as exc:
         raise WeightsError(f"expected an int8 state that fits the network of {where}, got: {str(exc)[:400]}") from exc
+    for module in quantised.modules():  # a separate int8 ReLU6 (session 17's files): the same clamp without
+        if isinstance(module, nn.ReLU6):  # the in-place op's copy back into its input (3 ms a frame)
+            module.inplace = False
     log.info("%s: the detector network runs in int8 (%s backend)", where, backend)
     if cpu_has_vnni() is False:  # the full 8-bit activation range can saturate int16 sums without VNNI
         log.warning("%s: this CPU has no VNNI, so int8 results may differ from the measured ones; --float runs the "

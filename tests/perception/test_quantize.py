@@ -40,6 +40,7 @@ def test_quantize_writes_an_int8_copy_that_runs_near_the_float_network(quantised
     p8, p32 = Perception.load(out, threads=1), Perception.load(out, threads=1, int8=False)
     assert p8.int8 is not None and p32.int8 is None
     x, _ = p8.prepare(_frame())
+    assert x.is_contiguous() and p32.prepare(_frame())[0].is_contiguous(memory_format=torch.channels_last)
     a, b = p8.network(x), p32.network(x)
     assert p8._traced[tuple(x.shape)] is not None  # the int8 graph traced, and the trace matched it
     assert any(t.dtype == torch.qint8 for t in entry["state_dict"].values() if isinstance(t, torch.Tensor))
@@ -112,3 +113,62 @@ def test_cpu_vnni_flag_is_read_from_cpuinfo(tmp_path):
     (tmp_path / "arm").write_text("processor : 0\nFeatures : fp asimd\n")
     assert cpu_has_vnni(str(tmp_path / "vnni")) is True and cpu_has_vnni(str(tmp_path / "avx2")) is False
     assert cpu_has_vnni(str(tmp_path / "arm")) is None and cpu_has_vnni(str(tmp_path / "none")) is None
+
+
+def _modules_of(graph_module, kind):
+    return [graph_module.get_submodule(n.target) for n in graph_module.graph.nodes
+            if n.op == "call_module" and type(graph_module.get_submodule(n.target)).__name__ == kind]
+
+
+def test_relu6_runs_as_a_fused_conv_relu_capped_at_6(quantised):
+    from drone_agent.perception.backbone import MobileNetV2Backbone
+    from drone_agent.perception.quantize import relu6_as_relu
+
+    backbone = MobileNetV2Backbone(0.5)
+    n_relu6 = sum(isinstance(m, torch.nn.ReLU6) for m in backbone.modules())
+    convs = relu6_as_relu(backbone)
+    assert n_relu6 > 0 and len(convs) == n_relu6 and convs[0] == "features.0.0"
+    assert not any(isinstance(m, torch.nn.ReLU6) for m in backbone.modules())
+    assert all(isinstance(backbone.get_submodule(c), torch.nn.Conv2d) for c in convs)
+
+    _, out, _ = quantised
+    assert read_checkpoint(out)[0]["int8"]["relu6"] == "fused"
+    net = Perception.load(out, threads=1).int8
+    assert not _modules_of(net, "ReLU6")
+    fused = _modules_of(net, "ConvReLU2d")
+    assert len(fused) >= n_relu6
+    # the capped outputs: zero point 0 and top code at most 6, so saturation is ReLU6's clamp
+    capped = [m for m in fused if m.scale * 255 <= 6 + 1e-6 and m.zero_point == 0]
+    assert len(capped) >= n_relu6
+
+
+def test_session17_int8_entries_keep_their_separate_relu6(quantised, tmp_path):
+    """An entry without "relu6" was calibrated with an int8 ReLU6 after each conv: it loads as such."""
+    from torch.ao.quantization.quantize_fx import convert_fx
+
+    from drone_agent.perception.quantize import _prepared
+    from drone_agent.perception.pipeline import build_detector, load_state
+
+    src, out, _ = quantised
+    ckpt = read_checkpoint(out)[0]
+    net = build_detector(ckpt["model"], ckpt["config"])
+    load_state(net, ckpt["state_dict"], "test")
+    x, _ = Perception.load(src, threads=1).prepare(_frame())
+    prepared = _prepared(net.eval(), x.contiguous(), fuse_relu6=False)
+    with torch.no_grad():
+        prepared(x.contiguous())
+    legacy = convert_fx(prepared)
+    ckpt["int8"]["state_dict"] = legacy.state_dict()
+    del ckpt["int8"]["relu6"]
+    torch.save(ckpt, tmp_path / "s17.pt")
+    p = Perception.load(tmp_path / "s17.pt", threads=1)
+    assert _modules_of(p.int8, "ReLU6")
+    with torch.inference_mode():
+        want = legacy(x.contiguous())
+    got = p.network(x)
+    for k, w in zip(("features", "seg_logits", "reg"), want):
+        assert torch.equal(got[k], w), k
+    ckpt["int8"]["relu6"] = "sometimes"
+    torch.save(ckpt, tmp_path / "bad.pt")
+    with pytest.raises(WeightsError, match="relu6"):
+        Perception.load(tmp_path / "bad.pt")
