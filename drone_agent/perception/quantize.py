@@ -9,9 +9,9 @@ data set and writes a copy of the checkpoint with an ``"int8"`` entry::
 Only the network (backbone, neck, heads: what ``forward`` runs) is int8, with per-channel
 symmetric weights and per-tensor activations (histogram observer, full 8-bit range).
 ``"relu6": "fused"`` (every file since session 18): each convolution followed by ReLU6 runs as one
-int8 conv + ReLU whose output range is capped at 6, so the 8-bit saturation is the clamp at 6. That
-is ReLU6 exactly, with all 256 codes on [0, 6] instead of about half of them spent on the negative
-values the activation removes. An entry without the key (session 17's files) keeps a separate
+int8 conv + ReLU whose output range [0, m] ends at m <= 6 (its observer sees the values clamped at
+6), so the 8-bit saturation is the clamp. That is ReLU6, with all 256 codes on [0, m] instead of
+about half of them spent on the negative values the activation removes. An entry without the key (session 17's files) keeps a separate
 int8 ReLU6 after each of those convolutions, as it was calibrated. Its outputs
 come back as float, so the box generator, the box refiner and ActivityNet run as before on a
 dequantised F_t. The float weights stay in ``state_dict``: training from the file, ONNX export
