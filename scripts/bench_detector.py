@@ -80,7 +80,7 @@ def main() -> int:
     eager.eval()
     perception = Perception.load(args.weights, threads=args.threads)  # int8 where the file has it: as shipped
     float_perception = Perception.load(args.weights, threads=args.threads, int8=False)
-    x, _ = perception.prepare(frame)
+    x, _ = float_perception.prepare(frame)  # channels-last, as the float network runs
     x_nchw = x.contiguous()
 
     def net_eager():
@@ -99,7 +99,8 @@ def main() -> int:
         "network_traced": stats(timed(lambda: float_perception.network(x), args.runs, args.warmup)),
     }
     if perception.int8 is not None:
-        res["network_int8_traced"] = stats(timed(lambda: perception.network(x), args.runs, args.warmup))
+        x8, _ = perception.prepare(frame)  # the int8 network's own input layout (NCHW)
+        res["network_int8_traced"] = stats(timed(lambda: perception.network(x8), args.runs, args.warmup))
         res["perception_call_float"] = stats(timed(lambda: float_perception(frame), args.runs, args.warmup))
     res["perception_call"] = stats(timed(lambda: perception(frame), args.runs, args.warmup))
     if args.onnx:

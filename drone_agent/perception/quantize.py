@@ -11,9 +11,9 @@ symmetric weights and per-tensor activations (histogram observer, full 8-bit ran
 ``"relu6": "fused"`` (every file since session 18): each convolution followed by ReLU6 runs as one
 int8 conv + ReLU whose output range [0, m] ends at m <= 6 (its observer sees the values clamped at
 6), so the 8-bit saturation is the clamp. That is ReLU6, with all 256 codes on [0, m] instead of
-about half of them spent on the negative values the activation removes. An entry without the key (session 17's files) keeps a separate
-int8 ReLU6 after each of those convolutions, as it was calibrated. Its outputs
-come back as float, so the box generator, the box refiner and ActivityNet run as before on a
+about half of them spent on the negative values the activation removes. An entry without the key
+(session 17's files) keeps a separate int8 ReLU6 after each of those convolutions, as it was
+calibrated. The network's outputs come back as float, so the box generator, the box refiner and ActivityNet run as before on a
 dequantised F_t. The float weights stay in ``state_dict``: training from the file, ONNX export
 and ``Perception.load(..., int8=False)`` use them.
 
