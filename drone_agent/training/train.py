@@ -384,7 +384,12 @@ def train_detector(args) -> int:
         log.info("resuming %s at step %d (epoch %d)", out, train_state["step"], train_state["epoch"])
     elif args.init:
         ckpt, path = read_checkpoint(args.init)
-        load_state(model, ckpt["state_dict"], str(path))
+        # a shipped poinet.pt carries its box refiner too: this stage trains the network only, so the
+        # refiner's weights are left out (swap the new network under a refiner with scripts/swap_refiner.py)
+        state = {k: v for k, v in ckpt["state_dict"].items() if not k.startswith("box_refiner.")}
+        if len(state) < len(ckpt["state_dict"]):
+            log.info("--init %s: its box refiner is not trained by this stage and is left out", path)
+        load_state(model, state, str(path))
         init_meta = {"path": str(path), "sha256": file_sha256(path), **{k: ckpt.get("meta", {}).get(k) for k in ("steps", "wall_s")}}
     if args.backbone_weights and not args.resume:
         load_imagenet_state_dict(model.backbone, args.backbone_weights)

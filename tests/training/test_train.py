@@ -247,6 +247,20 @@ def test_box_refiner_stage_keeps_the_rest_of_the_checkpoint(tiny_data, tmp_path)
         _train(tiny_data, tmp_path / "x.pt", "--stage", "box-refiner")
 
 
+def test_detector_stage_can_start_from_a_checkpoint_with_a_refiner(tiny_data, tmp_path):
+    """A shipped poinet.pt holds a refiner: --stage detector --init takes its network and leaves the refiner out."""
+    det, ref = tmp_path / "det.pt", tmp_path / "ref.pt"
+    assert _train(tiny_data, det, "--max-steps", "2") == 0
+    assert _train(tiny_data, ref, "--stage", "box-refiner", "--init", str(det), "--max-steps", "1", "--max-frames", "4") == 0
+    out = tmp_path / "ft.pt"
+    assert _train(tiny_data, out, "--max-steps", "1", "--init", str(ref), "--lr", "0") == 0
+    ft, start = read_checkpoint(out)[0], read_checkpoint(det)[0]
+    assert not any(k.startswith("box_refiner.") for k in ft["state_dict"]) and not ft["config"].get("box_refiner")
+    for k, v in start["state_dict"].items():  # lr 0: the network of --init, unchanged (BN buffers move with the step)
+        if v.is_floating_point() and "running" not in k:
+            assert torch.equal(v, ft["state_dict"][k]), k
+
+
 def test_box_refiner_stage_with_a_score_head_and_another_decoder(tiny_data, tmp_path):
     det = tmp_path / "det.pt"
     assert _train(tiny_data, det, "--max-steps", "2") == 0
