@@ -385,7 +385,7 @@ def train_detector(args) -> int:
     elif args.init:
         ckpt, path = read_checkpoint(args.init)
         # a shipped poinet.pt carries its box refiner too: this stage trains the network only, so the
-        # refiner's weights are left out (swap the new network under a refiner with scripts/swap_refiner.py)
+        # refiner's weights are left out (train one again on the new network with --stage box-refiner)
         state = {k: v for k, v in ckpt["state_dict"].items() if not k.startswith("box_refiner.")}
         if len(state) < len(ckpt["state_dict"]):
             log.info("--init %s: its box refiner is not trained by this stage and is left out", path)
