@@ -110,35 +110,35 @@ def collect_examples(per: Perception, paths: list[str], boxes: list[np.ndarray],
     return ex
 
 
-def refiner_loss(refiner, ex: dict, idx: Tensor) -> Tensor:
-    """Smooth L1 on the corrections of the matched boxes, plus the score head's cross-entropy
-    (with two hypotheses: ``pair_loss``)."""
-    deltas, logits = refiner(ex["maps"][idx].float(), ex["imgs"][idx].float(), ex["sizes"][idx])
+def refiner_loss(refiner, batch: dict) -> Tensor:
+    """Smooth L1 on the corrections of the matched boxes of ``batch`` (a batch of examples, as
+    ``collect_examples`` makes them), plus the score head's cross-entropy (with two hypotheses: ``pair_loss``)."""
+    deltas, logits = refiner(batch["maps"].float(), batch["imgs"].float(), batch["sizes"])
     if refiner.hypotheses > 1:
-        return pair_loss(deltas, logits, ex, idx)
+        return pair_loss(deltas, logits, batch)
     deltas, logits = deltas[:, 0], (None if logits is None else logits[:, 0])
-    matched = ex["matched"][idx]
+    matched = batch["matched"]
     if bool(matched.any()):
-        loss = F.smooth_l1_loss(deltas[matched], ex["targets"][idx][matched], beta=0.05)
+        loss = F.smooth_l1_loss(deltas[matched], batch["targets"][matched], beta=0.05)
     else:
         loss = deltas.sum() * 0
     if logits is not None:
         with torch.no_grad():
-            refined = apply_deltas(ex["boxes"][idx], ex["squares"][idx], deltas)
-            iou = box_iou_pairs(refined, ex["truth"][idx])
+            refined = apply_deltas(batch["boxes"], batch["squares"], deltas)
+            iou = box_iou_pairs(refined, batch["truth"])
         loss = loss + SCORE_LOSS_WEIGHT * F.binary_cross_entropy_with_logits(logits, iou)
     return loss
 
 
-def pair_loss(deltas: Tensor, logits: Tensor | None, ex: dict, idx: Tensor) -> Tensor:
+def pair_loss(deltas: Tensor, logits: Tensor | None, batch: dict) -> Tensor:
     """Two hypotheses per box (N, 2, 4) against the box's two nearest people: each box takes the
     pairing (hypothesis 0 -> person 1, 1 -> 2, or the swap) of lower cost, then the same smooth L1
     over matched pairs and cross-entropy of the predicted IoU as with one hypothesis. A hypothesis
     paired with no second person (``matched2`` false) trains its score towards 0 only."""
-    boxes, squares = ex["boxes"][idx], ex["squares"][idx]
-    targets = torch.stack([ex["targets"][idx], ex["targets2"][idx]], dim=1)  # (N, person, 4)
-    truth = torch.stack([ex["truth"][idx], ex["truth2"][idx]], dim=1)
-    matched = torch.stack([ex["matched"][idx], ex["matched2"][idx]], dim=1).float()  # (N, person)
+    boxes, squares = batch["boxes"], batch["squares"]
+    targets = torch.stack([batch["targets"], batch["targets2"]], dim=1)  # (N, person, 4)
+    truth = torch.stack([batch["truth"], batch["truth2"]], dim=1)
+    matched = torch.stack([batch["matched"], batch["matched2"]], dim=1).float()  # (N, person)
     swaps = (torch.tensor([0, 1]), torch.tensor([1, 0]))  # hypothesis for person 1, 2
     l1 = torch.stack([(F.smooth_l1_loss(deltas[:, h], targets, beta=0.05, reduction="none").mean(2) * matched)
                       for h in swaps], dim=1)  # (N, pairing, person)
@@ -154,7 +154,7 @@ def pair_loss(deltas: Tensor, logits: Tensor | None, ex: dict, idx: Tensor) -> T
         bce = torch.zeros_like(l1)
     cost = l1.sum(2) + SCORE_LOSS_WEIGHT * bce.sum(2)  # (N, pairing)
     pick = cost.detach().argmin(dim=1)
-    rows = torch.arange(len(pick))
+    rows = torch.arange(len(pick), device=pick.device)
     loss = l1[rows, pick].sum() / matched.sum().clamp(min=1.0)
     if logits is not None:
         loss = loss + SCORE_LOSS_WEIGHT * bce[rows, pick].mean()
@@ -162,10 +162,11 @@ def pair_loss(deltas: Tensor, logits: Tensor | None, ex: dict, idx: Tensor) -> T
 
 
 def train_box_refiner(args) -> int:
-    from drone_agent.training.train import lr_at, training_samples
+    from drone_agent.training.train import lr_at, training_device, training_samples
 
     if not args.init:
         raise ConfigError("expected --init W.pt (a poinet or joint checkpoint) for --stage box-refiner, got none")
+    device = training_device(args.device, "box-refiner")
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     ckpt, path = read_checkpoint(args.init)
@@ -198,7 +199,7 @@ def train_box_refiner(args) -> int:
     n = len(ex["targets"])
     log.info("box refiner: %d examples from %d frames in %.0f s", n, min(frames, len(paths)), collect_s)
 
-    refiner.train()
+    refiner.to(device).train()  # the examples stay in CPU memory; each batch goes to the device
     optimizer = torch.optim.Adam(refiner.parameters(), lr=args.lr, betas=(0.9, 0.999), eps=1e-8, weight_decay=1e-5)
     batch = min(args.batch, n)  # a full batch every step, even from few examples
     steps_per_epoch = max(1, n // batch)
@@ -213,7 +214,7 @@ def train_box_refiner(args) -> int:
             progress = step / total if budget_s is None else max(step / total, (time.time() - t1) / budget_s)
             for g in optimizer.param_groups:
                 g["lr"] = lr_at(progress, step, args.lr, args.warmup_steps, args.min_lr_frac)
-            loss = refiner_loss(refiner, ex, idx)
+            loss = refiner_loss(refiner, {k: v[idx].to(device, non_blocking=True) for k, v in ex.items()})
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -224,7 +225,7 @@ def train_box_refiner(args) -> int:
                 curve.append({"step": step, "wall_s": round(time.time() - t1, 1), "loss": round(smoothed, 5)})
                 log.info("step %d/%d loss %.4f", step, total, smoothed)
     train_s = time.time() - t1
-    state = {k: v.contiguous() for k, v in net.state_dict().items()}
+    state = {k: v.cpu().contiguous() for k, v in net.state_dict().items()}
     if ckpt["model"] == "joint":  # the ActivityNet part is kept as it was
         activity = {k: v for k, v in ckpt["state_dict"].items() if k.startswith("activity.")}
         state = {**{f"poinet.{k}": v for k, v in state.items()}, **activity}
@@ -235,7 +236,7 @@ def train_box_refiner(args) -> int:
             "examples": n, "matched": int(ex["matched"].sum()), "steps": step, "score": bool(config["refiner_score"]),
             "split": config.get("refiner_split", 0.0), "hypotheses": config.get("refiner_hypotheses", 1),
             "decoder": box_cfg.decoder, "collect_s": round(collect_s, 1), "train_s": round(train_s, 1),
-            "batch": batch, "lr": args.lr, "init": {"path": str(path), "sha256": file_sha256(path)}, "curve": curve,
+            "batch": batch, "lr": args.lr, "device": str(device), "init": {"path": str(path), "sha256": file_sha256(path)}, "curve": curve,
             "saved_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             **({"continued": ckpt["meta"]["box_refiner"]} if args.refiner_continue and "box_refiner" in ckpt.get("meta", {}) else {}),
         },

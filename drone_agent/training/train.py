@@ -67,6 +67,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backbone-weights", default=None, help="torchvision mobilenet_v2 ImageNet state dict (local file)")
     p.add_argument("--threads", type=int, default=2, help="torch threads of the training process")
     p.add_argument("--workers", type=int, default=1, help="data loader worker processes (0 = in process)")
+    p.add_argument("--device", default="cpu",
+                   help="detector and box-refiner stages: torch device the network trains on (cpu, cuda, cuda:1, ...; "
+                        "needs a CUDA build of torch); the box-refiner stage cuts its examples on the CPU either way")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ema", type=float, default=0.0,
                    help="detector stage: decay of an exponential moving average of the weights, which is what the "
@@ -250,8 +253,9 @@ def recalibrate_bn(model: nn.Module, batches) -> None:
         m.reset_running_stats()
         m.momentum = None  # cumulative average
     model.train()
+    device = next(model.parameters()).device
     for x in batches:
-        model(x.contiguous(memory_format=torch.channels_last))
+        model(x.to(device).contiguous(memory_format=torch.channels_last))
     for m, momentum in zip(bns, momenta):
         m.momentum = momentum
     model.train(was_training)
@@ -298,7 +302,7 @@ def plot_curve(curve: list[dict], path: Path, title: str) -> None:
 
 
 def save_checkpoint(path: Path, task: Task, model: nn.Module, meta: dict, train_state: dict | None) -> None:
-    ckpt = checkpoint_dict(task.kind, task.config, model.state_dict(), meta)
+    ckpt = checkpoint_dict(task.kind, task.config, {k: v.cpu() for k, v in model.state_dict().items()}, meta)
     if train_state is not None:
         ckpt["train"] = train_state
     tmp = path.with_name(path.name + ".tmp")
@@ -320,13 +324,33 @@ def quick_validation(model: nn.Module, task: Task, val_data: str, frames: int) -
 
     ds = DataSet.open(val_data, split="test")
     frames = max(frames, -(-(WARMUP_FRAMES + MIN_TIMED_FRAMES) // max(len(ds.videos), 1)))
-    net = copy.deepcopy(model).eval()
+    net = copy.deepcopy(model).cpu().eval()  # Perception runs on the CPU, as on the drone
     threads = torch.get_num_threads()
     perception = Perception(net, task.kind, f"{task.kind}-training", BoxConfig.from_dict(task.config.get("box")),
                             tuple(task.config["input_wh"]), threads=threads)
     res = evaluate_model(ds, perception, split="test", max_frames=frames, progress=False)
     torch.set_num_threads(threads)
     return {k: res.get(k) for k in ("det_ap50", "det_ap50_small", "det_ap50_medium", "det_ap50_large", "ms_mean")}
+
+
+def training_device(name: str, stage: str) -> torch.device:
+    """The torch device of --device for ``stage``; ConfigError if it is not one this machine has."""
+    try:
+        device = torch.device(name)
+    except (RuntimeError, ValueError) as exc:
+        raise ConfigError(f"expected --device cpu, cuda or cuda:N, got {name!r}") from exc
+    if device.type not in ("cpu", "cuda"):
+        raise ConfigError(f"expected --device cpu, cuda or cuda:N, got {name!r}")
+    if device.type == "cuda":
+        if stage not in ("detector", "box-refiner"):
+            raise ConfigError(f"expected --device cpu for --stage {stage} (only the detector and box-refiner stages "
+                              f"train on a GPU), got {name!r}")
+        if not torch.cuda.is_available():
+            raise ConfigError(f"expected a CUDA device for --device {name}, got none: this torch build "
+                              f"({torch.__version__}) or machine has no CUDA (see the README for a CUDA build)")
+        if (device.index or 0) >= torch.cuda.device_count():
+            raise ConfigError(f"expected --device {name} among the {torch.cuda.device_count()} CUDA devices, got none")
+    return device
 
 
 # --------------------------------------------------------------------------- main
@@ -337,6 +361,7 @@ def main(args) -> int:
     # in session 12 the box refiner's steps slowed 2-4x after about 1,500 steps. Flushed to zero, the same run
     # kept its speed and its losses came out the same to 4 decimals (model card, "Session 12").
     torch.set_flush_denormal(True)
+    training_device(args.device, args.stage)  # refused here, before any data is read
     if args.stage == "joint":
         from drone_agent.training.joint import train_joint
 
@@ -363,10 +388,11 @@ def train_detector(args) -> int:
     torch.manual_seed(args.seed)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    device = training_device(args.device, "detector")
     task = make_task(args)
     model = build_detector(task.kind, task.config)
     train_state: dict = {"step": 0, "epoch": 0, "curve": [], "wall_s": 0.0, "progress": 0.0}
-    optimizer = torch.optim.Adam(model.parameters(), lr=args.lr, betas=(0.9, 0.999), eps=1e-8)
+    optimizer_state = None  # resumed Adam moments, loaded once the model is on its device
     init_meta = None  # the checkpoint this run started from (--init): its training time adds to this run's
     if args.resume:
         if not out.is_file():
@@ -378,8 +404,7 @@ def train_detector(args) -> int:
         model = build_detector(task.kind, task.config)
         load_state(model, ckpt["train"].get("raw_state_dict", ckpt["state_dict"]), str(out))
         init_meta = ckpt.get("meta", {}).get("init")
-        optimizer = torch.optim.Adam(model.parameters(), lr=args.lr, betas=(0.9, 0.999), eps=1e-8)
-        optimizer.load_state_dict(ckpt["train"]["optimizer"])
+        optimizer_state = ckpt["train"]["optimizer"]
         train_state = {k: ckpt["train"][k] for k in ("step", "epoch", "curve", "wall_s", "progress")}
         log.info("resuming %s at step %d (epoch %d)", out, train_state["step"], train_state["epoch"])
     elif args.init:
@@ -395,7 +420,10 @@ def train_detector(args) -> int:
         load_imagenet_state_dict(model.backbone, args.backbone_weights)
         log.info("backbone initialised from %s", args.backbone_weights)
 
-    model.to(memory_format=torch.channels_last)  # NHWC: about 1.3x faster steps on CPU
+    model.to(device, memory_format=torch.channels_last)  # NHWC: about 1.3x faster steps on CPU
+    optimizer = torch.optim.Adam(model.parameters(), lr=args.lr, betas=(0.9, 0.999), eps=1e-8)
+    if optimizer_state is not None:
+        optimizer.load_state_dict(optimizer_state)  # its moments go to the parameters' device
     averaged = WeightAverage(model, args.ema) if args.ema > 0 else None
     if averaged is not None and args.resume:
         load_state(averaged.model, ckpt["state_dict"], str(out))
@@ -434,7 +462,7 @@ def train_detector(args) -> int:
             "lr": args.lr, "warmup_steps": args.warmup_steps, "seg_loss": args.seg_loss, "wall_s": round(wall, 3),
             "ema": args.ema, "bn_calibration_batches": BN_CALIBRATION_BATCHES if args.ema > 0 else 0,
             "scale_range": list(aug.scale_range), "init": init_meta,
-            "threads": args.threads, "torch": str(torch.__version__), "seed": args.seed,
+            "threads": args.threads, "device": str(device), "torch": str(torch.__version__), "seed": args.seed,
             "saved_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }
 
@@ -451,7 +479,7 @@ def train_detector(args) -> int:
         state = {"optimizer": optimizer.state_dict(), "step": step, "epoch": epoch, "curve": curve,
                  "wall_s": prev_wall + time.time() - t_start, "progress": progress_now()}
         if averaged is not None:
-            state["raw_state_dict"] = model.state_dict()
+            state["raw_state_dict"] = {k: v.cpu() for k, v in model.state_dict().items()}
         save_checkpoint(out, task, net_out, meta_now(), state)
         plot_curve(curve, curve_png_path(out), f"{task.kind} w{task.config.get('width')} ({'final' if final else 'running'})")
         last_save = time.time()
@@ -470,9 +498,10 @@ def train_detector(args) -> int:
         loader = torch.utils.data.DataLoader(
             dataset, batch_size=args.batch, shuffle=True, generator=gen, drop_last=True,
             num_workers=args.workers, worker_init_fn=_worker_init if args.workers else None,
-            prefetch_factor=4 if args.workers else None,
+            prefetch_factor=4 if args.workers else None, pin_memory=device.type == "cuda",
         )
         for x, targets in loader:
+            x, targets = x.to(device, non_blocking=True), {k: v.to(device, non_blocking=True) for k, v in targets.items()}
             lr = lr_at(progress_now(), step, args.lr, args.warmup_steps, args.min_lr_frac)
             for g in optimizer.param_groups:
                 g["lr"] = lr

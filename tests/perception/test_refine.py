@@ -129,21 +129,20 @@ def test_pair_loss_takes_the_cheaper_pairing_and_trains_a_lone_second_score_to_z
     truth = torch.tensor([[0.0, 0.0, 10.0, 20.0], [40.0, 0.0, 50.0, 20.0]])
     truth2 = torch.tensor([[10.0, 0.0, 20.0, 20.0], [40.0, 0.0, 50.0, 20.0]])  # the second box has one person
     ex = _pair_examples(boxes, truth, truth2, [True, False])
-    idx = torch.arange(2)
     # box 0: hypothesis 0 finds the second person, 1 the first (the swap); box 1: hypothesis 0 is exact
     deltas = torch.stack([torch.stack([ex["targets2"][0], ex["targets"][0]]),
                           torch.stack([ex["targets"][1], ex["targets"][1] + 0.3])])
-    assert float(pair_loss(deltas, None, ex, idx)) == pytest.approx(0.0, abs=1e-6)
+    assert float(pair_loss(deltas, None, ex)) == pytest.approx(0.0, abs=1e-6)
     unswapped = torch.stack([deltas[0].flip(0), deltas[1]])
-    assert float(pair_loss(unswapped, None, ex, idx)) == pytest.approx(0.0, abs=1e-6)  # the other pairing is as good
+    assert float(pair_loss(unswapped, None, ex)) == pytest.approx(0.0, abs=1e-6)  # the other pairing is as good
     off = deltas.clone()
     off[0, 0, 0] += 0.2
-    assert float(pair_loss(off, None, ex, idx)) > 0.01
+    assert float(pair_loss(off, None, ex)) > 0.01
     # scores: right when box 0's both hypotheses are sure (IoU 1) and box 1's second is sure it is nobody
     big = 30.0
     logits = torch.tensor([[big, big], [big, -big]])
-    assert float(pair_loss(deltas, logits, ex, idx)) < 1e-3
-    assert float(pair_loss(deltas, torch.tensor([[big, big], [big, big]]), ex, idx)) > 0.5  # a duplicate scored high
+    assert float(pair_loss(deltas, logits, ex)) < 1e-3
+    assert float(pair_loss(deltas, torch.tensor([[big, big], [big, big]]), ex)) > 0.5  # a duplicate scored high
 
 
 def test_set_nms_keeps_both_hypotheses_of_a_box():

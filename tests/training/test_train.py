@@ -104,7 +104,7 @@ def test_train_checkpoint_resume_and_curve(tiny_data, tmp_path):
     assert ckpt["classes"]["primary"][0] == "Standing" and ckpt["classes"]["secondary"][-1] == "none"
     meta = ckpt["meta"]
     assert meta["steps"] == 2 and meta["data"]["frames"] == 4 and meta["data"]["videos"] == 1
-    assert meta["command"].startswith("drone-agent") and meta["wall_s"] > 0
+    assert meta["command"].startswith("drone-agent") and meta["wall_s"] > 0 and meta["device"] == "cpu"
     assert ckpt["train"]["step"] == 2 and curve_png_path(out).is_file()
     assert _train(tiny_data, out, "--max-steps", "4", "--resume", "--lr", "1e-3") == 0
     resumed, _ = read_checkpoint(out)
@@ -132,6 +132,21 @@ def test_bad_arguments(tiny_data, tmp_path):
         _train(tiny_data, tmp_path / "x.pt", "--size", "50")
     with pytest.raises(WeightsError, match="resume"):
         _train(tiny_data, tmp_path / "none.pt", "--resume")
+
+
+def test_device_that_is_not_there_is_refused_before_any_work(tiny_data, tmp_path):
+    with pytest.raises(ConfigError, match="cpu, cuda or cuda:N"):
+        _train(tiny_data, tmp_path / "x.pt", "--device", "tpu")
+    with pytest.raises(ConfigError, match="only the detector and box-refiner stages"):
+        _train(tiny_data, tmp_path / "x.pt", "--stage", "activity", "--device", "cuda")
+    if not torch.cuda.is_available():
+        for stage in ("detector", "box-refiner"):
+            with pytest.raises(ConfigError, match="no CUDA"):
+                _train(tiny_data, tmp_path / "x.pt", "--stage", stage, "--device", "cuda", "--init", "unread.pt")
+    else:
+        with pytest.raises(ConfigError, match="among the"):
+            _train(tiny_data, tmp_path / "x.pt", "--device", f"cuda:{torch.cuda.device_count()}")
+    assert not (tmp_path / "x.pt").exists()
 
 
 def test_init_run_records_its_start_and_scale_range(tiny_data, tmp_path):
@@ -237,6 +252,7 @@ def test_box_refiner_stage_keeps_the_rest_of_the_checkpoint(tiny_data, tmp_path)
     assert _train(tiny_data, out, "--stage", "box-refiner", "--init", str(det), "--max-steps", "3", "--max-frames", "4") == 0
     before, after = read_checkpoint(det)[0], read_checkpoint(out)[0]
     assert after["config"]["box_refiner"] is True and after["meta"]["box_refiner"]["steps"] == 3
+    assert after["meta"]["box_refiner"]["device"] == "cpu"
     assert after["meta"]["box_refiner"]["examples"] >= 3  # a jittered copy of every person at least
     for k, v in before["state_dict"].items():  # the detector is frozen
         assert torch.equal(v, after["state_dict"][k]), k
