@@ -179,7 +179,8 @@ def train_box_refiner(args) -> int:
         config = {**ckpt["config"], "box_refiner": True, "refiner_score": bool(args.refiner_score),
                   "refiner_hidden": args.refiner_hidden, "refiner_image_crop": args.refiner_image_crop,
                   "refiner_split": args.refiner_split, "refiner_hypotheses": args.refiner_hypotheses,
-                  "refiner_set_nms": bool(args.refiner_set_nms)}
+                  "refiner_set_nms": bool(args.refiner_set_nms), "refiner_nms_iou": args.refiner_nms_iou,
+                  "refiner_score_weight": args.refiner_score_weight}
         det_state = {k: v for k, v in det_state.items() if not k.startswith("box_refiner.")}  # a new refiner
     net = build_detector(kind, config)
     missing, unexpected = net.load_state_dict(det_state, strict=False)

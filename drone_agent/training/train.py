@@ -88,6 +88,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--refiner-set-nms", action="store_true",
                    help="box-refiner stage: the boxes the refiner predicts from one box do not suppress each other "
                         "in its NMS (set NMS; with --refiner-hypotheses 2)")
+    p.add_argument("--refiner-nms-iou", type=float, default=0.5,
+                   help="box-refiner stage, with --refiner-score: IoU of the NMS after the refiner, written to the "
+                        "checkpoint (refiner_nms_iou; 1 = none; 0.5 in every shipped file)")
+    p.add_argument("--refiner-score-weight", type=float, default=1.0,
+                   help="box-refiner stage, with --refiner-score: a in score = box score^(1 - a) x predicted IoU^a "
+                        "(refiner_score_weight)")
     p.add_argument("--refiner-continue", action="store_true",
                    help="box-refiner stage: go on training --init's refiner (with its settings: the other --refiner-* "
                         "options are ignored) instead of a new one, e.g. on scenes it has not seen")

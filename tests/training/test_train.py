@@ -285,6 +285,8 @@ def test_box_refiner_stage_with_a_score_head_and_another_decoder(tiny_data, tmp_
                   "--refiner-score", "--decoder", "both", "--refiner-split", "1.4") == 0
     ckpt = read_checkpoint(out)[0]
     assert ckpt["config"]["refiner_score"] is True and ckpt["config"]["refiner_split"] == 1.4
+    # a new refiner is written with the NMS every shipped file uses, not POINetConfig's 1.0 (no NMS at all)
+    assert ckpt["config"]["refiner_nms_iou"] == 0.5 and ckpt["config"]["refiner_score_weight"] == 1.0
     assert ckpt["meta"]["box_refiner"]["split"] == 1.4
     assert ckpt["config"]["box"] == read_checkpoint(det)[0]["config"]["box"]  # --decoder is for the training proposals
     assert ckpt["meta"]["box_refiner"]["score"] is True and ckpt["meta"]["box_refiner"]["decoder"] == "both"
@@ -326,7 +328,7 @@ def test_box_refiner_stage_continues_a_refiner(tiny_data, tmp_path):
     # no steps: the refiner comes out as it went in, with its settings, whatever the other --refiner-* options say
     kept = tmp_path / "kept.pt"
     assert _train(tiny_data, kept, "--stage", "box-refiner", "--init", str(first), "--max-steps", "0", "--max-frames", "4",
-                  "--refiner-continue", "--refiner-hypotheses", "1") == 0
+                  "--refiner-continue", "--refiner-hypotheses", "1", "--refiner-nms-iou", "0.3") == 0
     a, b = read_checkpoint(first)[0], read_checkpoint(kept)[0]
     assert b["config"] == a["config"] and b["config"]["refiner_hypotheses"] == 2
     assert all(torch.equal(v, b["state_dict"][k]) for k, v in a["state_dict"].items())
