@@ -162,11 +162,11 @@ def pair_loss(deltas: Tensor, logits: Tensor | None, batch: dict) -> Tensor:
 
 
 def train_box_refiner(args) -> int:
-    from drone_agent.training.train import lr_at, training_device, training_samples
+    from drone_agent.training.train import lr_at, training_samples
 
     if not args.init:
         raise ConfigError("expected --init W.pt (a poinet or joint checkpoint) for --stage box-refiner, got none")
-    device = training_device(args.device, "box-refiner")
+    device = args.device  # a torch.device: train.main resolved --device
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     ckpt, path = read_checkpoint(args.init)

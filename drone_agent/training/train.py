@@ -367,7 +367,7 @@ def main(args) -> int:
     # in session 12 the box refiner's steps slowed 2-4x after about 1,500 steps. Flushed to zero, the same run
     # kept its speed and its losses came out the same to 4 decimals (model card, "Session 12").
     torch.set_flush_denormal(True)
-    training_device(args.device, args.stage)  # refused here, before any data is read
+    args.device = training_device(args.device, args.stage)  # resolved (or refused) once, before any data is read
     if args.stage == "joint":
         from drone_agent.training.joint import train_joint
 
@@ -394,7 +394,7 @@ def train_detector(args) -> int:
     torch.manual_seed(args.seed)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    device = training_device(args.device, "detector")
+    device = args.device  # a torch.device: main resolved --device
     task = make_task(args)
     model = build_detector(task.kind, task.config)
     train_state: dict = {"step": 0, "epoch": 0, "curve": [], "wall_s": 0.0, "progress": 0.0}
