@@ -1,0 +1,154 @@
+"""What every command line of the project shares: ``--version``, helps with defaults and examples,
+one-line errors, and argument types that refuse nonsense before any work starts.
+
+An expected fault (a bad flag value, a missing or unwritable path, no data) is one line on
+stderr, ``<command>: <what was wrong, what was expected>``, and exit code 2 (``EXIT_USAGE``);
+weights that are missing or invalid exit 3 (``EXIT_WEIGHTS``). No traceback for either.
+
+    parser = make_parser("drone-agent synth", __doc__, examples=["drone-agent synth --out data/s --videos 4"])
+    parser.add_argument("--videos", type=positive_int, default=20, help="videos to write")
+    ...
+    try:
+        ensure_writable_file(args.json)
+    except ConfigError as exc:
+        return fail("drone-agent synth", exc)
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+from typing import Callable, NoReturn, Sequence
+
+from common import __version__
+from common.errors import ConfigError
+
+EXIT_OK = 0
+EXIT_RUNTIME = 1
+EXIT_USAGE = 2
+EXIT_WEIGHTS = 3
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Defaults after every option's help, descriptions and examples kept as written."""
+
+
+class Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line, ``<prog>: <message>``, exit 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_USAGE, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+
+def make_parser(prog: str, description: str | None, examples: Sequence[str] = (), **kwargs) -> Parser:
+    """A ``Parser`` with ``--version``, defaults in the help and the examples after the options."""
+    epilog = "examples:\n" + "\n".join(f"  {e}" for e in examples) if examples else None
+    parser = Parser(prog=prog, description=description, epilog=epilog, formatter_class=HelpFormatter, **kwargs)
+    add_version(parser)
+    return parser
+
+
+def add_version(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+
+
+def set_examples(parser: argparse.ArgumentParser, examples: Sequence[str]) -> None:
+    """Examples shown after the options of an existing (sub)parser."""
+    parser.epilog = "examples:\n" + "\n".join(f"  {e}" for e in examples)
+    parser.formatter_class = HelpFormatter
+
+
+def fail(prog: str, message: object, code: int = EXIT_USAGE) -> int:
+    """Print ``<prog>: <message>`` (first line only) to stderr and return ``code``."""
+    text = str(message).strip().splitlines()[0] if str(message).strip() else type(message).__name__
+    print(f"{prog}: {text}", file=sys.stderr)
+    return code
+
+
+# --------------------------------------------------------------------------- argument types
+
+
+def _number(kind: Callable, text: str, ok: Callable[[float], bool], expected: str):
+    try:
+        value = kind(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+    if not ok(value):
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {text}")
+    return value
+
+
+def positive_int(text: str) -> int:
+    return _number(int, text, lambda v: v >= 1, "an integer >= 1")
+
+
+def non_negative_int(text: str) -> int:
+    return _number(int, text, lambda v: v >= 0, "an integer >= 0")
+
+
+def positive_float(text: str) -> float:
+    return _number(float, text, lambda v: v > 0 and v != float("inf"), "a number > 0")
+
+
+def non_negative_float(text: str) -> float:
+    return _number(float, text, lambda v: 0 <= v < float("inf"), "a number >= 0")
+
+
+def unit_interval(text: str) -> float:
+    """A probability or confidence: a number in [0, 1]."""
+    return _number(float, text, lambda v: 0.0 <= v <= 1.0, "a number in [0, 1]")
+
+
+def frame_size(text: str) -> tuple[int, int]:
+    """``WxH`` (e.g. 960x544), both >= 1."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WxH such as 960x544, got {text!r}") from None
+    if w < 1 or h < 1:
+        raise argparse.ArgumentTypeError(f"expected WxH with both sides >= 1, got {text!r}")
+    return w, h
+
+
+# --------------------------------------------------------------------------- paths, checked before work
+
+
+def ensure_writable_file(path: str | Path | None, what: str = "output file") -> None:
+    """ConfigError unless ``path`` can be written: its folder exists or can be made, and is writable.
+    Makes the folder; writes nothing else. None passes (an optional output not asked for)."""
+    if path is None:
+        return
+    p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"expected a writable {what}, got {p}, which is a folder")
+    _ensure_dir(p.parent if str(p.parent) else Path("."), what, p)
+
+
+def ensure_writable_dir(path: str | Path, what: str = "output folder") -> None:
+    """ConfigError unless ``path`` is (or can be made) a writable folder. Makes it."""
+    _ensure_dir(Path(path), what, Path(path))
+
+
+def _ensure_dir(folder: Path, what: str, shown: Path) -> None:
+    for parent in (folder, *folder.parents):
+        if parent.exists() and not parent.is_dir():
+            raise ConfigError(f"expected a writable {what}, got {shown}: {parent} is a file, not a folder")
+        if parent.exists():
+            break
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"expected a writable {what}, got {shown} ({exc.strerror or exc})") from None
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise ConfigError(f"expected a writable {what}, got {shown}: no write permission in {folder}")
+
+
+def ensure_file(path: str | Path, what: str = "input file") -> None:
+    """ConfigError unless ``path`` is an existing readable file."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"expected an existing {what}, got {p}" + (" (a folder)" if p.is_dir() else ""))
+    if not os.access(p, os.R_OK):
+        raise ConfigError(f"expected a readable {what}, got {p}: no read permission")
