@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import re
 import selectors
 import signal
 import socket
@@ -22,6 +23,7 @@ import time
 from collections import deque
 from typing import Callable, Sequence
 
+from common.cli import EXIT_RUNTIME, ensure_file, fail, make_parser
 from common.errors import ConfigError
 from common.zenoh_config import add_zenoh_arguments, build_config, listen_endpoints, settings_from_args
 
@@ -42,8 +44,16 @@ def run_router(config, stop_event: threading.Event, on_ready: Callable[[], None]
     log.info("router closed")
 
 
+PROG = "field-router"
+EXAMPLES = [
+    "field-router --listen tcp/127.0.0.1:7447",
+    "field-router --listen tcp/0.0.0.0:7447 --listen tls/0.0.0.0:7448 --tls-cert router.pem --tls-key router.key",
+    "field-router --config router.json5",
+]
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="field-router", description=__doc__.splitlines()[0])
+    parser = make_parser(PROG, __doc__.splitlines()[0], examples=EXAMPLES)
     add_zenoh_arguments(parser, router=True)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return parser
@@ -54,14 +64,13 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING, stream=sys.stderr,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     if not args.listen and args.config is None:
-        print("field-router: expected --listen ENDPOINT or --config FILE, got neither", file=sys.stderr)
-        return 2
+        return fail(PROG, "expected --listen ENDPOINT or --config FILE, got neither")
     try:
+        check_zenoh_args(args, router=True)
         config = build_config(settings_from_args(args, router=True))
+        endpoints = listen_endpoints(config)
     except ConfigError as exc:
-        print(f"field-router: {exc}", file=sys.stderr)
-        return 2
-    endpoints = listen_endpoints(config)
+        return fail(PROG, zenoh_message(exc))
     stop = threading.Event()
 
     def _stop(signum, _frame):
@@ -79,9 +88,47 @@ def main(argv: list[str] | None = None) -> int:
     try:
         run_router(config, stop, on_ready=_ready)
     except zenoh.ZError as exc:  # the port is taken, a certificate is bad, ...
-        print(f"field-router: cannot open the router session: {exc}", file=sys.stderr)
-        return 1
+        return fail(PROG, f"cannot open the router session on {' '.join(endpoints)}: {zenoh_message(exc)}", EXIT_RUNTIME)
     return 0
+
+
+# --------------------------------------------------------------------------- shared checks of the zenoh flags
+
+_SOURCE_AT = re.compile(r"\s+at \S+\.rs:\d+\.?")  # zenoh appends the Rust source location
+_PEST = re.compile(r"\s*-->\s*(\d+:\d+).*?^\s*=\s*([^\n]+)", re.S | re.M)  # a json5 parse error's block
+_SERDE = re.compile(r'(?:JSON error: )?Message \{ msg: "(.*)", location: Some\(Location \{ line: (\d+), column: (\d+) \}\) \}', re.S)
+_PORT = re.compile(r"(?:tcp|udp|tls|quic|ws)/(?:\[[^\]]*\]|[^\[\]/]*?):([^:/?#]*)(?:[?#].*)?")
+
+
+def zenoh_message(exc: object) -> str:
+    """A zenoh (or wrapped zenoh) error as one readable line: no Rust source locations, a json5
+    parse error as ``at LINE:COL: what was expected``."""
+    text = _SOURCE_AT.sub("", str(exc))
+    m = _PEST.search(text)
+    if m:
+        text = f"{text[:m.start()].rstrip()} at {m.group(1)}: {m.group(2)}"
+    text = _SERDE.sub(lambda m: f"{m.group(1)} (at {m.group(2)}:{m.group(3)})", text)
+    return " ".join(text.split()) or type(exc).__name__
+
+
+def check_endpoint_ports(endpoints: Sequence[str], flag: str, *, allow_zero: bool = False) -> None:
+    """ConfigError unless every tcp/udp/tls/quic/ws endpoint's port is a number in range (zenoh
+    itself would refuse it only when the session opens, or, for a client, retry it forever)."""
+    low = 0 if allow_zero else 1
+    for ep in endpoints:
+        m = _PORT.fullmatch(ep)
+        if m and not (m.group(1).isdigit() and low <= int(m.group(1)) <= 65535):
+            raise ConfigError(f"expected {flag} ENDPOINT with a port in {low}-65535 such as tcp/127.0.0.1:7447, got {ep!r}")
+
+
+def check_zenoh_args(args, *, router: bool = False) -> None:
+    """Checks of the flags of ``add_zenoh_arguments`` that zenoh_config leaves to the session:
+    endpoint ports and an existing ``--config`` file (ConfigError, "expected X, got Y")."""
+    if router:
+        check_endpoint_ports(args.listen, "--listen", allow_zero=True)
+    check_endpoint_ports(args.connect, "--connect")
+    if args.config is not None:
+        ensure_file(args.config, "zenoh json5 config file (--config)")
 
 
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:

@@ -18,32 +18,39 @@ end of its log; the rest are then shut down and the exit code is 1). Child logs 
 ``runs/fleet-sim/<name>.log``.
 
 Exit codes: 0 done, 1 a child failed, 2 bad arguments, 3 no usable model weights (the real
-model is checked first; ``--perception-factory`` is the test hook that replaces it).
+model is checked first; ``--perception-factory`` is the test hook that replaces it, hidden from
+``--help``). Flags and the ``--out`` folder are checked before anything starts (one line, exit 2).
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
-import math
 import os
+import re
 import select
 import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Sequence
+
+from common.cli import (EXIT_RUNTIME, EXIT_USAGE, EXIT_WEIGHTS, ensure_writable_dir, fail, make_parser,
+                        non_negative_int, positive_float, positive_int)
+from common.errors import ConfigError
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 STOP_GRACE_S = 5.0  # SIGTERM -> SIGKILL
 ROUTER_READY_S = 20.0
 SUMMARY_PERIOD_S = 2.0
 CHILD_SELF_STOP_MARGIN_S = 30.0  # agents bound their own run, in case fleet-sim is killed outright
-WEIGHTS_EXIT = 3
+WEIGHTS_EXIT = EXIT_WEIGHTS
+MAX_DRONES = 16
+PROG = "fleet-sim"
+_FACTORY_RE = re.compile(r"[A-Za-z_][\w.]*:[A-Za-z_]\w*")  # as drone_agent/config.py checks it
 
 
 # ----------------------------------------------------------------------------- child processes
@@ -218,8 +225,11 @@ def check_weights(weights: str | None) -> str | None:
             "    Perception.load(sys.argv[1] or None, threads=1)\n"
             "except WeightsError as exc:\n"
             "    print(exc); sys.exit(3)\n")
-    proc = subprocess.run([sys.executable, "-c", code, weights or ""], cwd=REPO_ROOT, capture_output=True,
-                          text=True, timeout=300)
+    try:
+        proc = subprocess.run([sys.executable, "-c", code, weights or ""], cwd=REPO_ROOT, capture_output=True,
+                              text=True, timeout=300)
+    except subprocess.TimeoutExpired:
+        return "loading it took over 300 s"
     if proc.returncode == 0:
         return None
     why = (proc.stdout.strip() or proc.stderr.strip().splitlines()[-1:] or ["unknown error"])
@@ -336,19 +346,47 @@ def format_alert(alert) -> str:
 # ----------------------------------------------------------------------------- main
 
 
+DESCRIPTION = """the demo: a router, N simulated drones and the ground station on this machine.
+
+Starts field-router on a free 127.0.0.1 port, the ground station (--db OUT/fleet-sim.db) and N
+agents on synthetic scenes, each with a simulated MAVLink flight controller; prints a summary
+every 2 s and every alert; stops every child by PID on the way out. Child logs: OUT/fleet-sim/.
+Exit codes: 0 done, 1 a child failed, 2 bad flags, 3 no usable model weights."""
+EXAMPLES = [
+    "fleet-sim --drones 3 --duration 60",
+    "fleet-sim --drones 2 --duration 120 --seed 7 --weights drone_agent/weights/dense_joint.pt --out runs/demo",
+    "fleet-sim --drones 4 --no-mavlink --fps 5 --max-rate 5",
+]
+
+
+def drone_count(text: str) -> int:
+    n = positive_int(text)
+    if n > MAX_DRONES:
+        raise argparse.ArgumentTypeError(f"expected an integer in [1, {MAX_DRONES}], got {text}")
+    return n
+
+
+def factory_spec(text: str) -> str:
+    if not _FACTORY_RE.fullmatch(text):
+        raise argparse.ArgumentTypeError(f"expected MODULE:NAME such as tests.doubles:FakePerception, got {text!r}")
+    return text
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="fleet-sim", description=__doc__.splitlines()[0])
-    p.add_argument("--drones", type=int, default=3, help="number of simulated drones (1-16, default 3)")
-    p.add_argument("--duration", type=float, default=60.0, help="seconds to run (default 60)")
-    p.add_argument("--seed", type=int, default=0, help="scene seed of the first drone; drone i flies seed + i")
-    p.add_argument("--weights", help="model weights for every agent (default: the shipped ones)")
+    p = make_parser(PROG, DESCRIPTION, examples=EXAMPLES)
+    p.add_argument("--drones", type=drone_count, default=3, metavar="N", help=f"number of simulated drones, 1 to {MAX_DRONES}")
+    p.add_argument("--duration", type=positive_float, default=60.0, metavar="S", help="seconds to run")
+    p.add_argument("--seed", type=non_negative_int, default=0, metavar="N", help="scene seed of the first drone; drone i flies seed + i")
+    p.add_argument("--weights", metavar="FILE.pt", help="model weights for every agent; None: the shipped ones")
     p.add_argument("--no-mavlink", action="store_true", help="no simulated flight controllers: agents use the scene pose")
-    p.add_argument("--perception-factory", metavar="MODULE:NAME",
-                   help="test hook passed to every agent (e.g. tests.doubles:FakePerception): no real model")
-    p.add_argument("--threads", type=int, help="perception threads per agent (default: cores / drones, at least 1)")
-    p.add_argument("--max-rate", type=float, default=10.0, help="reports per second per agent at most (default 10)")
-    p.add_argument("--fps", type=float, help="synthetic frames per second per drone at most (default: the agent's, 10)")
-    p.add_argument("--out", type=Path, default=Path("runs"), help="folder for fleet-sim.db and logs (default runs)")
+    # a test hook passed to every agent (e.g. tests.doubles:FakePerception): no real model
+    p.add_argument("--perception-factory", metavar="MODULE:NAME", type=factory_spec, help=argparse.SUPPRESS)
+    p.add_argument("--threads", type=positive_int, metavar="N",
+                   help="perception threads per agent; None: cores / drones, at least 1")
+    p.add_argument("--max-rate", type=positive_float, default=10.0, metavar="HZ", help="reports per second per agent at most")
+    p.add_argument("--fps", type=positive_float, metavar="FPS",
+                   help="synthetic frames per second per drone at most; None: the agent's own, 10")
+    p.add_argument("--out", type=Path, default=Path("runs"), metavar="DIR", help="folder for fleet-sim.db and logs")
     return p
 
 
@@ -358,25 +396,28 @@ class _Stop(Exception):
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if (not 1 <= args.drones <= 16 or not (args.duration > 0 and math.isfinite(args.duration))
-            or args.max_rate <= 0 or (args.fps is not None and args.fps <= 0)):
-        print("fleet-sim: expected 1 <= --drones <= 16, --duration > 0, --max-rate > 0 and --fps > 0, got "
-              f"{args.drones}, {args.duration}, {args.max_rate}, {args.fps}", file=sys.stderr)
-        return 2
     if args.threads is None:
         args.threads = max(1, (os.cpu_count() or 1) // args.drones)
+    out = args.out if args.out.is_absolute() else Path.cwd() / args.out
+    log_dir = out / "fleet-sim"
+    db_path = out / "fleet-sim.db"
+    try:  # before the (slow) model check and before any child starts
+        ensure_writable_dir(log_dir, "output folder (--out)")
+        if db_path.is_dir():
+            raise ConfigError(f"expected {db_path} to be a SQLite file or missing, got a folder")
+    except ConfigError as exc:
+        return fail(PROG, exc, EXIT_USAGE)
+    if args.perception_factory is None and args.weights is not None and not Path(args.weights).is_file():
+        return fail(PROG, f"the real model cannot be loaded: expected an existing weights file (--weights), got "
+                          f"{args.weights}; train or fetch weights (see README), or run with --perception-factory "
+                          "tests.doubles:FakePerception for a model-free demo", WEIGHTS_EXIT)
     if args.perception_factory is None:
         print("fleet-sim: checking the model weights ...", flush=True)
         why = check_weights(args.weights)
         if why is not None:
-            print(f"fleet-sim: the real model cannot be loaded: {why}\n"
-                  "  Train or fetch weights (see README), pass --weights W, or run with "
-                  "--perception-factory tests.doubles:FakePerception for a model-free demo.", file=sys.stderr)
-            return WEIGHTS_EXIT
-    out = args.out if args.out.is_absolute() else Path.cwd() / args.out
-    log_dir = out / "fleet-sim"
-    log_dir.mkdir(parents=True, exist_ok=True)
-    db_path = out / "fleet-sim.db"
+            return fail(PROG, f"the real model cannot be loaded: {why}; train or fetch weights (see README), pass "
+                              "--weights W, or run with --perception-factory tests.doubles:FakePerception for a "
+                              "model-free demo", WEIGHTS_EXIT)
 
     def _on_signal(signum, _frame):
         raise _Stop(f"signal {signum}")
@@ -430,7 +471,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"fleet-sim: stopping ({exc})", flush=True)
     except RuntimeError as exc:  # a child that did not come up
         print(f"fleet-sim: {exc}", file=sys.stderr, flush=True)
-        exit_code = 1
+        exit_code = EXIT_RUNTIME
     finally:
         for s in old_handlers:
             signal.signal(s, signal.SIG_IGN)  # a second Ctrl-C must not cut the clean-up short

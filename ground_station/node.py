@@ -3,7 +3,9 @@
 ``FleetLink`` owns the session: subscribers on ``fleet/*/report``, ``fleet/*/status``, the
 liveliness of ``fleet/*/alive`` (with history, so UAVs already up are seen) and optionally
 ``fleet/alerts/*``. Callbacks only copy the sample into a bounded inbox (drops are counted);
-``publish_alert`` puts an Alert on ``fleet/alerts/<id>``.
+``publish_alert`` puts an Alert on ``fleet/alerts/<id>``. The session opens in the link's own
+thread and keeps trying until a router answers, so the ground station starts (and keeps running)
+whether the router is up yet or not, and through a router that goes away and comes back.
 
 ``GroundStation`` is the one owned loop: it takes messages from the inbox, decodes them
 (malformed payloads are logged rate-limited, counted per key, dropped), updates the fleet
@@ -14,6 +16,7 @@ rules, stores then publishes new alerts. It works on anything with ``get(timeout
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -26,7 +29,7 @@ from pathlib import Path
 from typing import Callable, Protocol, Sequence
 
 from common import keys
-from common.errors import KeyExprError, ReportDecodeError
+from common.errors import ConfigError, KeyExprError, ReportDecodeError
 from common.report import Alert, decode_report, decode_status, encode_alert
 from ground_station.alerts import AlertEngine
 from ground_station.fleet import FleetSnapshot, FleetState, PersonView
@@ -55,39 +58,152 @@ class Inbound:
     alive: bool | None = None  # liveliness: True on PUT (token appeared), False on DELETE
 
 
+OPEN_ATTEMPT_MS = 1000  # one zenoh.open attempt; the link retries until a router answers or it is closed
+# How often an open client retries its router after a lost link (zenoh 1.x), as drone_agent/node.py.
+CONNECT_RETRY_JSON5 = "{period_init_ms: 100, period_max_ms: 1000, period_increase_factor: 1.5}"
+LINK_CHECK_S = 0.5  # how often the link thread looks at the router connection (to say it was lost / back)
+
+
+def connect_endpoints(config) -> list[str]:
+    """The connect endpoints of a built ``zenoh.Config`` (mode-specific values resolved)."""
+    value = json.loads(config.get_json("connect/endpoints"))
+    if isinstance(value, dict):
+        value = value.get(json.loads(config.get_json("mode")) or "peer", [])
+    return list(value or [])
+
+
 class FleetLink:
-    """One Zenoh session; subscriber callbacks only enqueue into a bounded inbox."""
+    """One Zenoh session; subscriber callbacks only enqueue into a bounded inbox.
+
+    The constructor returns at once: the session opens in the link's own thread, one attempt
+    every ``OPEN_ATTEMPT_MS`` until a router answers (a client cannot open without one), then
+    declares the subscribers; until then ``get`` just finds nothing and ``publish_alert`` returns
+    False. An open client reconnects by itself when its router goes away and comes back (the
+    subscribers and the liveliness subscriber are declared again there by zenoh). Each change is
+    told once through ``on_event`` (one line: waiting for the router, connected, lost, back).
+    """
 
     def __init__(self, config, *, reports: bool = True, statuses: bool = True, alive: bool = True,
-                 alerts: bool = False, inbox_size: int = 8192, clock_ms: Callable[[], int] = wall_ms):
+                 alerts: bool = False, inbox_size: int = 8192, clock_ms: Callable[[], int] = wall_ms,
+                 on_event: Callable[[str], None] | None = None, open_attempt_ms: int = OPEN_ATTEMPT_MS):
         import zenoh
 
         self._zenoh = zenoh
         self._clock_ms = clock_ms
         self.inbox: queue.Queue[Inbound] = queue.Queue(maxsize=inbox_size)
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # the session and its subscribers
+        self._drops_lock = threading.Lock()
         self.drops = 0
-        self.session = zenoh.open(config)
-        self._subs = []
+        self._wanted = dict(reports=reports, statuses=statuses, alerts=alerts, alive=alive)
+        self._on_event = on_event or (lambda line: log.warning("%s", line))
         try:
-            if reports:
-                self._subs.append(self.session.declare_subscriber(keys.ALL_REPORTS, self._callback("report")))
-            if statuses:
-                self._subs.append(self.session.declare_subscriber(keys.ALL_STATUS, self._callback("status")))
-            if alerts:
-                self._subs.append(self.session.declare_subscriber(keys.ALL_ALERTS, self._callback("alert")))
-            if alive:
-                self._subs.append(self.session.liveliness().declare_subscriber(
-                    keys.ALL_ALIVE, self._alive_callback, history=True))
-        except zenoh.ZError:
-            self.close()
-            raise
+            config.insert_json5("connect/timeout_ms", str(int(open_attempt_ms)))
+            config.insert_json5("connect/retry", CONNECT_RETRY_JSON5)
+        except (zenoh.ZError, ValueError) as exc:
+            raise ConfigError(f"expected a zenoh config that takes a connect timeout, got {exc}") from None
+        self._config = config
+        self.mode = json.loads(config.get_json("mode")) or "peer"
+        self.endpoints = connect_endpoints(config)
+        self.session = None
+        self.open_attempts = 0
+        self.reconnects = 0
+        self.error: str | None = None  # why the session could not be set up (other than no router yet)
+        self._link_ok = False
+        self._subs = []
+        self._stop = threading.Event()
+        self._opened = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="zenoh link", daemon=True)
+        self._thread.start()
+
+    # -- the link thread ------------------------------------------------------------------
+
+    def _open_session(self):
+        zenoh = self._zenoh
+        while not self._stop.is_set():
+            self.open_attempts += 1
+            try:
+                return zenoh.open(self._config)
+            except zenoh.ZError as exc:
+                if self.open_attempts == 1:
+                    self._on_event(f"waiting for the router at {' '.join(self.endpoints) or '(config)'} "
+                                   f"(no answer yet: {_zenoh_line(exc)}); retrying every {OPEN_ATTEMPT_MS / 1000:g} s")
+                else:
+                    log.debug("no router yet (attempt %d): %s", self.open_attempts, exc)
+                self._stop.wait(0.1)
+        return None
+
+    def _declare(self, s) -> None:
+        keys_wanted = self._wanted
+        if keys_wanted["reports"]:
+            self._subs.append(s.declare_subscriber(keys.ALL_REPORTS, self._callback("report")))
+        if keys_wanted["statuses"]:
+            self._subs.append(s.declare_subscriber(keys.ALL_STATUS, self._callback("status")))
+        if keys_wanted["alerts"]:
+            self._subs.append(s.declare_subscriber(keys.ALL_ALERTS, self._callback("alert")))
+        if keys_wanted["alive"]:
+            self._subs.append(s.liveliness().declare_subscriber(keys.ALL_ALIVE, self._alive_callback, history=True))
+
+    def _run(self) -> None:
+        session = self._open_session()
+        if session is None:
+            return
+        with self._lock:
+            if self._stop.is_set():  # closed while the session was opening
+                session.close()
+                return
+            self.session = session
+            try:
+                self._declare(session)
+            except self._zenoh.ZError as exc:
+                self.error = f"cannot subscribe: {_zenoh_line(exc)}"
+                self._on_event(self.error)
+                return
+        self._opened.set()
+        self._link_ok = self._router_connected()
+        if self.open_attempts > 1:
+            self._on_event(f"connected to the router at {' '.join(self.endpoints)} after {self.open_attempts} attempts")
+        log.info("zenoh %s %s open, connect %s", self.mode, session.zid(), self.endpoints)
+        while not self._stop.wait(LINK_CHECK_S):
+            ok = self._router_connected()
+            if ok != self._link_ok:
+                self._link_ok = ok
+                if ok:
+                    self.reconnects += 1
+                    self._on_event(f"router link back (reconnect {self.reconnects})")
+                else:
+                    self._on_event(f"router link lost; waiting for the router at {' '.join(self.endpoints)} to come back")
+
+    def _router_connected(self) -> bool:
+        if self.mode != "client":
+            return True  # a peer needs no router
+        with self._lock:
+            session = self.session
+            try:
+                return session is not None and not session.is_closed() and bool(session.info.routers_zid())
+            except self._zenoh.ZError:
+                return False
+
+    # -- the caller's side ----------------------------------------------------------------
+
+    @property
+    def is_open(self) -> bool:
+        """Whether the session opened (a router answered once)."""
+        return self._opened.is_set()
+
+    @property
+    def link_ok(self) -> bool:
+        """Whether a router is connected now (as last looked at by the link thread)."""
+        return self._opened.is_set() and self._link_ok
+
+    def wait_open(self, timeout_s: float) -> bool:
+        """Wait until the session is open; False on timeout."""
+        return self._opened.wait(timeout_s)
 
     def _enqueue(self, msg: Inbound) -> None:
         try:
             self.inbox.put_nowait(msg)
         except queue.Full:
-            with self._lock:
+            with self._drops_lock:
                 self.drops += 1
 
     def _callback(self, kind: str):
@@ -106,26 +222,40 @@ class FleetLink:
             return None
 
     def publish_alert(self, alert: Alert) -> bool:
-        """Put ``alert`` on ``fleet/alerts/<id>``; False (logged) if the session refused it."""
+        """Put ``alert`` on ``fleet/alerts/<id>``; False (logged) if there is no session yet or it refused it."""
+        session = self.session
+        if session is None or not self._opened.is_set():
+            log.warning("cannot publish alert %s: no router yet", alert.id)
+            return False
         try:
-            self.session.put(keys.alert_key(alert.id), encode_alert(alert))
+            session.put(keys.alert_key(alert.id), encode_alert(alert))
         except self._zenoh.ZError as exc:
             log.warning("cannot publish alert %s: %s", alert.id, exc)
             return False
         return True
 
     def close(self) -> None:
-        for sub in self._subs:
-            sub.undeclare()
-        self._subs.clear()
-        if not self.session.is_closed():
-            self.session.close()
+        self._stop.set()
+        self._thread.join(timeout=OPEN_ATTEMPT_MS / 1000 + 5)
+        with self._lock:
+            for sub in self._subs:
+                with contextlib.suppress(self._zenoh.ZError):
+                    sub.undeclare()
+            self._subs.clear()
+            if self.session is not None and not self.session.is_closed():
+                self.session.close()
 
     def __enter__(self) -> "FleetLink":
         return self
 
     def __exit__(self, *_exc) -> None:
         self.close()
+
+
+def _zenoh_line(exc: BaseException) -> str:
+    from common.router import zenoh_message
+
+    return zenoh_message(exc)
 
 
 class Link(Protocol):
@@ -268,6 +398,7 @@ class GroundStation:
             "malformed": dict(c.malformed),
             "malformed_total": sum(c.malformed.values()),
             "inbox_drops": self.link.drops,
+            "link_ok": getattr(self.link, "link_ok", None),  # a router connected now (None: not a Zenoh link)
             "alerts": c.alerts,
             "publish_errors": c.publish_errors,
             "latency_ms": None if not with_latency else {

@@ -8,6 +8,10 @@ With ``--json`` each line is a JSON object: reports
 names from common/actions.py, null where unknown), alerts ``{"kind": "alert", "type", "uav",
 "id", "stamp_ms", "message", ...}``, statuses (``--status``) ``{"kind": "status", ...}``.
 Malformed payloads are counted and reported on stderr (rate-limited); the tail goes on.
+
+It starts whether the router is up or not (one line on stderr says it waits for it; it retries)
+and keeps running through a router that goes away and comes back. Bad flags: one line, exit 2;
+no router within ``--duration``: one line, exit 1.
 """
 
 from __future__ import annotations
@@ -24,8 +28,10 @@ from collections import Counter
 from typing import TextIO
 
 from common.actions import PRIMARY, SECONDARY_WITH_NONE
+from common.cli import EXIT_RUNTIME, EXIT_USAGE, fail, make_parser, positive_float
 from common.errors import ConfigError, ReportDecodeError
 from common.report import Report, Status, decode_alert, decode_report, decode_status
+from common.router import check_zenoh_args, zenoh_message
 from common.zenoh_config import add_zenoh_arguments, build_config, settings_from_args
 from ground_station.view import action_name, alert_json, alert_line
 
@@ -97,47 +103,62 @@ class Tail:
         self.out.flush()
 
 
+PROG = "ground-station tail"
+EXAMPLES = [
+    "ground-station tail --connect tcp/127.0.0.1:7447",
+    "ground-station tail --connect tcp/127.0.0.1:7447 --json --status | jq 'select(.kind == \"alert\")'",
+    "ground-station tail --connect tcp/127.0.0.1:7447 --json --duration 60 > reports.jsonl",
+]
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(parser)
     parser.add_argument("--json", action="store_true", help="one JSON object per line")
     parser.add_argument("--status", action="store_true", help="also print UAV status messages")
-    parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    parser.add_argument("--duration", type=positive_float, metavar="S", help="stop after S seconds; None: run until stopped")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="ground-station tail", description=__doc__.splitlines()[0])
+def build_parser() -> argparse.ArgumentParser:
+    parser = make_parser(PROG, __doc__.splitlines()[0].replace("`", ""), examples=EXAMPLES)
     add_arguments(parser)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING, stream=sys.stderr,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    from ground_station.cli import no_router_message, say
     from ground_station.node import FleetLink  # the Zenoh side
 
     try:
+        check_zenoh_args(args)
         config = build_config(settings_from_args(args))
     except ConfigError as exc:
-        print(f"ground-station tail: {exc}", file=sys.stderr)
-        return 2
+        return fail(PROG, zenoh_message(exc), EXIT_USAGE)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     tail = Tail(sys.stdout, args.json)
     end = None if args.duration is None else time.monotonic() + args.duration
-    import zenoh
-
     try:
-        with FleetLink(config, reports=True, statuses=args.status, alive=False, alerts=True) as link:
-            while not stop.is_set() and (end is None or time.monotonic() < end):
+        with FleetLink(config, reports=True, statuses=args.status, alive=False, alerts=True, on_event=say(PROG)) as link:
+            while not stop.is_set() and (end is None or time.monotonic() < end) and link.error is None:
                 msg = link.get(0.2)
                 if msg is not None:
                     tail.handle(msg)
             drops = link.drops
-    except zenoh.ZError as exc:
-        print(f"ground-station tail: cannot open the Zenoh session: {exc}", file=sys.stderr)
-        return 1
+            error = link.error
+            if error is None and not link.is_open and not stop.is_set():  # --duration ran out first
+                error = no_router_message(link) + f" within --duration {args.duration:g} s"
+    except ConfigError as exc:
+        return fail(PROG, exc, EXIT_USAGE)
     except BrokenPipeError:  # `tail | head`: quiet exit
         sys.stdout = open(os.devnull, "w")
         return 0
     print(f"ground-station tail: {dict(tail.counts)} printed, malformed {dict(tail.malformed)}, inbox drops {drops}",
           file=sys.stderr)
+    if error is not None:
+        return fail(PROG, error, EXIT_RUNTIME)
     return 0

@@ -1,6 +1,7 @@
 """Operator views of the ground station (text only; pure rendering + three small printers).
 
-- ``render(snapshot, stats, alerts)``: the screen as lines (UAV table, people, latest alerts).
+- ``render(snapshot, stats, alerts)``: the screen as lines (UAV table, people, latest alerts);
+  the header line ends with ``NO ROUTER (waiting for it)`` while ``stats["link_ok"]`` is False.
 - ``TtyView``: redraws the screen a few times a second (ANSI clear + home).
 - ``PlainView``: for a pipe or a log file: one line per new alert / UAV change, a summary line
   every ``summary_every_s``.
@@ -37,7 +38,8 @@ def render(snapshot: FleetSnapshot, stats: dict, alerts: Sequence[Alert], max_pe
         f"ground station  {time.strftime('%H:%M:%S', time.localtime(now / 1000))}  "
         f"uavs {len(snapshot.uavs)}  people {len(snapshot.people)}  reports {stats.get('reports', 0)}  "
         f"lost {stats.get('lost', 0)}  malformed {stats.get('malformed_total', 0)}  "
-        f"drops {stats.get('inbox_drops', 0)}  alerts {stats.get('alerts', 0)}",
+        f"drops {stats.get('inbox_drops', 0)}  alerts {stats.get('alerts', 0)}"
+        + ("  NO ROUTER (waiting for it)" if stats.get("link_ok") is False else ""),
         "",
         f"{'uav':<16} {'state':<5} {'seen':>6} {'rep/s':>6} {'fps':>5} {'lat_ms':>6} {'lost':>5} "
         f"{'ppl':>4} {'position':<22} {'alt_m':>6} {'gps':<4} {'cam':<4}",

@@ -159,3 +159,62 @@ def test_no_router_exits_1(tmp_path: Path) -> None:
     proc = subprocess.run([sys.executable, "-m", "ground_station.cli", "--connect", free_tcp_endpoint(), "--db",
                            str(tmp_path / "x.db"), "--duration", "1"], capture_output=True, text=True, timeout=30)
     assert proc.returncode == 1 and "cannot open the Zenoh session" in proc.stderr
+
+
+def reports_seen(lines: list[str]) -> list[int]:
+    return [o["seq"] for o in map(json.loads, lines) if o.get("kind") == "report"]
+
+
+def test_started_before_the_router_and_through_a_router_restart(tmp_path: Path) -> None:
+    """Both processes start with no router, wait for it, get reports once it is up, and get them
+    again after the router went away and came back on the same endpoint."""
+    endpoint = free_tcp_endpoint()
+    db, stats_path = tmp_path / "gs.db", tmp_path / "stats.json"
+    gs = spawn(["--connect", endpoint, "--db", str(db), "--stats-json", str(stats_path), "--tick-ms", "50",
+                "--json-log", "--stale-s", "60"])
+    tail = spawn(["tail", "--connect", endpoint, "--json"])
+    reader = LineReader(tail)
+    router = None
+    seq = 0
+    t0 = time.time_ns() // 1_000_000
+
+    def put_until(session, predicate, what: str) -> None:
+        def step():
+            nonlocal seq
+            session.put(keys.report_key("u1"), encode_report(report(seq=seq, stamp_ms=t0 + 100 * seq)))
+            seq += 1
+            return predicate()
+        wait_for(step, what)
+
+    try:
+        # no router yet: the ground station runs its loop (stats say no link) and neither exits
+        wait_for(lambda: read_stats(stats_path).get("link_ok") is False, "the ground station's stats while it waits")
+        time.sleep(1.5)  # more than one connect attempt each
+        assert gs.poll() is None and tail.poll() is None
+        router = RouterProcess([endpoint])
+        with zenoh.open(client_config(endpoint)) as s:
+            put_until(s, lambda: reader.pump() and reports_seen(reader.lines) and read_stats(stats_path).get("reports", 0) > 0,
+                      "reports at the tail and the ground station once the router is up")
+        assert router.stop()[0] == 0
+        router = None
+        wait_for(lambda: read_stats(stats_path).get("link_ok") is False, "the ground station to see the router gone")
+        assert gs.poll() is None and tail.poll() is None
+        before, printed = read_stats(stats_path)["reports"], len(reports_seen(reader.pump()))
+        router = RouterProcess([endpoint])  # the same endpoint: both reconnect by themselves
+        with zenoh.open(client_config(endpoint)) as s:
+            put_until(s, lambda: len(reports_seen(reader.pump())) > printed and read_stats(stats_path).get("reports", 0) > before,
+                      "reports at the tail and the ground station after the router came back")
+        wait_for(lambda: read_stats(stats_path).get("link_ok") is True, "the ground station's stats to show the link")
+    finally:
+        rc, _out, err = stop(gs)
+        trc, _tout, terr = stop(tail)
+        if router is not None:
+            router.stop()
+    assert rc == 0, err
+    assert trc == 0, terr
+    for text in (err, terr):
+        assert "waiting for the router at " + endpoint in text, text
+        assert "router link lost" in text and "router link back" in text, text
+        assert "Traceback" not in text, text
+    rows = sqlite3.connect(db).execute("SELECT seq FROM reports WHERE uav = 'u1'").fetchall()
+    assert len(rows) == read_stats(stats_path)["reports"] and len(rows) >= 2

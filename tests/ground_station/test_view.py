@@ -31,6 +31,13 @@ def test_render_empty_and_full() -> None:
     assert "u1" in text and "LOST" in text and "u1/2" in text and "Lying/none" in text and "UAV u2 lost" in text
 
 
+def test_header_says_when_no_router_is_connected() -> None:
+    snap = FleetState().snapshot(T0_MS)
+    assert "NO ROUTER" in render(snap, {"link_ok": False}, [])[0]
+    for stats in ({"link_ok": True}, {"link_ok": None}, {}):  # connected, or not a Zenoh link
+        assert "NO ROUTER" not in render(snap, stats, [])[0]
+
+
 def test_plain_view_prints_changes_once() -> None:
     out = io.StringIO()
     view = PlainView(out, summary_every_s=3600)
