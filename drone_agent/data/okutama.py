@@ -6,6 +6,8 @@ Label line (space separated, strings double-quoted, "Hand Shaking" contains a sp
 
 Coordinates are in the pixels of the ``<W>x<H>`` folder that holds the file; the reader scales
 them to the size of the frames it actually reads (real data: 3840x2160 labels, 1280x720 frames).
+The real data set writes integer coordinates and so does the writer; the reader also takes
+fractional ones.
 
 Layouts understood (label files and frame folders are found by video name, recursively):
 
@@ -121,16 +123,26 @@ def make_label(
 # --------------------------------------------------------------------------- writing
 
 
-def _fmt_coord(v: float) -> str:
-    r = round(float(v), 1)
-    return str(int(r)) if r == int(r) else f"{r:.1f}"
+def _pixel(v: float) -> int:
+    """The nearest integer pixel, halves up."""
+    return math.floor(float(v) + 0.5)
+
+
+def _pixel_span(lo: float, hi: float) -> tuple[int, int]:
+    """Integer ends of a box side; a side that would round to nothing keeps 1 px (the reader
+    needs min < max)."""
+    a, b = _pixel(lo), _pixel(hi)
+    return a, max(b, a + 1)
 
 
 def format_label_line(label: PersonLabel, scale_xy: tuple[float, float] = (1.0, 1.0)) -> str:
-    """One Okutama-Action label line; coordinates multiplied by scale_xy (to the folder's size)."""
+    """One Okutama-Action label line; coordinates multiplied by scale_xy (to the folder's size)
+    and written as integer pixels, as the real data set writes them (so each is within 0.5 px of
+    the scaled value). The reader also takes fractional coordinates."""
     sx, sy = scale_xy
     x0, y0, x1, y1 = label.xyxy
-    coords = " ".join(_fmt_coord(v) for v in (x0 * sx, y0 * sy, x1 * sx, y1 * sy))
+    (ix0, ix1), (iy0, iy1) = _pixel_span(x0 * sx, x1 * sx), _pixel_span(y0 * sy, y1 * sy)
+    coords = f"{ix0} {iy0} {ix1} {iy1}"
     flags = f"{int(label.lost)} {int(label.occluded)} {int(label.generated)}"
     names = "".join(f' "{a}"' for a in label.actions)
     return f'{label.track_id} {coords} {label.frame} {flags} "Person"{names}'

@@ -1,24 +1,39 @@
 """The evaluation of the paper's tables: detection AP, action AP, identity switches, timing.
 
-Pure metrics (vectorised numpy) over flat box tables, plus one shell, ``evaluate_model``, that
-runs a perception pipeline over a data set split and scores it.
+Metrics over flat box tables, plus one shell, ``evaluate_model``, that runs a perception
+pipeline over a data set split and scores it. Average precision is pycocotools' (``COCOeval``,
+box IoU), fed with these tables; what this module adds is how the tables map onto COCO:
 
-Conventions (those of COCO's ``cocoeval`` for boxes, checked against pycocotools in the tests):
-
-- IoU of boxes xyxy without the "+1"; IoU 0.5 is a match (>=).
-- Per image, detections are taken by decreasing score (ties: input order), at most
-  ``max_dets`` (100) per image. Each one is matched greedily to the unmatched ground-truth box
-  of highest IoU >= 0.5 that is not ignored; if there is none, to the best ignored one. A
-  detection matched to an ignored box is ignored (neither true nor false positive).
-- Ignore regions (``crowd``, COCO's iscrowd): IoU = intersection / detection area, and a region
-  can absorb any number of detections.
-- Precision is made monotone (the envelope from the right) and read at the 101 recall
-  thresholds 0, 0.01, ..., 1 (0 beyond the highest recall); AP = their mean. With no
-  non-ignored ground truth, AP is undefined: None (JSON null).
+- IoU of boxes without the "+1"; IoU 0.5 is a match (>=): ``params.iouThrs = [0.5]``.
+- Per image, detections are taken by decreasing score (ties: input order) and each is matched
+  greedily to the unmatched ground-truth box of highest IoU that is not ignored, else to the best
+  ignored one; a detection matched to an ignored box is ignored. Precision is made monotone and
+  read at COCO's 101 recall thresholds; AP = their mean. With no non-ignored ground truth, AP is
+  undefined: None (JSON null), where COCO writes -1.
+- No cap on detections per image: ``params.maxDets`` is set to the largest number of detections
+  any image has (COCO's 100 would drop boxes of crowded frames). ``max_dets`` caps on request.
+- Height bands, not COCO's areas: every annotation's "area" is set to its box height in pixels
+  (detections too, which COCO would give w x h), so ``params.areaRng`` selects heights. COCO's
+  ranges are closed, ours half-open [lo, hi): the upper end is ``nextafter(hi, -inf)``, which for
+  floats is exactly "< hi". Ground truth outside the band is ignored, and so are unmatched
+  detections outside it, as COCO does with areas.
+- Ignore regions (``crowd``) are COCO's ``iscrowd``: IoU = intersection / detection area, any
+  number of detections absorbed. Boxes merely ignored (matched at most once, like out-of-band
+  ones) get "area" -1, below every range: pycocotools overwrites an "ignore" key with iscrowd, so
+  the area is the only way to mark them.
+- Action AP: one COCO category per action class. Every predicted box is a detection of every
+  class c, scored conf x p(c); the ground truth of c is the boxes carrying c (plus the ignore
+  regions, in every class).
+- Counts (true and false positives, non-ignored ground truth) are read from COCO's per-image
+  results (``evalImgs``), and the video bootstrap re-accumulates those per-image results over
+  each resample (matching is per image, so it is the same as evaluating the resampled set).
 """
 
 from __future__ import annotations
 
+import contextlib
+import copy
+import io
 import math
 import time
 from dataclasses import dataclass
@@ -26,6 +41,8 @@ from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
 import numpy as np
+from pycocotools.coco import COCO
+from pycocotools.cocoeval import COCOeval, Params
 from scipy.optimize import linear_sum_assignment
 
 from common.actions import PRIMARY, SECONDARY, SECONDARY_WITH_NONE
@@ -33,9 +50,8 @@ from common.errors import ConfigError
 from drone_agent.perception.nms import iou_matrix
 
 IOU_THRESHOLD = 0.5
-MAX_DETS = 100
-# COCO's recall thresholds, computed exactly as cocoeval does.
-RECALL_THRESHOLDS = np.linspace(0.0, 1.00, int(np.round((1.00 - 0.0) / 0.01)) + 1)
+# COCO's recall thresholds 0, 0.01, ..., 1 (cocoeval's own array).
+RECALL_THRESHOLDS = Params(iouType="bbox").recThrs
 # Person height bands at the evaluated frame size, half-open: [lo, hi) pixels.
 HEIGHT_BANDS_PX: dict[str, tuple[float, float]] = {
     "small": (0.0, 16.0),
@@ -172,79 +188,144 @@ class APResult:
     fp: int     # false positives over all scores
 
 
-def _pair_iou(d: np.ndarray, g: np.ndarray, crowd: np.ndarray) -> np.ndarray:
-    """IoU of row-aligned box pairs; for crowd regions intersection / detection area."""
-    iw = np.minimum(d[:, 2], g[:, 2]) - np.maximum(d[:, 0], g[:, 0])
-    ih = np.minimum(d[:, 3], g[:, 3]) - np.maximum(d[:, 1], g[:, 1])
-    inter = np.where((iw > 0) & (ih > 0), iw * ih, 0.0)
-    da = (d[:, 2] - d[:, 0]) * (d[:, 3] - d[:, 1])
-    ga = (g[:, 2] - g[:, 0]) * (g[:, 3] - g[:, 1])
-    union = np.where(crowd, da, da + ga - inter)
-    return np.divide(inter, union, out=np.zeros_like(inter), where=inter > 0)
+@dataclass(frozen=True)
+class _Boxes:
+    """One side of a COCO evaluation, flat: image position, category index, xyxy, the "area"
+    COCO reads (box height; -1 for ignored ground truth) and iscrowd (ground truth) or score."""
+
+    image: np.ndarray
+    cat: np.ndarray
+    xyxy: np.ndarray
+    area: np.ndarray
+    value: np.ndarray
+
+    @classmethod
+    def tiled(cls, image, xyxy, value, k: int, area=None) -> "_Boxes":
+        """The same boxes once per category 0..k-1 (``value`` and ``area``: (k * n,) or (n,))."""
+        n = len(xyxy)
+        height = xyxy[:, 3] - xyxy[:, 1]
+        value = np.asarray(value).reshape(-1)
+        return cls(np.tile(image, k), np.repeat(np.arange(k), n), np.tile(xyxy, (k, 1)),
+                   np.tile(height, k) if area is None else area, value if len(value) == k * n else np.tile(value, k))
+
+    def annotations(self, key: str) -> list[dict]:
+        """COCO annotations (ids from 1; images and categories from 1); ``key``: iscrowd or score."""
+        x0, y0 = self.xyxy[:, 0], self.xyxy[:, 1]
+        w, h = self.xyxy[:, 2] - x0, self.xyxy[:, 3] - y0
+        values = self.value.astype(int if key == "iscrowd" else float).tolist()
+        return [
+            {"id": n, "image_id": i, "category_id": c, "bbox": [a, b, cw, ch], "area": ar, key: v}
+            for n, i, c, a, b, cw, ch, ar, v in zip(
+                range(1, len(self.image) + 1), (self.image + 1).tolist(), (self.cat + 1).tolist(), x0.tolist(),
+                y0.tolist(), w.tolist(), h.tolist(), self.area.astype(float).tolist(), values)
+        ]
 
 
-def _outside(heights: np.ndarray, band: tuple[float, float] | None) -> np.ndarray:
+def _height_range(band: tuple[float, float] | None) -> list[float]:
+    """COCO's closed area range for the heights [lo, hi): the upper end is the float below hi, so
+    that "<= end" is exactly "< hi". Heights are >= 0 (and ignored boxes sit at -1, below)."""
     if band is None:
-        return np.zeros(len(heights), bool)
-    return (heights < band[0]) | (heights >= band[1])
+        return [0.0, math.inf]
+    lo, hi = band
+    return [max(float(lo), 0.0), float(np.nextafter(hi, -np.inf)) if math.isfinite(hi) else math.inf]
 
 
-def _greedy_match(
-    gt_image: np.ndarray, gt_xyxy: np.ndarray, gt_ignore: np.ndarray, gt_crowd: np.ndarray,
-    dt_image: np.ndarray, dt_xyxy: np.ndarray, dt_rank: np.ndarray, iou_threshold: float,
-) -> np.ndarray:
-    """Matched ground-truth index per detection (-1: none), COCO's greedy rule.
+class _CocoRun:
+    """One pycocotools evaluation (IoU threshold, K categories x height ranges), evaluated once.
 
-    Detections of different images never compete, so all images are matched at once, one
-    per-image score rank at a time (<= max_dets steps of vector work).
+    ``results`` accumulates it over all images or over a sequence of image positions (repeats
+    allowed, in that order), reusing COCO's per-image matches: matching never crosses images.
     """
-    n_dt = len(dt_image)
-    match = np.full(n_dt, -1, dtype=np.int64)
-    if n_dt == 0 or len(gt_image) == 0:
-        return match
-    # Ground truth sorted by image, non-ignored first, then input order: COCO's scan order.
-    g_order = np.lexsort((gt_ignore, gt_image))
-    g_img = gt_image[g_order]
-    lo = np.searchsorted(g_img, dt_image, side="left")
-    cnt = np.searchsorted(g_img, dt_image, side="right") - lo
-    pair_dt = np.repeat(np.arange(n_dt), cnt)
-    starts = np.cumsum(cnt) - cnt
-    pair_pos = np.repeat(lo, cnt) + (np.arange(len(pair_dt)) - np.repeat(starts, cnt))
-    pair_gt = g_order[pair_pos]
-    iou = _pair_iou(dt_xyxy[pair_dt], gt_xyxy[pair_gt], gt_crowd[pair_gt])
-    ok = iou >= min(iou_threshold, 1 - 1e-10)
-    pair_dt, pair_pos, pair_gt, iou = pair_dt[ok], pair_pos[ok], pair_gt[ok], iou[ok]
-    # Within a detection, the preferred candidate sorts last: non-ignored, highest IoU, and on
-    # ties the later one in scan order (cocoeval replaces its best on equal IoU).
-    rank = dt_rank[pair_dt]
-    srt = np.lexsort((pair_pos, iou, ~gt_ignore[pair_gt], pair_dt, rank))
-    pair_dt, pair_gt, rank = pair_dt[srt], pair_gt[srt], rank[srt]
-    taken = np.zeros(len(gt_image), bool)
-    bounds = np.flatnonzero(np.r_[True, rank[1:] != rank[:-1], True]) if len(rank) else np.zeros(1, np.int64)
-    for s, e in zip(bounds[:-1], bounds[1:]):
-        d, g = pair_dt[s:e], pair_gt[s:e]
-        free = ~taken[g] | gt_crowd[g]
-        d, g = d[free], g[free]
-        if len(d) == 0:
-            continue
-        last = np.r_[d[1:] != d[:-1], True]
-        match[d[last]] = g[last]
-        taken[g[last]] = True
-    return match
+
+    def __init__(self, n_images: int, n_cats: int, gt: _Boxes, dt: _Boxes, ranges: Sequence[Sequence[float]],
+                 iou_threshold: float = IOU_THRESHOLD, max_dets: int | None = None):
+        if max_dets is not None and max_dets < 1:
+            raise ConfigError(f"expected max_dets >= 1, got {max_dets}")
+        if max_dets is None:  # no cap: the most detections of any image and category
+            max_dets = max(1, int(np.bincount(dt.image * n_cats + dt.cat).max())) if len(dt.image) else 1
+        self.n_images, self.n_cats, self.n_ranges = n_images, n_cats, len(ranges)
+        images = [{"id": i} for i in range(1, n_images + 1)]
+        cats = [{"id": c} for c in range(1, n_cats + 1)]
+        with contextlib.redirect_stdout(io.StringIO()):  # pycocotools prints its progress
+            coco_gt, coco_dt = COCO(), COCO()
+            coco_gt.dataset = {"images": images, "categories": cats, "annotations": gt.annotations("iscrowd")}
+            # Detections are given as a data set of their own rather than through loadRes, which
+            # would set "area" to w x h.
+            coco_dt.dataset = {"images": images, "categories": cats, "annotations": dt.annotations("score")}
+            coco_gt.createIndex()
+            coco_dt.createIndex()
+            ev = COCOeval(coco_gt, coco_dt, "bbox")
+            p = ev.params
+            p.imgIds, p.catIds = list(range(1, n_images + 1)), list(range(1, n_cats + 1))
+            p.iouThrs = np.array([float(iou_threshold)])
+            p.maxDets = [int(max_dets)]
+            p.areaRng = [list(r) for r in ranges]
+            p.areaRngLbl = [str(a) for a in range(len(ranges))]
+            ev.evaluate()
+        self._ev = ev
+
+    def _accumulated(self, images: np.ndarray | None) -> COCOeval:
+        ev = self._ev
+        if images is not None:
+            ev = copy.copy(ev)
+            i0 = self.n_images
+            ev.evalImgs = [self._ev.evalImgs[ka * i0 + int(i)] for ka in range(self.n_cats * self.n_ranges) for i in images]
+            ev._paramsEval = copy.deepcopy(self._ev._paramsEval)
+            ev._paramsEval.imgIds = list(range(1, len(images) + 1))
+            ev.params = copy.deepcopy(ev._paramsEval)
+        with contextlib.redirect_stdout(io.StringIO()):
+            ev.accumulate()
+        return ev
+
+    def aps(self, images: np.ndarray | None = None) -> np.ndarray:
+        """(K, A) APs, NaN where undefined (no non-ignored ground truth)."""
+        precision = self._accumulated(images).eval["precision"][0, :, :, :, 0]
+        return np.where((precision < 0).any(axis=0), np.nan, precision.mean(axis=0))
+
+    def results(self, images: np.ndarray | None = None) -> list[list[APResult]]:
+        """APResult per category, per height range."""
+        ev = self._accumulated(images)
+        precision = ev.eval["precision"][0, :, :, :, 0]
+        n_i = len(ev._paramsEval.imgIds)
+        out = []
+        for k in range(self.n_cats):
+            row = []
+            for a in range(self.n_ranges):
+                start = (k * self.n_ranges + a) * n_i
+                per_image = [e for e in ev.evalImgs[start:start + n_i] if e is not None]
+                n_gt, tp, fp = _counts(per_image)
+                q = precision[:, k, a]
+                defined = n_gt > 0 and (q >= 0).all()
+                row.append(APResult(float(q.mean()) if defined else None, q.copy() if defined else np.zeros(len(q)),
+                                    n_gt, tp, fp))
+            out.append(row)
+        return out
+
+
+def _counts(per_image: list[dict]) -> tuple[int, int, int]:
+    """Non-ignored ground truth, true and false positives, from COCO's per-image results."""
+    if not per_image:
+        return 0, 0, 0
+    matched = np.concatenate([e["dtMatches"][0] for e in per_image]) > 0
+    counted = ~np.concatenate([e["dtIgnore"][0] for e in per_image]).astype(bool)
+    gt_ignored = np.concatenate([np.asarray(e["gtIgnore"], float) for e in per_image])
+    return (int(np.count_nonzero(gt_ignored == 0)), int(np.count_nonzero(matched & counted)),
+            int(np.count_nonzero(~matched & counted)))
 
 
 def average_precision(
     gt_image, gt_xyxy, dt_image, dt_xyxy, dt_score, *,
     gt_ignore=None, gt_crowd=None, height_band_px: tuple[float, float] | None = None,
-    iou_threshold: float = IOU_THRESHOLD, max_dets: int = MAX_DETS,
+    iou_threshold: float = IOU_THRESHOLD, max_dets: int | None = None,
 ) -> APResult:
-    """COCO-style AP of one class over many images (see the module docstring).
+    """COCO AP of one class over many images (see the module docstring).
 
     Image indices are any integers (order = image order, which breaks score ties).
     ``height_band_px`` = [lo, hi): ground truth whose height is outside the band is ignored
     (so are the detections matched to it), and so are unmatched detections whose height is
     outside the band. ``gt_ignore``: boxes ignored like that (matched at most once);
-    ``gt_crowd``: ignore regions.
+    ``gt_crowd``: ignore regions. ``max_dets``: at most that many detections per image (default:
+    all).
     """
     gt_xyxy = _as_boxes(gt_xyxy, "ground-truth")
     dt_xyxy = _as_boxes(dt_xyxy, "predicted")
@@ -253,47 +334,17 @@ def average_precision(
     dt_score = np.asarray(dt_score, dtype=np.float64).reshape(-1)
     if len(dt_score) != len(dt_xyxy) or not np.isfinite(dt_score).all():
         raise ConfigError(f"expected {len(dt_xyxy)} finite scores, got {len(dt_score)} (or NaN)")
-    if max_dets < 1:
-        raise ConfigError(f"expected max_dets >= 1, got {max_dets}")
     g = len(gt_xyxy)
     crowd = np.zeros(g, bool) if gt_crowd is None else np.asarray(gt_crowd, bool).reshape(-1)
     ignore = np.zeros(g, bool) if gt_ignore is None else np.asarray(gt_ignore, bool).reshape(-1)
     if len(crowd) != g or len(ignore) != g:
         raise ConfigError(f"expected {g} ignore / crowd flags, got {len(ignore)} / {len(crowd)}")
-    ignore = ignore | crowd | _outside(gt_xyxy[:, 3] - gt_xyxy[:, 1], height_band_px)
-
-    # Per image by decreasing score (stable), at most max_dets.
-    order = np.lexsort((-dt_score, dt_image))
-    img_sorted = dt_image[order]
-    first = np.r_[True, img_sorted[1:] != img_sorted[:-1]] if len(order) else np.zeros(0, bool)
-    rank = np.arange(len(order)) - np.maximum.accumulate(np.where(first, np.arange(len(order)), 0))
-    keep = order[rank < max_dets]
-    rank = rank[rank < max_dets]
-
-    match = _greedy_match(gt_image, gt_xyxy, ignore, crowd, dt_image[keep], dt_xyxy[keep], rank, iou_threshold)
-    matched = match >= 0
-    heights = dt_xyxy[keep, 3] - dt_xyxy[keep, 1]
-    dt_ignored = _outside(heights, height_band_px) & ~matched
-    dt_ignored[matched] = ignore[match[matched]]
-
-    # All images together by decreasing score; ties keep image order, then per-image rank.
-    s = np.argsort(-dt_score[keep], kind="stable")
-    s = s[~dt_ignored[s]]
-    tp = matched[s]
-    n_gt = int(np.count_nonzero(~ignore))
-    tpc = np.cumsum(tp)
-    fpc = np.cumsum(~tp)
-    if n_gt == 0:
-        return APResult(None, np.zeros(len(RECALL_THRESHOLDS)), 0, int(tpc[-1]) if len(s) else 0, len(s))
-    rc = tpc / n_gt
-    pr = tpc / (fpc + tpc + np.spacing(1))
-    envelope = np.maximum.accumulate(pr[::-1])[::-1]
-    at = np.searchsorted(rc, RECALL_THRESHOLDS, side="left")
-    q = np.zeros(len(RECALL_THRESHOLDS))
-    inside = at < len(envelope)
-    q[inside] = envelope[at[inside]]
-    n_tp = int(tpc[-1]) if len(s) else 0
-    return APResult(float(q.mean()), q, n_gt, n_tp, len(s) - n_tp)
+    images, position = np.unique(np.r_[gt_image, dt_image], return_inverse=True)
+    gt = _Boxes(position[:g], np.zeros(g, np.int64), gt_xyxy,
+                np.where(ignore, -1.0, gt_xyxy[:, 3] - gt_xyxy[:, 1]), crowd)
+    dt = _Boxes.tiled(position[g:], dt_xyxy, dt_score, 1)
+    run = _CocoRun(len(images), 1, gt, dt, [_height_range(height_band_px)], iou_threshold, max_dets)
+    return run.results()[0][0]
 
 
 def mean_ap(results: dict[str, APResult]) -> float | None:
@@ -302,27 +353,52 @@ def mean_ap(results: dict[str, APResult]) -> float | None:
     return float(np.mean(aps)) if aps else None
 
 
+def _n_images(gt: GroundTruth, pred: Predictions) -> int:
+    if len(pred.image) and pred.image.min() < 0:
+        raise ConfigError(f"expected prediction image indices >= 0, got {pred.image.min()}")
+    return max(gt.n_images, int(pred.image.max()) + 1 if len(pred.image) else 0)
+
+
+def _detection_run(gt: GroundTruth, pred: Predictions, bands: Sequence[tuple[float, float] | None], **kw) -> _CocoRun:
+    return _CocoRun(_n_images(gt, pred), 1, _Boxes.tiled(gt.image, gt.xyxy, gt.crowd, 1),
+                    _Boxes.tiled(pred.image, pred.xyxy, pred.conf, 1), [_height_range(b) for b in bands], **kw)
+
+
 def detection_ap(gt: GroundTruth, pred: Predictions, **kw) -> dict[str, APResult]:
     """Person-box AP, keys "all" and the HEIGHT_BANDS_PX names (rule: ``average_precision``)."""
     bands: dict[str, tuple[float, float] | None] = {"all": None, **HEIGHT_BANDS_PX}
-    return {
-        name: average_precision(
-            gt.image, gt.xyxy, pred.image, pred.xyxy, pred.conf, gt_crowd=gt.crowd, height_band_px=band, **kw
-        )
-        for name, band in bands.items()
-    }
+    return dict(zip(bands, _detection_run(gt, pred, list(bands.values()), **kw).results()[0]))
 
 
 def detection_recall_by_primary(gt: GroundTruth, pred: Predictions, **kw) -> dict[str, float | None]:
     """Per primary action, the fraction of its people that some detection finds (IoU 0.5, any
     score, the AP matching rules; None: no such people). An action's AP is bounded by it, so it
-    says whether the detector or the action head loses an action."""
-    out = {}
-    for c, name in enumerate(PRIMARY):
-        r = average_precision(gt.image, gt.xyxy, pred.image, pred.xyxy, pred.conf, gt_crowd=gt.crowd,
-                              gt_ignore=gt.primary != c, **kw)
-        out[name] = r.tp / r.n_gt if r.n_gt else None
-    return out
+    says whether the detector or the action head loses an action.
+
+    One category per action: every box is ground truth, those of other actions ignored (matched
+    at most once, "area" -1), and every detection is a detection of it at its confidence."""
+    k, g = len(PRIMARY), len(gt.image)
+    cat = np.repeat(np.arange(k), g)
+    area = np.where(np.tile(gt.primary, k) == cat, np.tile(gt.xyxy[:, 3] - gt.xyxy[:, 1], k), -1.0)
+    run = _CocoRun(_n_images(gt, pred), k, _Boxes.tiled(gt.image, gt.xyxy, gt.crowd, k, area=area),
+                   _Boxes.tiled(pred.image, pred.xyxy, pred.conf, k), [_height_range(None)], **kw)
+    return {name: r.tp / r.n_gt if r.n_gt else None for name, (r,) in zip(PRIMARY, run.results())}
+
+
+def _action_run(gt: GroundTruth, pred: Predictions, **kw) -> _CocoRun | None:
+    """Categories: PRIMARY, then SECONDARY (not "none"). Ground truth of a class: its boxes and
+    the ignore regions; every predicted box is a detection of every class at conf x p(class)."""
+    if pred.primary_p is None or pred.secondary_p is None:
+        return None
+    gt_class = [gt.primary == c for c in range(len(PRIMARY))] + [gt.secondary == c for c in range(len(SECONDARY))]
+    rows = [np.flatnonzero(sel | gt.crowd) for sel in gt_class]
+    r = np.concatenate(rows)
+    height = gt.xyxy[r, 3] - gt.xyxy[r, 1]
+    gts = _Boxes(gt.image[r], np.repeat(np.arange(len(rows)), [len(x) for x in rows]), gt.xyxy[r], height, gt.crowd[r])
+    probs = np.concatenate([pred.primary_p, pred.secondary_p[:, :len(SECONDARY)]], axis=1)
+    scores = (pred.conf[:, None] * probs).T.reshape(-1)  # category-major, like _Boxes.tiled
+    dts = _Boxes.tiled(pred.image, pred.xyxy, scores, len(rows))
+    return _CocoRun(_n_images(gt, pred), len(rows), gts, dts, [_height_range(None)], **kw)
 
 
 def action_ap(gt: GroundTruth, pred: Predictions, **kw) -> tuple[dict[str, APResult], dict[str, APResult]] | None:
@@ -332,68 +408,55 @@ def action_ap(gt: GroundTruth, pred: Predictions, **kw) -> tuple[dict[str, APRes
     to the ground-truth boxes carrying c (others are not ground truth of c). Secondary "none"
     is not a class here. None when the predictions carry no action probabilities.
     """
-    if pred.primary_p is None or pred.secondary_p is None:
+    run = _action_run(gt, pred, **kw)
+    if run is None:
         return None
-
-    def per_class(names: Sequence[str], gt_class: np.ndarray, probs: np.ndarray) -> dict[str, APResult]:
-        out = {}
-        for c, name in enumerate(names):
-            sel = (gt_class == c) | gt.crowd
-            out[name] = average_precision(
-                gt.image[sel], gt.xyxy[sel], pred.image, pred.xyxy, pred.conf * probs[:, c], gt_crowd=gt.crowd[sel], **kw
-            )
-        return out
-
-    return per_class(PRIMARY, gt.primary, pred.primary_p), per_class(SECONDARY, gt.secondary, pred.secondary_p)
-
-
-def _take_videos(gt: GroundTruth, pred: Predictions, pick: np.ndarray) -> tuple[GroundTruth, Predictions]:
-    """The ground truth and predictions of the videos ``pick`` (indices into the videos present,
-    repeats allowed), renumbered as a data set of len(pick) videos."""
-    _, first, count = np.unique(gt.image_video, return_index=True, return_counts=True)
-    g_img, g_rows, p_img, p_rows, iv = [], [], [], [], []
-    off = 0
-    for k, v in enumerate(pick):
-        s, c = first[v], count[v]
-        gs = np.flatnonzero((gt.image >= s) & (gt.image < s + c))
-        ps = np.flatnonzero((pred.image >= s) & (pred.image < s + c))
-        g_rows.append(gs); g_img.append(gt.image[gs] - s + off)
-        p_rows.append(ps); p_img.append(pred.image[ps] - s + off)
-        iv.append(np.full(c, k))
-        off += c
-    g, q = np.concatenate(g_rows), np.concatenate(p_rows)
-    sub_gt = GroundTruth(np.concatenate(g_img), gt.xyxy[g], gt.track[g], gt.primary[g], gt.secondary[g], gt.crowd[g],
-                         np.concatenate(iv))
-    sub_pred = Predictions(np.concatenate(p_img), pred.xyxy[q], pred.conf[q], pred.track[q],
-                           None if pred.primary_p is None else pred.primary_p[q],
-                           None if pred.secondary_p is None else pred.secondary_p[q])
-    return sub_gt, sub_pred
+    res = [r for (r,) in run.results()]
+    return dict(zip(PRIMARY, res[:len(PRIMARY)])), dict(zip(SECONDARY, res[len(PRIMARY):]))
 
 
 HEADLINE = ("det_ap50", "primary_map", "secondary_map")
 
 
+class _Headline:
+    """The headline figures of one model, evaluated once, for all images or any resample of them."""
+
+    def __init__(self, gt: GroundTruth, pred: Predictions):
+        self._det = _detection_run(gt, pred, [None])
+        self._actions = _action_run(gt, pred)
+
+    def values(self, images: np.ndarray | None = None) -> dict[str, float | None]:
+        as_float = lambda v: None if np.isnan(v) else float(v)  # noqa: E731
+        out = {"det_ap50": as_float(self._det.aps(images)[0, 0]), "primary_map": None, "secondary_map": None}
+        if self._actions is not None:
+            aps = self._actions.aps(images)[:, 0]
+            for key, part in (("primary_map", aps[:len(PRIMARY)]), ("secondary_map", aps[len(PRIMARY):])):
+                defined = part[~np.isnan(part)]
+                out[key] = float(np.mean(defined)) if len(defined) else None
+        return out
+
+
 def headline(gt: GroundTruth, pred: Predictions) -> dict[str, float | None]:
     """det AP50 (all heights) and the two action mAPs (None without action columns)."""
-    out = {"det_ap50": average_precision(gt.image, gt.xyxy, pred.image, pred.xyxy, pred.conf, gt_crowd=gt.crowd).ap,
-           "primary_map": None, "secondary_map": None}
-    actions = action_ap(gt, pred)
-    if actions is not None:
-        out["primary_map"], out["secondary_map"] = mean_ap(actions[0]), mean_ap(actions[1])
-    return out
+    return _Headline(gt, pred).values()
 
 
 def _resampled(gt: GroundTruth, preds: Sequence[Predictions], n: int, seed: int) -> dict[str, list[list[float]]]:
     """Per headline key, per resample of the videos with replacement, the value of each of
-    ``preds`` on the same resampled videos (resamples where some value is undefined are left out)."""
+    ``preds`` on the same resampled videos (resamples where some value is undefined are left out).
+    Images of one video are consecutive; a resample is the images of the drawn videos, in draw
+    order."""
     if n < 2:
         raise ConfigError(f"expected at least 2 bootstrap resamples, got {n}")
     rng = np.random.default_rng(seed)
-    n_videos = len(np.unique(gt.image_video))
+    _, first, count = np.unique(gt.image_video, return_index=True, return_counts=True)
+    n_videos = len(first)
+    runs = [_Headline(gt, p) for p in preds]
     draws: dict[str, list[list[float]]] = {k: [] for k in HEADLINE}
     for _ in range(n):
         pick = rng.integers(0, n_videos, n_videos)
-        values = [headline(*_take_videos(gt, p, pick)) for p in preds]
+        images = np.concatenate([np.arange(first[v], first[v] + count[v]) for v in pick])
+        values = [r.values(images) for r in runs]
         for k in HEADLINE:
             if all(v[k] is not None for v in values):
                 draws[k].append([v[k] for v in values])
@@ -577,6 +640,22 @@ def _visible_ground_truth(videos, frames_per_video: Sequence[int]) -> tuple[Grou
     return gt, tuple(frames)
 
 
+def frames_to_evaluate(videos, max_frames: int | None = None) -> list[int]:
+    """Frames to run per video (the first ``max_frames`` of each); ConfigError unless there are
+    enough to time (WARMUP_FRAMES + MIN_TIMED_FRAMES), so a run is refused before it starts."""
+    if max_frames is not None and max_frames < 1:
+        raise ConfigError(f"expected max_frames >= 1, got {max_frames}")
+    videos = tuple(videos)
+    counts = [len(v.frame_paths) if max_frames is None else min(max_frames, len(v.frame_paths)) for v in videos]
+    total = sum(counts)
+    if total - WARMUP_FRAMES < MIN_TIMED_FRAMES:
+        raise ConfigError(
+            f"expected >= {WARMUP_FRAMES + MIN_TIMED_FRAMES} frames ({WARMUP_FRAMES} warm-up + "
+            f"{MIN_TIMED_FRAMES} timed) in {len(videos)} videos, got {total}"
+        )
+    return counts
+
+
 def collect(
     dataset, perception, max_frames: int | None = None, progress: bool = True,
     clock: Callable[[], float] = time.perf_counter, read: Callable | None = None,
@@ -588,16 +667,9 @@ def collect(
     from drone_agent.data.okutama import read_frame
 
     read = read_frame if read is None else read
-    if max_frames is not None and max_frames < 1:
-        raise ConfigError(f"expected max_frames >= 1, got {max_frames}")
     videos = tuple(dataset.videos)
-    counts = [len(v.frame_paths) if max_frames is None else min(max_frames, len(v.frame_paths)) for v in videos]
+    counts = frames_to_evaluate(videos, max_frames)
     total = sum(counts)
-    if total - WARMUP_FRAMES < MIN_TIMED_FRAMES:
-        raise ConfigError(
-            f"expected >= {WARMUP_FRAMES + MIN_TIMED_FRAMES} frames ({WARMUP_FRAMES} warm-up + "
-            f"{MIN_TIMED_FRAMES} timed) in {len(videos)} videos, got {total}"
-        )
     gt, frames = _visible_ground_truth(videos, counts)
     dets, ms = [], []
     with tqdm(total=total, desc="evaluate", unit="frame", disable=not progress) as bar:

@@ -6,6 +6,10 @@
 Prints the detection row and the action table, writes the results JSON, the PR curves (PNG,
 next to the JSON unless --plots says where) and, with --predictions-out, COCO results whose
 image ids match `drone-agent convert` (``okutama.image_id``).
+
+Expected faults are one line, ``drone-agent evaluate: ...``, found before the model runs: exit 2
+for a bad flag, an output that cannot be written, a missing or unreadable data set, a split
+without videos or with too few frames to time; exit 3 for weights that are missing or invalid.
 """
 
 from __future__ import annotations
@@ -16,11 +20,21 @@ import sys
 from pathlib import Path
 
 from common.actions import PRIMARY, SECONDARY
-from common.errors import FleetError, WeightsError
+from common.cli import EXIT_USAGE, EXIT_WEIGHTS, ensure_writable_dir, ensure_writable_file, fail, positive_int, set_examples
+from common.errors import DataSetError, FleetError, WeightsError
 from drone_agent.data.okutama import LABEL_SETS, DataSet, image_id
-from drone_agent.training.evaluate import HEADLINE, Collected, bootstrap_intervals, coco_results, collect, results_of
+from drone_agent.training.evaluate import (
+    HEADLINE,
+    Collected,
+    bootstrap_intervals,
+    coco_results,
+    collect,
+    frames_to_evaluate,
+    results_of,
+)
 from drone_agent.training.plots import save_pr_curves
 
+PROG = "drone-agent evaluate"
 NO_WEIGHTS_MESSAGE = "no shipped weights yet: pass --weights"
 
 
@@ -28,22 +42,41 @@ class _CannotLoad(Exception):
     """The model cannot be loaded; the message is for the user."""
 
 
+def resamples(text: str) -> int:
+    """--bootstrap: 0 (none) or at least 2 resamples."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 0 (no intervals) or an integer >= 2, got {text!r}") from None
+    if n != 0 and n < 2:
+        raise argparse.ArgumentTypeError(f"expected 0 (no intervals) or an integer >= 2, got {text}")
+    return n
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", required=True, type=Path, help="data set directory (Okutama-Action layout)")
-    parser.add_argument("--weights", type=Path, default=None, help="checkpoint (default: the shipped weights)")
-    parser.add_argument("--split", default="test", choices=("train", "test", "all"), help="videos to evaluate (default test)")
-    parser.add_argument("--json", required=True, type=Path, help="results JSON to write")
-    parser.add_argument("--predictions-out", type=Path, default=None, help="also write the detections as COCO results")
-    parser.add_argument("--max-frames", type=int, default=None, help="only the first N frames of each video")
-    parser.add_argument("--plots", type=Path, default=None, help="folder for the PR-curve PNGs (default: next to --json)")
+    set_examples(parser, [
+        "drone-agent evaluate --data data/okutama --weights runs/a/best.pt --json results/a.json",
+        "drone-agent evaluate --data data/synth --weights w.pt --split all --max-frames 60 --json r.json "
+        "--predictions-out r_coco.json --bootstrap 200",
+    ])
+    parser.add_argument("--data", required=True, type=Path, default=argparse.SUPPRESS, metavar="DIR", help="data set directory (Okutama-Action layout)")
+    parser.add_argument("--weights", type=Path, default=None, help="checkpoint (None: the shipped weights)")
+    parser.add_argument("--split", default="test", choices=("train", "test", "all"), help="videos to evaluate")
+    parser.add_argument("--json", required=True, type=Path, default=argparse.SUPPRESS, metavar="FILE", help="results JSON to write")
+    parser.add_argument("--predictions-out", type=Path, default=None, metavar="FILE",
+                        help="also write the detections as COCO results")
+    parser.add_argument("--max-frames", type=positive_int, default=None, metavar="N",
+                        help="only the first N frames of each video (None: all)")
+    parser.add_argument("--plots", type=Path, default=None, metavar="DIR",
+                        help="folder for the PR-curve PNGs (None: next to --json)")
     parser.add_argument("--label-set", default=LABEL_SETS[0], choices=LABEL_SETS, help="ground-truth label set")
-    parser.add_argument("--threads", type=int, default=2, help="inference threads")
+    parser.add_argument("--threads", type=positive_int, default=2, metavar="N", help="inference threads")
     parser.add_argument("--float", action="store_true",
                         help="run the float network of a checkpoint that has an int8 one (`drone-agent quantize`)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("--bootstrap", type=int, default=0, metavar="N",
+    parser.add_argument("--bootstrap", type=resamples, default=0, metavar="N",
                         help="also give 95 %% intervals of det_ap50 / primary_map / secondary_map over N resamples "
-                             "of the videos (key \"bootstrap\"; e.g. 200)")
+                             "of the videos (key \"bootstrap\"; e.g. 200; 0: none)")
 
 
 def load_perception(weights: Path | None, threads: int, int8: bool = True):
@@ -114,14 +147,29 @@ def _write_json(path: Path, obj) -> None:
     tmp.replace(path)
 
 
+def _check_before_work(args: argparse.Namespace) -> DataSet:
+    """Everything that can be refused without running the model: outputs writable, the data set
+    readable, with enough frames in the split. ConfigError / DataSetError, one line."""
+    ensure_writable_file(args.json, "results file (--json)")
+    ensure_writable_file(args.predictions_out, "COCO results file (--predictions-out)")
+    ensure_writable_dir(args.plots if args.plots is not None else args.json.parent, "plots folder (--plots)")
+    dataset = DataSet.open(args.data, split=args.split, label_set=args.label_set)
+    if not dataset.videos:
+        raise DataSetError(f"expected videos of split {args.split!r} in {args.data}, got none (see --split)")
+    frames_to_evaluate(dataset.videos, args.max_frames)
+    return dataset
+
+
 def main(args: argparse.Namespace) -> int:
+    try:
+        dataset = _check_before_work(args)
+    except FleetError as exc:
+        return fail(PROG, exc, EXIT_USAGE)
     try:
         perception = load_perception(args.weights, args.threads, int8=not args.float)
     except _CannotLoad as exc:
-        print(f"drone-agent evaluate: {exc}", file=sys.stderr)
-        return 2
+        return fail(PROG, exc, EXIT_WEIGHTS)
     try:
-        dataset = DataSet.open(args.data, split=args.split, label_set=args.label_set)
         collected = collect(dataset, perception, max_frames=args.max_frames, progress=not args.no_progress)
         results = results_of(collected, str(perception.model_id), args.data, args.split, args.label_set)
         results["weights"] = None if args.weights is None else str(args.weights)
@@ -130,14 +178,16 @@ def main(args: argparse.Namespace) -> int:
             results["bootstrap"] = bootstrap_intervals(collected.gt, collected.pred, args.bootstrap)
         image_ids = _image_ids(collected, args.data, args.split, args.label_set, dataset) if args.predictions_out else None
     except FleetError as exc:
-        print(f"drone-agent evaluate: {exc}", file=sys.stderr)
-        return 2
+        return fail(PROG, exc, EXIT_USAGE)
     print(format_tables(results))
-    _write_json(args.json, results)
-    print(f"\nresults: {args.json}")
-    if args.predictions_out is not None:
-        _write_json(args.predictions_out, coco_results(collected, image_ids))
-        print(f"COCO predictions: {args.predictions_out}")
-    plots = save_pr_curves(results, args.plots if args.plots is not None else args.json.parent, args.json.stem)
+    try:
+        _write_json(args.json, results)
+        print(f"\nresults: {args.json}")
+        if args.predictions_out is not None:
+            _write_json(args.predictions_out, coco_results(collected, image_ids))
+            print(f"COCO predictions: {args.predictions_out}")
+        plots = save_pr_curves(results, args.plots if args.plots is not None else args.json.parent, args.json.stem)
+    except OSError as exc:
+        return fail(PROG, f"expected to write {exc.filename or 'the outputs'}, got {exc.strerror or exc}", EXIT_USAGE)
     print("PR curves: " + (", ".join(str(p) for p in plots) if plots else "none (no curve has ground truth)"))
     return 0

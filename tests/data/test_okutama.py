@@ -18,6 +18,7 @@ from drone_agent.data.okutama import (
     make_label,
     parse_label_line,
     read_frame,
+    read_label_file,
     write_label_file,
 )
 
@@ -60,7 +61,10 @@ def test_write_then_read_round_trip_with_4k_to_720p_scaling(tmp_path, labels):
     got = [lb for k in sorted(video.labels) for lb in video.labels[k]]
     assert len(got) == len(labels)
     for a, b in zip(sorted(labels, key=lambda x: (x.frame, x.track_id)), got):
-        assert b.xyxy == pytest.approx(a.xyxy, abs=0.05)
+        # written as integer 4K pixels (halves up), read back / 3
+        written = tuple(np.floor(np.asarray(a.xyxy) * 3.0 + 0.5) / 3.0)
+        assert b.xyxy == pytest.approx(written, abs=1e-9)
+        assert b.xyxy == pytest.approx(a.xyxy, abs=0.5 / 3.0 + 1e-9)
         assert (b.track_id, b.frame, b.lost, b.occluded, b.generated, b.actions, b.primary, b.secondary) == (
             a.track_id, a.frame, a.lost, a.occluded, a.generated, a.actions, a.primary, a.secondary)
     assert all(video.labels[k] == () for k in range(3) if all(lb.frame != k for lb in labels))
@@ -90,6 +94,32 @@ def test_quote_aware_parsing(line, actions, primary, secondary):
     lb = parse_label_line(line)
     assert (lb.actions, lb.primary, lb.secondary) == (actions, primary, secondary)
     assert parse_label_line(format_label_line(lb)) == lb
+
+
+def test_written_coordinates_are_integer_pixels_read_back_within_half_a_pixel(tmp_path):
+    """The real data set writes integer pixels (a reader written for it fails on "160.8")."""
+    rng = np.random.default_rng(0)
+    labels = []
+    for t in range(40):
+        x0, y0 = rng.uniform(-50, 3000, 2)
+        labels.append(make_label(t, (x0, y0, x0 + rng.uniform(1, 300), y0 + rng.uniform(1, 600)), t % 5, ("Walking",)))
+    labels.append(make_label(99, (160.8, 20.5, 171.49, 40.51), 0, ()))
+    path = tmp_path / "v.txt"
+    write_label_file(path, labels)
+    lines = path.read_text().splitlines()
+    assert any(line.startswith('99 161 21 171 41 0 0 0 0 "Person"') for line in lines)
+    for line in lines:
+        for field in line.split()[1:5]:
+            assert field.lstrip("-").isdigit(), line
+    got = {lb.track_id: lb for lb in read_label_file(path)[0]}
+    for lb in labels:
+        assert got[lb.track_id].xyxy == pytest.approx(lb.xyxy, abs=0.5)
+        assert all(v == int(v) for v in got[lb.track_id].xyxy)
+    # a box thinner than a pixel keeps 1 px, so the file still reads
+    write_label_file(path, [make_label(1, (10.2, 5.0, 10.4, 9.0), 0, ())])
+    assert read_label_file(path)[0][0].xyxy == (10.0, 5.0, 11.0, 9.0)
+    # fractional coordinates (older files) are still read
+    assert parse_label_line('1 160.8 0 170.2 10 0 0 0 0 "Person"').xyxy == pytest.approx((160.8, 0.0, 170.2, 10.0))
 
 
 CORRUPT = [

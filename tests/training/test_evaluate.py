@@ -387,3 +387,96 @@ def test_paired_bootstrap_sees_a_difference_that_each_interval_hides():
     assert d["a_minus_b"][0] >= 0.0 and d["a_minus_b"][1] > 0.0 and d["a_ahead"] > 0.5
     same = bootstrap_difference(gt, pred_b, pred_b, 50)["det_ap50"]
     assert same["a_minus_b"] == [0.0, 0.0] and same["a_ahead"] == 0.0
+
+
+# --------------------------------------------------------------------------- the library mapping, cross-checked
+
+
+def test_empty_case_matches_pycocotools():
+    """No ground truth and no detections: COCO leaves precision at -1 (undefined), AP is None."""
+    from pycocotools.coco import COCO
+    from pycocotools.cocoeval import COCOeval
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        coco_gt, coco_dt = COCO(), COCO()
+        for c in (coco_gt, coco_dt):
+            c.dataset = {"images": [{"id": 1}], "annotations": [], "categories": [{"id": 1}]}
+            c.createIndex()
+        ev = COCOeval(coco_gt, coco_dt, "bbox")
+        ev.params.iouThrs = np.array([0.5])
+        ev.evaluate()
+        ev.accumulate()
+    assert (ev.eval["precision"] == -1).all()
+    r = average_precision([], np.zeros((0, 4)), [], np.zeros((0, 4)), [])
+    assert r.ap is None and (r.n_gt, r.tp, r.fp) == (0, 0, 0) and (r.precision_101 == 0).all()
+    res = score(GroundTruth.build([0, 0], [], np.zeros((0, 4))), Predictions.from_detections([]))
+    assert res["det_ap50"] is None and all(res[f"det_ap50_{b}"] is None for b in ("small", "medium", "large"))
+
+
+def test_no_cap_on_detections_per_image():
+    # 150 false positives above the one true detection: COCO's default maxDets=100 would drop it
+    far = [[200.0 + 3 * k, 200.0, 202.0 + 3 * k, 210.0] for k in range(150)]
+    scores = np.r_[np.linspace(0.9, 0.5, 150), 0.1]
+    got = ap([BOX], far + [BOX], scores)
+    assert got == pytest.approx(1 / 151, abs=1e-12)
+    n_img, gt_img, dt_img = 1, np.array([0]), np.zeros(151, int)
+    to_xywh = lambda b: np.c_[b[:, :2], b[:, 2:] - b[:, :2]]  # noqa: E731
+    expected = _coco_ap(n_img, gt_img, to_xywh(np.array([BOX])), dt_img, to_xywh(np.array(far + [BOX])), scores,
+                        np.zeros(1, bool), max_dets=1000)
+    assert got == pytest.approx(expected, abs=1e-12)
+    assert ap([BOX], far + [BOX], scores, max_dets=100) == 0.0
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_score_matches_pycocotools_per_class(seed):
+    """Detection bands, per-class action AP and the mAPs of ``score`` against pycocotools run
+    directly (loadRes, one class at a time) on random tables with ignore regions."""
+    n_img, gt_img, gt_xywh, dt_img, dt_xywh, scores, crowd = _random_case(seed, seed % 2 == 1)
+    rng = np.random.default_rng(100 + seed)
+    primary = rng.integers(-1, len(PRIMARY), len(gt_img))
+    secondary = rng.integers(0, len(SECONDARY) + 1, len(gt_img))
+    primary_p = rng.dirichlet(np.ones(len(PRIMARY)), len(dt_img))
+    secondary_p = rng.dirichlet(np.ones(len(SECONDARY) + 1), len(dt_img))
+    to_xyxy = lambda b: np.c_[b[:, :2], b[:, :2] + b[:, 2:]]  # noqa: E731
+    gt = GroundTruth.build(np.zeros(n_img, int), gt_img, to_xyxy(gt_xywh), None, primary, secondary, crowd)
+    pred = Predictions(dt_img, to_xyxy(dt_xywh), scores, np.full(len(dt_img), -1), primary_p, secondary_p)
+    res = score(gt, pred)
+    for band, key in ((None, "det_ap50"), ((0.0, 16.0), "det_ap50_small"), ((16.0, 32.0), "det_ap50_medium"),
+                      ((32.0, np.inf), "det_ap50_large")):
+        expected = _coco_ap(n_img, gt_img, gt_xywh, dt_img, dt_xywh, scores, crowd, band, max_dets=1000)
+        assert (res[key] is None) if expected is None else res[key] == pytest.approx(expected, abs=1e-6), key
+    for group, names, gt_class, probs in (("primary", PRIMARY, primary, primary_p),
+                                          ("secondary", SECONDARY, secondary, secondary_p)):
+        expected_aps = []
+        for c, name in enumerate(names):
+            sel = (gt_class == c) | crowd
+            expected = _coco_ap(n_img, gt_img[sel], gt_xywh[sel], dt_img, dt_xywh, scores * probs[:, c], crowd[sel],
+                                max_dets=1000)
+            got = res[f"{group}_ap"][name]
+            assert (got is None) if expected is None else got == pytest.approx(expected, abs=1e-6), (group, name)
+            if expected is not None:
+                expected_aps.append(expected)
+        assert res[f"{group}_map"] == pytest.approx(np.mean(expected_aps), abs=1e-6)
+
+
+def test_bootstrap_resample_equals_evaluating_the_resampled_videos():
+    """The bootstrap re-accumulates COCO's per-image results; evaluating the repeated videos as a
+    data set of their own gives the same figures."""
+    from drone_agent.training.evaluate import headline
+
+    n_img, gt_img, gt_xywh, dt_img, dt_xywh, scores, crowd = _random_case(3, True)
+    to_xyxy = lambda b: np.c_[b[:, :2], b[:, :2] + b[:, 2:]]  # noqa: E731
+    image_video = np.repeat(np.arange(5), 5)  # 25 images, 5 videos
+    gt = GroundTruth.build(image_video, gt_img, to_xyxy(gt_xywh), crowd=crowd)
+    pred = Predictions(dt_img, to_xyxy(dt_xywh), scores, np.full(len(dt_img), -1), None, None)
+    pick = [3, 0, 3, 1, 1]
+    images = np.concatenate([np.arange(5 * v, 5 * v + 5) for v in pick])
+    g_rows = np.concatenate([np.flatnonzero(gt_img == i) for i in images])
+    g_new = np.concatenate([np.full(np.count_nonzero(gt_img == i), k) for k, i in enumerate(images)])
+    p_rows = np.concatenate([np.flatnonzero(dt_img == i) for i in images])
+    p_new = np.concatenate([np.full(np.count_nonzero(dt_img == i), k) for k, i in enumerate(images)])
+    sub_gt = GroundTruth.build(np.repeat(np.arange(5), 5), g_new, gt.xyxy[g_rows], crowd=crowd[g_rows])
+    sub_pred = Predictions(p_new, pred.xyxy[p_rows], scores[p_rows], np.full(len(p_rows), -1), None, None)
+    from drone_agent.training.evaluate import _Headline
+
+    assert _Headline(gt, pred).values(images)["det_ap50"] == pytest.approx(headline(sub_gt, sub_pred)["det_ap50"], abs=1e-12)

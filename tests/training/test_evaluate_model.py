@@ -212,7 +212,7 @@ NO_WEIGHTS_CASES = [
 
 
 @pytest.mark.parametrize("name,how", NO_WEIGHTS_CASES, ids=[c[0] for c in NO_WEIGHTS_CASES])
-def test_cli_without_weights_exits_2(data_root, tmp_path, monkeypatch, capsys, name, how):
+def test_cli_without_weights_exits_3(data_root, tmp_path, monkeypatch, capsys, name, how):
     if how == "weights-error":
         def load(weights=None, threads=2, int8=True):
             raise WeightsError(f"expected weights at drone_agent/weights/default.pt, got none (asked {weights})")
@@ -222,8 +222,66 @@ def test_cli_without_weights_exits_2(data_root, tmp_path, monkeypatch, capsys, n
     out = tmp_path / "eval.json"
     rc = cli.main(["evaluate", "--data", str(data_root), "--json", str(out)])
     err = capsys.readouterr().err
-    assert rc == 2 and "no shipped weights yet: pass --weights" in err and "Traceback" not in err
+    assert rc == 3 and "no shipped weights yet: pass --weights" in err and "Traceback" not in err
+    assert err.startswith("drone-agent evaluate: ") and err.count("\n") == 1
     assert not out.exists()
+
+
+def test_cli_invalid_weights_exit_3_before_any_frame(data_root, tmp_path, monkeypatch, capsys):
+    def load(weights=None, threads=2, int8=True):
+        raise WeightsError(f"expected a checkpoint with a state dict, got {weights}")
+    fake_pipeline(monkeypatch, load)
+    rc = cli.main(["evaluate", "--data", str(data_root), "--weights", str(tmp_path / "bad.pt"), "--json", str(tmp_path / "o.json")])
+    err = capsys.readouterr().err
+    assert rc == 3 and err == f"drone-agent evaluate: cannot load weights {tmp_path / 'bad.pt'}: expected a checkpoint with a state dict, got {tmp_path / 'bad.pt'}\n"
+
+
+def _refused(tmp_path, data_root):
+    blocker = tmp_path / "FILE"
+    blocker.write_text("a file, not a folder")
+    ok = str(tmp_path / "ok.json")
+    data = str(data_root)
+    return [
+        ("unwritable --json", ["--data", data, "--json", str(blocker / "x.json")], "expected a writable results file (--json)"),
+        ("unwritable --predictions-out", ["--data", data, "--json", ok, "--predictions-out", str(blocker / "p.json")],
+         "expected a writable COCO results file (--predictions-out)"),
+        ("unwritable --plots", ["--data", data, "--json", ok, "--plots", str(blocker)], "expected a writable plots folder"),
+        ("missing data folder", ["--data", str(tmp_path / "nowhere"), "--json", ok], "expected a data set directory"),
+        ("label set missing", ["--data", data, "--json", ok, "--split", "train", "--label-set", "SingleActionTrackingLabels"],
+         "expected label files"),
+        ("too few frames", ["--data", data, "--json", ok, "--max-frames", "16"], "30 timed"),
+        ("--threads 0", ["--data", data, "--json", ok, "--threads", "0"], "argument --threads: expected an integer >= 1, got 0"),
+        ("--max-frames 0", ["--data", data, "--json", ok, "--max-frames", "0"], "argument --max-frames: expected an integer >= 1"),
+        ("--bootstrap 1", ["--data", data, "--json", ok, "--bootstrap", "1"], "argument --bootstrap: expected 0 (no intervals) or"),
+        ("--bootstrap x", ["--data", data, "--json", ok, "--bootstrap", "x"], "argument --bootstrap: expected 0 (no intervals) or"),
+    ]
+
+
+@pytest.mark.parametrize("case", range(10))
+def test_cli_expected_faults_are_one_line_before_any_work(data_root, tmp_path, monkeypatch, capsys, case):
+    name, argv, message = _refused(tmp_path, data_root)[case]
+    loaded = []
+    fake_pipeline(monkeypatch, lambda weights=None, threads=2, int8=True: loaded.append(weights) or OraclePerception({}))
+    rc = cli.main(["evaluate", "--weights", "w.pt", *argv])
+    err = capsys.readouterr().err
+    assert rc == 2, (name, err)
+    assert err.startswith("drone-agent evaluate: ") and err.count("\n") == 1 and message in err, (name, err)
+    assert loaded == [], name  # refused before the model is even loaded
+    assert not (tmp_path / "ok.json").exists()
+
+
+def test_cli_split_without_videos_is_one_line(tmp_path, monkeypatch, capsys):
+    root = make_dataset(tmp_path / "d", {"1.1.1": "train", "1.1.2": "train"}, 20)
+    fake_pipeline(monkeypatch, lambda weights=None, threads=2, int8=True: OraclePerception({}))
+    rc = cli.main(["evaluate", "--data", str(root), "--weights", "w.pt", "--json", str(tmp_path / "o.json")])
+    assert rc == 2 and capsys.readouterr().err == (
+        f"drone-agent evaluate: expected videos of split 'test' in {root}, got none (see --split)\n")
+
+
+def test_cli_help_shows_defaults_and_an_example(capsys):
+    assert cli.main(["evaluate", "--help"]) == 0
+    out = capsys.readouterr().out
+    assert "(default: test)" in out and "(default: 2)" in out and "examples:" in out and "drone-agent evaluate --data" in out
 
 
 def test_cli_bad_data_exits_2(tmp_path, monkeypatch, capsys):
