@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import dataclass
+from dataclasses import MISSING, dataclass, fields
 
 from common.errors import ConfigError, KeyExprError
 from common.geo import CameraMount, CameraPose
@@ -94,6 +94,11 @@ class AgentConfig:
             return None
         return CameraPose(0.0, 0.0, float(self.alt_agl_m), self.heading_deg % 360.0, self.pitch_deg, self.hfov_deg,
                           int(frame_wh[0]), int(frame_wh[1]))
+
+
+def field_defaults() -> dict[str, object]:
+    """{field name: default} of every AgentConfig field that has one; the command line's defaults."""
+    return {f.name: f.default for f in fields(AgentConfig) if f.default is not MISSING}
 
 
 def _finite(name: str, value: object) -> float:

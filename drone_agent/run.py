@@ -2,7 +2,7 @@
 
     drone-agent run --uav-id ID --source SRC --connect ENDPOINT [--weights W] [--max-rate HZ]
                     [--lat DEG --lon DEG --alt-agl M] [--heading DEG --pitch DEG --hfov DEG]
-                    [--mavlink CONN --baud B] [--duration S] [--perception-factory MODULE:NAME]
+                    [--mavlink CONN --baud B] [--duration S]
 
 Perception runs on the newest frame of the source; each frame that the rate limit lets through
 becomes one Report (common/report.py) on ``fleet/<uav>/report``, with every person's ground
@@ -12,35 +12,40 @@ fix), the synthetic scene's own camera pose, the static ``--lat/--lon/--alt-agl`
 goes out every ``--status-period`` seconds (and one summary line to the log). SIGTERM / Ctrl-C
 stop it cleanly (exit 0); ``--duration`` bounds the run.
 
-Exit codes: 0 done, 1 runtime failure, 2 bad configuration, 3 weights missing or invalid.
-
-``--perception-factory MODULE:NAME`` is a test hook: it imports NAME from MODULE (e.g.
-``tests.doubles:FakePerception``, importable from the repository root) and calls it like
-``Perception.load(weights, threads=...)`` instead of loading the real model.
+The flags' defaults are AgentConfig's (drone_agent/config.py). Exit codes: 0 done, 1 runtime
+failure, 2 bad configuration, 3 weights missing or invalid; an error is one line on stderr.
 """
 
 from __future__ import annotations
 
+import argparse
 import importlib
 import logging
 import math
+import os
 import signal
+import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from types import ModuleType
 from typing import Callable
 
 import numpy as np
 
+from common.cli import (EXIT_RUNTIME, EXIT_USAGE, EXIT_WEIGHTS, ensure_file, fail, positive_float, positive_int,
+                        set_examples, unit_interval)
 from common.errors import ConfigError, FleetError, GeoError, SourceError, TelemetryError, WeightsError
 from common.geo import CameraMount, CameraPose, camera_pose_from_vehicle, en_to_latlon, feet_pixels, geolocate_pixels
 from common.report import MAX_TRACK, PersonReport, Report, Status, clip_xyxy, encode_report, encode_status
 from common.zenoh_config import add_zenoh_arguments, settings_from_args
-from drone_agent.config import AgentConfig
+from drone_agent.config import AgentConfig, field_defaults
 from drone_agent.perception.types import Detections
-from drone_agent.sources import Frame, FrameSource, make_reader
+from drone_agent.sources import CaptureReader, Frame, FrameSource, make_reader
 
 log = logging.getLogger("drone-agent")
+
+PROG = "drone-agent run"
 
 NO_TRACK = MAX_TRACK  # wire track id of a person the tracker has not confirmed (Detections.track -1)
 MAX_REPORT_PEOPLE = 64  # the most confident ones; ~25 bytes each on the wire
@@ -153,19 +158,51 @@ class RateLimiter:
 
 
 def load_perception_factory(spec: str | None) -> Callable:
-    """The callable that makes the perception: ``Perception.load``, or ``module:name`` (test hook)."""
+    """The callable that makes the perception: ``Perception.load``, or ``module:name``.
+
+    ``module:name`` is a test hook (``--perception-factory``, hidden from the help): NAME from
+    MODULE, e.g. ``tests.doubles:FakePerception``, called like ``Perception.load(weights,
+    threads=...)`` instead of loading the real model. MODULE is looked up in the current folder
+    too, so the hook works from the repository root under the ``drone-agent`` console script.
+    """
     if spec is None:
         from drone_agent.perception.pipeline import Perception
 
         return Perception.load
     module_name, _, name = spec.partition(":")
     try:
-        factory = getattr(importlib.import_module(module_name), name)
+        factory = getattr(_import_here_too(module_name), name)
     except (ImportError, AttributeError) as exc:
-        raise ConfigError(f"expected an importable perception factory module:name, got {spec!r} ({exc})") from None
+        raise ConfigError(f"expected an importable perception factory module:name (also looked in {os.getcwd()}), "
+                          f"got {spec!r} ({exc})") from None
     if not callable(factory):
         raise ConfigError(f"expected a callable perception factory, got {spec!r} of type {type(factory).__name__}")
     return factory
+
+
+def check_video_file(path: str) -> None:
+    """SourceError unless OpenCV opens the video file ``path`` (the grabber would retry it for ever)."""
+    import cv2
+
+    cap = cv2.VideoCapture(path)
+    try:
+        if not cap.isOpened():
+            raise SourceError(f"expected a video file OpenCV can open, got {path!r}")
+    finally:
+        cap.release()
+
+
+def _import_here_too(module_name: str) -> ModuleType:
+    """``importlib.import_module``, with the current folder on sys.path for this import only."""
+    cwd = os.getcwd()
+    if "" in sys.path or cwd in sys.path:
+        return importlib.import_module(module_name)
+    sys.path.insert(0, cwd)
+    try:
+        return importlib.import_module(module_name)
+    finally:
+        if cwd in sys.path:
+            sys.path.remove(cwd)
 
 
 # --------------------------------------------------------------------------- the agent loop
@@ -187,17 +224,26 @@ def run_agent(config: AgentConfig, stop: threading.Event, *, node=None, clock: C
     ``node`` (tests): an object with AgentNode's put_report / put_status / set_latest / link_ok /
     counters / close; by default an AgentNode opened here. Returns the exit code.
     """
-    factory = load_perception_factory(config.perception_factory)
-    perception = factory(config.weights, threads=config.threads, **({"int8": False} if config.float_network else {}))
-    model_id = str(getattr(perception, "model_id", "unknown"))[:64]
-    mount = config.camera_mount()
-    source = FrameSource(make_reader(config.source, fps=config.source_fps, epoch_s=config.scene_epoch_s, clock=clock),
-                         loop=config.loop)
+    # the cheap checks (source, MAVLink connection string, zenoh config, factory) before the model loads
+    reader = make_reader(config.source, fps=config.source_fps, epoch_s=config.scene_epoch_s, clock=clock)
+    if isinstance(reader, CaptureReader) and os.path.isfile(config.source):
+        check_video_file(config.source)
+    if node is None:
+        from common.zenoh_config import build_config
+
+        if config.zenoh.config_file is not None:
+            ensure_file(config.zenoh.config_file, "zenoh json5 config file")
+        build_config(config.zenoh)  # the json5 file and every value zenoh would refuse at open
+    source = FrameSource(reader, loop=config.loop)
     telemetry = None
     if config.mavlink is not None:
         from drone_agent.telemetry import Telemetry
 
         telemetry = Telemetry(config.mavlink, baud=config.baud, clock=clock)
+    factory = load_perception_factory(config.perception_factory)
+    perception = factory(config.weights, threads=config.threads, **({"int8": False} if config.float_network else {}))
+    model_id = str(getattr(perception, "model_id", "unknown"))[:64]
+    mount = config.camera_mount()
     if node is None:
         from drone_agent.node import AgentNode
 
@@ -284,58 +330,101 @@ def _status(config, node, source: FrameSource, telemetry, c: _Counters, fix: Pos
 # --------------------------------------------------------------------------- command line
 
 
+def number_in(lo: float, hi: float, *, open_lo: bool = False, open_hi: bool = False) -> Callable[[str], float]:
+    """An argparse type: a number in [lo, hi] (an open end with ``open_lo`` / ``open_hi``)."""
+    expected = f"a number in {'(' if open_lo else '['}{lo:g}, {hi:g}{')' if open_hi else ']'}"
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+        if not ((lo < value if open_lo else lo <= value) and (value < hi if open_hi else value <= hi)):
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text}")
+        return value
+
+    return parse
+
+
+def finite_float(text: str) -> float:
+    """An argparse type: any finite number."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text}")
+    return value
+
+
+EXAMPLES = (
+    "drone-agent run --uav-id d1 --source 0 --connect tcp/192.168.1.10:7447 --mavlink /dev/ttyACM0",
+    "drone-agent run --uav-id d2 --source flight.mp4 --connect tcp/127.0.0.1:7447 --lat 35.0 --lon 139.0 --alt-agl 40",
+    "drone-agent run --uav-id d3 --source synthetic:7 --connect tcp/127.0.0.1:7447 --duration 60",
+)
+
+
 def add_arguments(parser) -> None:
-    parser.add_argument("--uav-id", required=True, help="this drone's id: [a-z0-9_-], 1-32 characters")
+    """The flags, one per AgentConfig field (dest = the field's name, default = its default)."""
+    d = field_defaults()
+    set_examples(parser, EXAMPLES)
+    parser.add_argument("--uav-id", dest="uav_id", required=True, help="this drone's id: [a-z0-9_-], 1-32 characters")
     parser.add_argument("--source", required=True,
                         help="camera index (0), stream URL, video file, image folder or synthetic:SEED")
     add_zenoh_arguments(parser)
-    parser.add_argument("--weights", help="model weights (default: the shipped drone_agent/weights/default.pt)")
-    parser.add_argument("--threads", type=int, default=2, help="perception threads (default 2)")
-    parser.add_argument("--float", action="store_true",
+    parser.add_argument("--weights", default=d["weights"],
+                        help="model weights; none given: the shipped drone_agent/weights/default.pt")
+    parser.add_argument("--threads", type=positive_int, default=d["threads"], help="perception threads")
+    parser.add_argument("--float", dest="float_network", action="store_true", default=d["float_network"],
                         help="run the float detector network of weights that also hold an int8 one (the shipped ones do)")
-    parser.add_argument("--max-rate", type=float, default=10.0, metavar="HZ", help="reports per second at most (default 10)")
-    parser.add_argument("--min-conf", type=float, default=0.3, help="people below this confidence are left out (default 0.3)")
+    parser.add_argument("--max-rate", dest="max_rate_hz", type=positive_float, default=d["max_rate_hz"], metavar="HZ",
+                        help="reports per second at most")
+    parser.add_argument("--min-conf", dest="min_conf", type=unit_interval, default=d["min_conf"], metavar="P",
+                        help="people below this confidence are left out")
     pose = parser.add_argument_group("fallback pose and camera mount",
                                      "used when neither MAVLink nor the source give a pose")
-    pose.add_argument("--lat", type=float, help="latitude, degrees")
-    pose.add_argument("--lon", type=float, help="longitude, degrees")
-    pose.add_argument("--alt-agl", type=float, help="height above the ground, metres")
-    pose.add_argument("--heading", type=float, default=0.0, help="camera heading, degrees clockwise from north")
-    pose.add_argument("--pitch", type=float, default=90.0, help="camera depression below the horizon (90 = nadir)")
-    pose.add_argument("--hfov", type=float, default=70.0, help="horizontal field of view, degrees")
-    pose.add_argument("--fixed-mount", action="store_true",
-                      help="with --mavlink: the camera is fixed to the airframe (default: a gimbal that cancels roll/pitch)")
-    parser.add_argument("--mavlink", metavar="CONN", help="flight controller, e.g. /dev/ttyACM0 or udpin:127.0.0.1:14550")
-    parser.add_argument("--baud", type=int, default=57600, help="serial baud rate (default 57600)")
-    parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
-    parser.add_argument("--loop", action="store_true", help="start a video file / folder over at its end")
-    parser.add_argument("--source-fps", type=float, metavar="FPS",
-                        help="pace a video file, folder or synthetic scene at FPS (default: its own / 10)")
-    parser.add_argument("--scene-epoch", type=float, metavar="UNIX_S",
-                        help="synthetic: wall time of the scene's t = 0 (default: start), shared with a simulated FC")
-    parser.add_argument("--status-period", type=float, default=1.0, metavar="S", help="status period (default 1 s)")
-    parser.add_argument("--perception-factory", metavar="MODULE:NAME",
-                        help="test hook: call MODULE:NAME like Perception.load instead of the real model")
+    pose.add_argument("--lat", dest="lat_deg", type=number_in(-90, 90), default=d["lat_deg"], metavar="DEG",
+                      help="latitude (with --lon and --alt-agl)")
+    pose.add_argument("--lon", dest="lon_deg", type=number_in(-180, 180), default=d["lon_deg"], metavar="DEG",
+                      help="longitude")
+    pose.add_argument("--alt-agl", dest="alt_agl_m", type=positive_float, default=d["alt_agl_m"], metavar="M",
+                      help="height above the ground, metres")
+    pose.add_argument("--heading", dest="heading_deg", type=number_in(-360, 360), default=d["heading_deg"],
+                      metavar="DEG", help="camera heading, degrees clockwise from north")
+    pose.add_argument("--pitch", dest="pitch_deg", type=number_in(0, 90, open_lo=True), default=d["pitch_deg"],
+                      metavar="DEG", help="camera depression below the horizon (90 = nadir)")
+    pose.add_argument("--hfov", dest="hfov_deg", type=number_in(0, 180, open_lo=True, open_hi=True),
+                      default=d["hfov_deg"], metavar="DEG", help="horizontal field of view, degrees")
+    pose.add_argument("--fixed-mount", dest="fixed_mount", action="store_true", default=d["fixed_mount"],
+                      help="with --mavlink: the camera is fixed to the airframe (else a gimbal that cancels roll/pitch)")
+    parser.add_argument("--mavlink", default=d["mavlink"], metavar="CONN",
+                        help="flight controller, e.g. /dev/ttyACM0 or udpin:127.0.0.1:14550")
+    parser.add_argument("--baud", type=positive_int, default=d["baud"], help="serial baud rate")
+    parser.add_argument("--duration", dest="duration_s", type=positive_float, default=d["duration_s"], metavar="S",
+                        help="stop after S seconds; none given: run until stopped")
+    parser.add_argument("--loop", action="store_true", default=d["loop"],
+                        help="start a video file / folder over at its end")
+    parser.add_argument("--source-fps", dest="source_fps", type=positive_float, default=d["source_fps"], metavar="FPS",
+                        help="pace a video file, folder or synthetic scene at FPS; none given: its own / 10")
+    parser.add_argument("--scene-epoch", dest="scene_epoch_s", type=finite_float, default=d["scene_epoch_s"],
+                        metavar="UNIX_S",
+                        help="synthetic: wall time of the scene's t = 0, shared with a simulated FC; none given: start")
+    parser.add_argument("--status-period", dest="status_period_s", type=positive_float, default=d["status_period_s"],
+                        metavar="S", help="seconds between status messages")
+    parser.add_argument("--perception-factory", dest="perception_factory", default=d["perception_factory"],
+                        help=argparse.SUPPRESS)  # test hook, see load_perception_factory
 
 
 def config_from_args(args) -> AgentConfig:
-    return AgentConfig(
-        uav_id=args.uav_id, source=args.source, zenoh=settings_from_args(args), weights=args.weights,
-        threads=args.threads, float_network=args.float, max_rate_hz=args.max_rate, min_conf=args.min_conf, lat_deg=args.lat, lon_deg=args.lon,
-        alt_agl_m=args.alt_agl, heading_deg=args.heading, pitch_deg=args.pitch, hfov_deg=args.hfov,
-        fixed_mount=args.fixed_mount,
-        mavlink=args.mavlink, baud=args.baud, status_period_s=args.status_period, duration_s=args.duration,
-        loop=args.loop, source_fps=args.source_fps, scene_epoch_s=args.scene_epoch,
-        perception_factory=args.perception_factory,
-    )
+    values = {f.name: getattr(args, f.name) for f in fields(AgentConfig) if f.name != "zenoh"}
+    return AgentConfig(zenoh=settings_from_args(args), **values)
 
 
 def main(args) -> int:
     try:
         config = config_from_args(args)
     except ConfigError as exc:
-        log.error("bad configuration: %s", exc)
-        return 2
+        return fail(PROG, exc, EXIT_USAGE)
     stop = threading.Event()
 
     def _stop(signum, _frame):
@@ -346,14 +435,11 @@ def main(args) -> int:
     try:
         return run_agent(config, stop)
     except WeightsError as exc:
-        log.error("no usable model weights: %s", exc)
-        return 3
+        return fail(PROG, f"no usable model weights: {exc}", EXIT_WEIGHTS)
     except (ConfigError, SourceError, TelemetryError) as exc:
-        log.error("cannot start: %s", exc)
-        return 2
+        return fail(PROG, exc, EXIT_USAGE)
     except FleetError as exc:
-        log.error("failed: %s", exc)
-        return 1
+        return fail(PROG, exc, EXIT_RUNTIME)
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)

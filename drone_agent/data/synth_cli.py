@@ -3,6 +3,9 @@
     drone-agent synth --out DIR --videos N --frames F --seed S [--size WxH] [--split auto|train|test]
                       [--fps 10] [--workers K]
 
+Bad arguments and an output folder that cannot be written are one line on stderr, exit 2,
+before anything is rendered.
+
 Layout (docs/CONTRACTS.md): DIR/Frames/<video>/<k>.jpg, DIR/Labels/{MultiActionLabels,
 SingleActionTrackingLabels}/<W>x<H>/<video>.txt, DIR/Poses/<video>.jsonl, DIR/manifest.json
 (written last: a set without a manifest is incomplete). Video i is rendered by
@@ -24,6 +27,8 @@ import numpy as np
 from tqdm import tqdm
 
 from common.actions import SECONDARY_NONE_INDEX, primary_index
+from common.cli import (EXIT_RUNTIME, ensure_writable_dir, fail, non_negative_int, positive_float, positive_int,
+                        set_examples)
 from common.errors import ConfigError
 from drone_agent.data.okutama import LABEL_SETS, MANIFEST_NAME, PersonLabel, make_label, write_label_file
 from drone_agent.data.synth import GENERATOR_VERSION, SceneStream
@@ -182,25 +187,46 @@ def generate(out, videos: int, frames: int, seed: int, size=DEFAULT_SIZE, split:
     return manifest
 
 
+PROG = "drone-agent synth"
+EXAMPLES = (
+    "drone-agent synth --out data/synth --videos 20 --frames 100 --seed 1",
+    "drone-agent synth --out data/synth_test --videos 5 --frames 200 --seed 2 --split test --workers 2",
+)
+
+
+def size_arg(text: str) -> tuple[int, int]:
+    """argparse type of --size: ``parse_size``."""
+    try:
+        return parse_size(text)
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", required=True, help="output directory")
-    parser.add_argument("--videos", type=int, required=True, help="number of videos")
-    parser.add_argument("--frames", type=int, required=True, help="frames per video")
-    parser.add_argument("--seed", type=int, required=True, help="random seed (same seed = same data set)")
-    parser.add_argument("--size", default="960x544", help="frame size WxH (default 960x544)")
+    set_examples(parser, EXAMPLES)
+    parser.add_argument("--out", required=True, metavar="DIR",
+                        help="output folder (its Frames, Labels, Poses and manifest.json are replaced)")
+    parser.add_argument("--videos", type=positive_int, required=True, metavar="N", help="number of videos")
+    parser.add_argument("--frames", type=positive_int, required=True, metavar="F", help="frames per video")
+    parser.add_argument("--seed", type=non_negative_int, required=True, metavar="S",
+                        help="random seed (same seed = same data set)")
+    parser.add_argument("--size", type=size_arg, default=f"{DEFAULT_SIZE[0]}x{DEFAULT_SIZE[1]}", metavar="WxH",
+                        help="frame size, 64x64 to 8192x8192")
     parser.add_argument("--split", default="auto", choices=("auto", "train", "test"),
                         help="split of every video; auto = every 5th video is test")
-    parser.add_argument("--fps", type=float, default=DEFAULT_FPS, help="frame rate of the simulated camera (default 10)")
-    parser.add_argument("--workers", type=int, default=1, help="processes (default 1)")
+    parser.add_argument("--fps", type=positive_float, default=DEFAULT_FPS, help="frame rate of the simulated camera")
+    parser.add_argument("--workers", type=positive_int, default=1, metavar="K", help="processes")
 
 
 def main(args: argparse.Namespace) -> int:
+    size = parse_size(args.size) if isinstance(args.size, str) else tuple(args.size)
     try:
-        size = parse_size(args.size)
+        ensure_writable_dir(args.out)
         manifest = generate(args.out, args.videos, args.frames, args.seed, size, args.split, args.fps, args.workers)
     except ConfigError as exc:
-        log.error("%s", exc)
-        return 2
+        return fail(PROG, exc)
+    except OSError as exc:  # e.g. the disk filled up while writing
+        return fail(PROG, f"expected to write {args.out}, got {exc}", EXIT_RUNTIME)
     boxes = sum(v["boxes"] for v in manifest["videos"])
     print(f"wrote {args.videos} videos x {args.frames} frames ({boxes} visible person boxes) to {args.out}")
     return 0

@@ -23,8 +23,8 @@ against torch the same way, on more boxes than it was traced with.
 
 from __future__ import annotations
 
+import argparse
 import json
-import sys
 import warnings
 from pathlib import Path
 
@@ -32,6 +32,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from common.cli import (EXIT_RUNTIME, EXIT_USAGE, EXIT_WEIGHTS, ensure_writable_file, fail, positive_int,
+                        set_examples)
 from common.errors import ConfigError, WeightsError
 from drone_agent.perception.joint_pipeline import detector_part
 from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, build_detector, file_sha256, fuse_conv_bn, load_state, read_checkpoint
@@ -107,14 +109,6 @@ def _export_refiner(model, x: Tensor, out: Path, opset: int, check: bool) -> dic
     return entry
 
 
-def add_arguments(p) -> None:
-    p.add_argument("--weights", default=None, help="checkpoint (default: the shipped weights)")
-    p.add_argument("--out", required=True, help="ONNX file to write")
-    p.add_argument("--size", default=None, help="network input WxH (default: the checkpoint's, e.g. 960x544)")
-    p.add_argument("--opset", type=int, default=17)
-    p.add_argument("--no-check", action="store_true", help="skip the onnxruntime comparison")
-
-
 def parse_size(text: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in text.lower().split("x"))
@@ -153,16 +147,61 @@ def export_onnx(weights: str | Path | None, out: Path, size_wh: tuple[int, int] 
     return sidecar
 
 
-def main(args) -> int:
+# --------------------------------------------------------------------------- command line
+
+PROG = "drone-agent export"
+EXAMPLES = (
+    "drone-agent export --out model.onnx",
+    "drone-agent export --weights runs/det.pt --out det.onnx --size 1280x720",
+)
+OPSETS = (11, 20)  # torch.onnx.export(dynamo=False) writes up to 20; below 11 Resize differs from torch
+
+
+def size_arg(text: str) -> tuple[int, int]:
+    """argparse type of --size: ``parse_size``."""
     try:
-        size = parse_size(args.size) if args.size else None
-        info = export_onnx(args.weights, Path(args.out), size, args.opset, check=not args.no_check)
+        return parse_size(text)
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def opset_arg(text: str) -> int:
+    value = positive_int(text)
+    if not OPSETS[0] <= value <= OPSETS[1]:
+        raise argparse.ArgumentTypeError(f"expected an ONNX opset from {OPSETS[0]} to {OPSETS[1]}, got {value}")
+    return value
+
+
+def add_arguments(p) -> None:
+    set_examples(p, EXAMPLES)
+    p.add_argument("--weights", default=None, help="checkpoint; none given: the shipped weights")
+    p.add_argument("--out", required=True, metavar="FILE.onnx",
+                   help="ONNX file to write, with its sidecar FILE.onnx.json (and FILE.refiner.onnx for a box refiner)")
+    p.add_argument("--size", type=size_arg, default=None, metavar="WxH",
+                   help="network input size, rounded up to multiples of 32; none given: the checkpoint's (e.g. 960x544)")
+    p.add_argument("--opset", type=opset_arg, default=17, help="ONNX opset")
+    p.add_argument("--no-check", action="store_true", help="skip the onnxruntime comparison")
+
+
+def main(args) -> int:
+    out = Path(args.out)
+    try:
+        ensure_writable_file(out, "ONNX file")
+        if args.weights is not None and Path(args.weights).resolve() == out.resolve():
+            raise ConfigError(f"expected --out to differ from the checkpoint {args.weights}")
+    except ConfigError as exc:
+        return fail(PROG, exc, EXIT_USAGE)
+    size = parse_size(args.size) if isinstance(args.size, str) else args.size
+    try:
+        info = export_onnx(args.weights, out, size, args.opset, check=not args.no_check)
     except ExportCheckError as exc:
-        print(f"drone-agent export: {exc}", file=sys.stderr)
-        return 1
-    except (WeightsError, ConfigError) as exc:
-        print(f"drone-agent export: {exc}", file=sys.stderr)
-        return 2
+        return fail(PROG, exc, EXIT_RUNTIME)
+    except WeightsError as exc:
+        return fail(PROG, exc, EXIT_WEIGHTS)
+    except ConfigError as exc:
+        return fail(PROG, exc, EXIT_USAGE)
+    except OSError as exc:
+        return fail(PROG, f"expected to write {out}, got {exc}", EXIT_RUNTIME)
     diff = info.get("max_abs_diff")
     print(f"wrote {args.out} ({info['model_id']}, input {info['input_wh'][0]}x{info['input_wh'][1]}"
           + (f", max |onnx - torch| = {diff:.1e})" if diff is not None else ")"))

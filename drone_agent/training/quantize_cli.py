@@ -6,6 +6,9 @@ Calibrates the network (perception/quantize.py) on ``--frames`` frames spread ev
 data set's videos (use a training set, not the one you evaluate on), checks the int8 network
 against the float one on one of them, and writes the checkpoint with its "int8" entry. Everything
 else in the file (float weights, config, runtime, meta) is copied unchanged.
+
+The output path, the data set and the checkpoint are checked before anything loads: an error is
+one line on stderr, exit 2 (3 for weights missing or invalid).
 """
 
 from __future__ import annotations
@@ -17,7 +20,8 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from common.errors import ConfigError
+from common.cli import EXIT_RUNTIME, EXIT_USAGE, EXIT_WEIGHTS, ensure_writable_file, fail, positive_int, set_examples
+from common.errors import ConfigError, DataSetError, LabelFormatError, WeightsError
 from drone_agent.data.okutama import DataSet, read_frame
 from drone_agent.perception.joint_pipeline import detector_part
 from drone_agent.perception.pipeline import Perception, build_detector, file_sha256, load_state, read_checkpoint
@@ -26,12 +30,21 @@ from drone_agent.perception.quantize import int8_entry, quantise
 log = logging.getLogger(__name__)
 
 
+PROG = "drone-agent quantize"
+EXAMPLES = (
+    "drone-agent quantize --data data/synth --out weights_int8.pt",
+    "drone-agent quantize --weights runs/joint.pt --data data/okutama_train --out runs/joint_int8.pt --frames 64",
+)
+
+
 def add_arguments(p) -> None:
-    p.add_argument("--weights", default=None, help="checkpoint to quantise (default: the shipped weights)")
-    p.add_argument("--data", required=True, help="data set whose frames calibrate the int8 network (a training set)")
-    p.add_argument("--out", required=True, help="checkpoint to write (the input file is not changed)")
-    p.add_argument("--frames", type=int, default=32, help="calibration frames, spread over the videos")
-    p.add_argument("--threads", type=int, default=2)
+    set_examples(p, EXAMPLES)
+    p.add_argument("--weights", default=None, help="checkpoint to quantise; none given: the shipped weights")
+    p.add_argument("--data", required=True, metavar="DIR",
+                   help="data set whose frames calibrate the int8 network (a training set)")
+    p.add_argument("--out", required=True, metavar="FILE.pt", help="checkpoint to write (the input file is not changed)")
+    p.add_argument("--frames", type=positive_int, default=32, help="calibration frames, spread over the videos")
+    p.add_argument("--threads", type=positive_int, default=2, help="torch threads")
 
 
 def calibration_frames(data: DataSet, n: int) -> list[Path]:
@@ -50,16 +63,34 @@ def output_error(a: tuple, b: dict, names: tuple[str, ...]) -> dict:
 
 
 def main(args) -> int:
-    if args.frames < 1:
-        raise ConfigError(f"expected --frames >= 1, got {args.frames}")
     out = Path(args.out)
-    ckpt, path = read_checkpoint(args.weights)
-    if out.resolve() == path.resolve():
-        raise ConfigError(f"expected --out to differ from the input checkpoint {path}")
+    try:
+        ensure_writable_file(out, "checkpoint file")
+        if args.weights is not None and out.resolve() == Path(args.weights).resolve():
+            raise ConfigError(f"expected --out to differ from the input checkpoint {args.weights}")
+        data = DataSet.open(args.data)
+        frames = calibration_frames(data, args.frames)
+    except (ConfigError, DataSetError, LabelFormatError) as exc:
+        return fail(PROG, exc, EXIT_USAGE)
+    try:
+        ckpt, path = read_checkpoint(args.weights)
+    except WeightsError as exc:
+        return fail(PROG, exc, EXIT_WEIGHTS)
+    if out.resolve() == path.resolve():  # the shipped default
+        return fail(PROG, f"expected --out to differ from the input checkpoint {path}", EXIT_USAGE)
+    try:
+        return _quantize(args, out, ckpt, path, frames)
+    except WeightsError as exc:
+        return fail(PROG, exc, EXIT_WEIGHTS)
+    except (ConfigError, DataSetError) as exc:
+        return fail(PROG, exc, EXIT_USAGE)
+    except OSError as exc:
+        return fail(PROG, f"expected to write {out}, got {exc}", EXIT_RUNTIME)
+
+
+def _quantize(args, out: Path, ckpt: dict, path: Path, frames: list[Path]) -> int:
     per = Perception.load(path, threads=args.threads, int8=False)
     per.trace = False  # the float reference below runs eagerly
-    data = DataSet.open(args.data)
-    frames = calibration_frames(data, args.frames)
     kind, state = detector_part(ckpt, str(path))  # per's network is fused: quantise an unfused copy
     net = build_detector(kind, ckpt["config"])
     load_state(net, state, str(path))

@@ -176,6 +176,28 @@ def test_generate_rejects_bad_arguments(tmp_path):
     assert manifest["videos"] == [] and json.loads((tmp_path / "manifest.json").read_text())["split"] == {}
 
 
+def test_synth_command_writes_a_set(tmp_path, capsys):
+    from drone_agent.cli import main as cli_main
+
+    out = tmp_path / "s"
+    assert cli_main(["synth", "--out", str(out), "--videos", "1", "--frames", "2", "--seed", "3", "--size", "64x64",
+                     "--split", "test"]) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["parameters"]["size"] == [64, 64] and manifest["split"] == {"synth.0000": "test"}
+    assert "wrote 1 videos x 2 frames" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("flag, value", [("--videos", "0"), ("--frames", "0"), ("--size", "32x32"), ("--fps", "-1")])
+def test_synth_command_refuses_nonsense_in_one_line(tmp_path, capsys, flag, value):
+    from drone_agent.cli import main as cli_main
+
+    argv = ["synth", "--out", str(tmp_path / "s"), "--videos", "1", "--frames", "1", "--seed", "0", flag, value]
+    assert cli_main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith(f"drone-agent synth: argument {flag}: expected")
+    assert not (tmp_path / "s").exists()
+
+
 def test_an_empty_scene_writes_frames_without_people(tmp_path):
     # seed 5's crowd is empty at the start (found once by search; the assertion below guards it)
     manifest = generate(tmp_path, videos=1, frames=3, seed=0, size=(160, 96), show_progress=False)

@@ -4,6 +4,7 @@ test doubles (no network)."""
 from __future__ import annotations
 
 import argparse
+import sys
 import threading
 
 import cv2
@@ -237,6 +238,25 @@ def test_config_from_args():
     assert not c.float_network and config_from_args(parser.parse_args(["--uav-id", "d7", "--source", "0", "--connect", "tcp/10.0.0.1:7447", "--float"])).float_network
     assert c.zenoh.mode == "client" and not c.zenoh.multicast_scouting
     assert c.static_camera_pose((100, 50)) == CameraPose(0.0, 0.0, 30.0, 0.0, 60.0, 70.0, 100, 50)
+
+
+def test_flag_defaults_are_the_config_defaults():
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    c = config_from_args(parser.parse_args(["--uav-id", "d7", "--source", "0", "--connect", "tcp/10.0.0.1:7447"]))
+    assert c == AgentConfig(uav_id="d7", source="0", zenoh=c.zenoh)
+
+
+def test_perception_factory_is_found_in_the_current_folder(tmp_path, monkeypatch):
+    (tmp_path / "cwd_factory_mod_x.py").write_text("def make(weights=None, threads=2):\n    return 'made'\n")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", str(tmp_path))])
+    monkeypatch.delitem(sys.modules, "cwd_factory_mod_x", raising=False)
+    try:
+        assert load_perception_factory("cwd_factory_mod_x:make")() == "made"
+        assert str(tmp_path) not in sys.path  # on the path for that import only
+    finally:
+        sys.modules.pop("cwd_factory_mod_x", None)
 
 
 @pytest.mark.parametrize("spec, ok", [("tests.doubles:FakePerception", True), ("tests.doubles:Nope", False),
