@@ -22,12 +22,14 @@ import torch
 from torch import Tensor, nn
 
 from common.actions import PRIMARY, SECONDARY_WITH_NONE
-from common.errors import ConfigError, WeightsError
+from common.errors import ConfigError
 from drone_agent.perception.attention import attention_map
 from drone_agent.perception.bnlstm import BNLSTMCell, TrackStates
 from drone_agent.perception.crops import crop_features, expand_square
 from drone_agent.perception.nms import nms
-from drone_agent.perception.tracking import Tracker, TrackerConfig, TrackUpdate
+from drone_agent.perception.postprocess import RuntimeConfig
+from drone_agent.perception.settings import retired_settings
+from drone_agent.perception.tracking import Tracker, TrackUpdate
 
 MOTION_DIMS = 4  # dx / s, dy / s, log(w / h), log(s / s_prev) with s = max(w, h) of the previous box
 # Per-frame displacements are ~0.1 s; scaled to order 1 like the other inputs (Adam's steps are
@@ -49,7 +51,6 @@ class ActivityConfig:
     motion: bool = True                             # feed the box displacement to the BNLSTM
     dropout: float = 0.0                            # training: dropout on the encoded crop (against memorising appearance)
     embed_dims: int = 0                             # > 0: the encoded crop goes through Linear + ReLU to this many dims
-    context: bool = False                           # feed log(box height / median candidate-box height of the frame)
     ego_motion: bool = True                         # ... minus the global image shift (camera motion)
     n_primary: int = len(PRIMARY)
     n_secondary: int = len(SECONDARY_WITH_NONE)
@@ -69,11 +70,7 @@ class ActivityConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "ActivityConfig":
-        names = {f.name for f in fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise WeightsError(f"expected ActivityConfig keys {sorted(names)}, got unknown {sorted(unknown)}")
-        d = dict(d)
+        d = retired_settings(d, {"context": False}, {f.name for f in fields(cls)}, "ActivityNet", strict=True)
         if "sigma_scale" in d:
             d["sigma_scale"] = tuple(float(v) for v in d["sigma_scale"])
         d.setdefault("ego_motion", False)  # checkpoints from before the option did not compensate
@@ -90,21 +87,6 @@ def motion_features(xyxy: Tensor, prev_xyxy: Tensor) -> Tensor:
     dy = ((xyxy[:, 1] + xyxy[:, 3]) - (prev_xyxy[:, 1] + prev_xyxy[:, 3])) * 0.5 / s_prev
     feats = torch.stack([dx, dy, torch.log(w / h), torch.log(torch.maximum(w, h) / s_prev)], dim=1)
     return feats * feats.new_tensor(MOTION_SCALE)
-
-
-def frame_context(xyxy: np.ndarray) -> float:
-    """The frame's scale for ``ActivityConfig.context``: the median height of its candidate boxes
-    (input pixels; 0 without boxes). A sitting or lying person is short against the people
-    around them, whatever the drone's height."""
-    boxes = np.asarray(xyxy, np.float64).reshape(-1, 4)
-    return float(np.median(boxes[:, 3] - boxes[:, 1])) if len(boxes) else 0.0
-
-
-def context_features(xyxy: Tensor, ctx_h: Tensor) -> Tensor:
-    """(N, 1) log(box height / frame context height); 0 where the context is unknown (<= 0)."""
-    h = (xyxy[:, 3] - xyxy[:, 1]).clamp(min=1.0)
-    ref = torch.where(ctx_h > 0, ctx_h, h).clamp(min=1.0)
-    return torch.log(h / ref)[:, None]
 
 
 class GlobalShift:
@@ -158,16 +140,14 @@ class ActivityNet(nn.Module):
             enc_dims = config.embed_dims
         self.encoder = nn.Sequential(*layers)
         self.enc_dims = enc_dims
-        extra = (MOTION_DIMS if config.motion else 0) + (1 if config.context else 0)
-        self.lstm = BNLSTMCell(enc_dims + extra, config.hidden, config.max_steps)
+        self.lstm = BNLSTMCell(enc_dims + (MOTION_DIMS if config.motion else 0), config.hidden, config.max_steps)
         self.primary_head = nn.Linear(config.hidden, config.n_primary)
         self.secondary_head = nn.Linear(config.hidden, config.n_secondary)
         self.conf_head = nn.Linear(config.hidden, 1)
 
-    def encode(self, features: Tensor, xyxy: Tensor, batch_idx: Tensor, prev_xyxy: Tensor | None = None,
-               ctx_h: Tensor | None = None) -> Tensor:
+    def encode(self, features: Tensor, xyxy: Tensor, batch_idx: Tensor, prev_xyxy: Tensor | None = None) -> Tensor:
         """Per-box inputs (N, D) of the BNLSTM from F_t (B, C, h, w) and boxes in input pixels."""
-        return self.encode_crops(self.crop(features, xyxy, batch_idx), xyxy, prev_xyxy, ctx_h)
+        return self.encode_crops(self.crop(features, xyxy, batch_idx), xyxy, prev_xyxy)
 
     def crop(self, features: Tensor, xyxy: Tensor, batch_idx: Tensor) -> Tensor:
         """(N, C [+ 1 attention], M, M): the crops of F_t around the expanded square boxes."""
@@ -178,38 +158,19 @@ class ActivityNet(nn.Module):
             x = torch.cat([x, attention_map(xyxy.to(x.dtype), square.to(x.dtype), cfg.crop_size, cfg.sigma_scale)], dim=1)
         return x
 
-    def encode_crops(self, x: Tensor, xyxy: Tensor, prev_xyxy: Tensor | None = None, ctx_h: Tensor | None = None) -> Tensor:
-        """BNLSTM inputs (N, D) from ``crop``'s output and the boxes (previous box: no motion if None;
-        ctx_h (N,): each box's ``frame_context``, unknown if None)."""
-        cfg = self.config
+    def encode_crops(self, x: Tensor, xyxy: Tensor, prev_xyxy: Tensor | None = None) -> Tensor:
+        """BNLSTM inputs (N, D) from ``crop``'s output and the boxes (previous box: no motion if None)."""
         z = self.encoder(x) if len(x) else x.new_zeros((0, self.enc_dims))
-        parts = [z]
-        box = xyxy.to(z.dtype)
-        if cfg.motion:
-            prev = xyxy if prev_xyxy is None else prev_xyxy
-            parts.append(motion_features(box, prev.to(z.dtype)))
-        if cfg.context:
-            parts.append(context_features(box, z.new_zeros(len(box)) if ctx_h is None else ctx_h.to(z.dtype)))
-        return torch.cat(parts, dim=1) if len(parts) > 1 else z
+        if not self.config.motion:
+            return z
+        prev = xyxy if prev_xyxy is None else prev_xyxy
+        return torch.cat([z, motion_features(xyxy.to(z.dtype), prev.to(z.dtype))], dim=1)
 
     def step(self, z: Tensor, h: Tensor, c: Tensor, step: Tensor) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
         """One BNLSTM step for N tracks -> (h', c', {"primary", "secondary", "conf"} logits)."""
         h, c = self.lstm(z, h, c, step)
         out = {"primary": self.primary_head(h), "secondary": self.secondary_head(h), "conf": self.conf_head(h)[:, 0]}
         return h, c, out
-
-
-@dataclass(frozen=True, slots=True)
-class RuntimeConfig:
-    tracker: TrackerConfig = TrackerConfig()
-    nms_iou: float = 0.5        # confidence NMS after the heads
-    min_conf: float = 0.01      # boxes below this confidence are dropped
-    max_boxes: int = 64         # candidate boxes fed to the tracker per frame (by detector score)
-    det_weight: float = 0.0     # reported conf = head conf ** (1 - w) * detector score ** w
-
-    def __post_init__(self) -> None:
-        if not 0.0 <= self.det_weight <= 1.0:
-            raise ConfigError(f"expected det_weight in [0, 1], got {self.det_weight}")
 
 
 @dataclass(frozen=True)
@@ -262,11 +223,11 @@ class ActivityRuntime:
         if len(boxes) > self.config.max_boxes:
             top = np.argsort(-scores, kind="stable")[: self.config.max_boxes]
             boxes, scores = boxes[top], scores[top]
-        upd = self.tracker.update(boxes, shift_xy, scores)
+        upd = self.tracker.update(boxes, shift_xy)
         self.states.drop(upd.died)
         for k in upd.died:
             self.last_xyxy.pop(k, None)
-        if upd.dropped.any():  # second boxes on tracked people, faint boxes no track took: not reported
+        if upd.dropped.any():  # second boxes on tracked people: not reported
             own = ~upd.dropped
             boxes, scores = boxes[own], scores[own]
             upd = TrackUpdate(upd.track[own], upd.key[own], upd.died, upd.dropped[own])
@@ -281,8 +242,7 @@ class ActivityRuntime:
         prev = np.stack([self.last_xyxy.get(k, b) for k, b in zip(keys, boxes.astype(np.float64))])
         self.last_xyxy.update(zip(keys, boxes.astype(np.float64)))
         box_t = torch.from_numpy(boxes)
-        ctx = torch.full((len(boxes),), frame_context(boxes)) if self.net.config.context else None
-        zin = self.net.encode(features, box_t, torch.zeros(len(boxes), dtype=torch.long), torch.from_numpy(prev.astype(np.float32)), ctx)
+        zin = self.net.encode(features, box_t, torch.zeros(len(boxes), dtype=torch.long), torch.from_numpy(prev.astype(np.float32)))
         h, c, step = self.states.gather(keys, zin)
         h, c, out = self.net.step(zin, h, c, step)
         self.states.scatter(keys, h, c, step)

@@ -19,14 +19,10 @@ Given S (probabilities) and R (r0, r1) at the map stride, in map cells:
    times exp(-rms^2 / 2 reg_sigma^2), rms = how far R inside the box is from the r0, r1 the
    paper's equations give for that box (integral images again, O(1) per box). This separates
    a person from the union with a touching neighbour, which the delta test cannot.
-6. (after step 7, on the kept boxes) Sub-cell refinement. "plane": inside a box
-   r1 = 1 - r0 is a plane a . p + c with a = (w, h) / alpha^2, so a least-squares fit over the
-   box's cells (those that fit the cell box's plane) gives its size and offset along a exactly,
-   leaving only the offset across a to the cells; cells of an overlapping person can bias it.
-   "diagonal" (default): r0 at p1 says how far the cell
-   centre lies from the true corner along the diagonal (e1 = 1 - r0 = (p1 - c0) . u / alpha);
-   each corner moves along u to agree, by at most half a cell. Both are no-ops on ground-truth
-   maps of cell-aligned boxes.
+6. (after step 7, on the kept boxes) Sub-cell refinement (``refine = "diagonal"``): r0 at p1 says
+   how far the cell centre lies from the true corner along the diagonal (e1 = 1 - r0 =
+   (p1 - c0) . u / alpha); each corner moves along u to agree, by at most half a cell. A no-op
+   on ground-truth maps of cell-aligned boxes. ``refine = "none"`` keeps the cell boxes.
 7. Dedup: first a box that contains (IoA >= ``contain_ioa``) two distinct smaller boxes
    (mutual IoU < 0.5) covering at least ``contain_cover`` of it is dropped: it is the union of
    touching people (p1 of one paired with p2 of the other), which passes the delta test. Then
@@ -41,8 +37,9 @@ S-weighted mean of its cells with sides sqrt((``moment_k`` sigma)^2 + 1), sigma 
 standard deviation (k = sqrt(12) = 3.46 is exact for a uniformly filled cell box; more where S
 falls off towards the edges), scored by the component's peak S. With ``moment_split_dip`` > 0 a
 component with two S peaks and a dip between them is split first (touching people).
-``decoder = "both"`` pools the boxes of the two generators before the dedup. "corners" (the
-paper) is the default and what checkpoints without a "decoder" entry use.
+``decoder = "both"`` pools the boxes of the two generators before the dedup. The shipped POINet
+weights use "moments"; "both" makes the box-refiner stage's training proposals (more boxes per
+person to learn from). "corners" (the paper) is what checkpoints without a "decoder" entry use.
 """
 
 from __future__ import annotations
@@ -51,6 +48,10 @@ from dataclasses import asdict, dataclass, fields
 
 import cv2
 import numpy as np
+
+from common.errors import ConfigError
+from drone_agent.perception.nms import ioa_matrix, iou_matrix
+from drone_agent.perception.settings import retired_settings
 
 
 @dataclass(frozen=True, slots=True)
@@ -61,14 +62,11 @@ class BoxConfig:
     delta: float = 0.9  # minimum segmented fraction of a candidate box
     max_candidates: int = 400  # per corner kind; bounds the pairs at max_candidates ** 2
     max_box_cells: int = 128  # longest side of a box in cells
-    refine: str | bool = "diagonal"  # sub-cell refinement: "diagonal", "plane" or "none" (True = "diagonal")
-    plane_ridge: float = 0.02  # pulls the plane fit's gradient towards the cell box's (cells^2)
+    refine: str = "diagonal"  # sub-cell refinement of corner boxes: "diagonal" or "none"
     dedup_iou: float = 0.6
     contain_ioa: float = 0.9
     contain_cover: float = 0.7
     min_score: float = 0.0
-    component_boxes: bool = False  # also propose each segmented component's bounding box
-    soft_mask: bool = True  # R' = S * R (the paper); False: R' = R on the cells with S >= seg_threshold
     reg_sigma: float = 0.15  # score *= exp(-rms^2 / 2 sigma^2), rms = R's misfit to the box (0: off)
     max_boxes: int = 200  # boxes entering the dedup (by score)
     decoder: str = "corners"  # "corners" (Alg. 2), "moments" (components of S) or "both"
@@ -77,17 +75,26 @@ class BoxConfig:
     moment_split_dip: float = 0.0  # > 0: split a component at S peaks with a dip below this x the lower peak between them
     moment_peak_min: float = 0.4  # S of a peak that may start its own part
 
+    def __post_init__(self) -> None:
+        if self.decoder not in DECODERS:
+            raise ConfigError(f"expected decoder in {DECODERS}, got {self.decoder!r}")
+        if self.refine not in REFINES:
+            raise ConfigError(f"expected refine in {REFINES}, got {self.refine!r}")
+
     def to_dict(self) -> dict:
         return asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "BoxConfig":
-        """From a checkpoint's "box" entry; keys this version does not know are ignored."""
-        names = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in (d or {}).items() if k in names})
+        """From a checkpoint's "box" entry (``retired_settings`` checks keys of removed modes)."""
+        return cls(**retired_settings(d or {}, RETIRED, {f.name for f in fields(cls)}, "box"))
 
 
 DECODERS = ("corners", "moments", "both")
+REFINES = ("diagonal", "none")
+# settings of modes this version no longer has, and the value that meant "off": a checkpoint that
+# holds another value was made for a mode that is gone, and is refused
+RETIRED = {"plane_ridge": None, "component_boxes": False, "soft_mask": True}
 _KERNEL_UP_LEFT = np.array([[0, 1], [1, 1]], np.uint8)  # anchor (1, 1): {p, left, up}
 _KERNEL_DOWN_RIGHT = np.array([[1, 1], [1, 0]], np.uint8)  # anchor (0, 0): {p, right, down}
 
@@ -101,19 +108,6 @@ def _half_window_max(a: np.ndarray, up_left: bool) -> np.ndarray:
 def _box_sum(ii: np.ndarray, x0: np.ndarray, y0: np.ndarray, x1: np.ndarray, y1: np.ndarray) -> np.ndarray:
     """Sums over cells [x0, x1) x [y0, y1) from an integral image (h + 1, w + 1)."""
     return ii[y1, x1] - ii[y0, x1] - ii[y1, x0] + ii[y0, x0]
-
-
-def _iou_matrix(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(IoU (N, M), intersection / area of b (N, M))."""
-    ix0 = np.maximum(a[:, None, 0], b[None, :, 0])
-    iy0 = np.maximum(a[:, None, 1], b[None, :, 1])
-    ix1 = np.minimum(a[:, None, 2], b[None, :, 2])
-    iy1 = np.minimum(a[:, None, 3], b[None, :, 3])
-    inter = np.clip(ix1 - ix0, 0, None) * np.clip(iy1 - iy0, 0, None)
-    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
-    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
-    union = area_a[:, None] + area_b[None, :] - inter
-    return inter / np.maximum(union, 1e-9), inter / np.maximum(area_b[None, :], 1e-9)
 
 
 def _candidates(peaks: np.ndarray, values: np.ndarray, limit: int) -> tuple[np.ndarray, np.ndarray]:
@@ -145,59 +139,6 @@ def _plane_rms(reg: np.ndarray, kept: np.ndarray, bx0, by0, bx1, by1) -> np.ndar
     sse0 = (S["r0r0"] - 2 * S["r0"] + n
             + 2 * (ax * (S["r0x"] - S["x"]) + ay * (S["r0y"] - S["y"]) + c * (S["r0"] - n)) + q)
     return np.sqrt(np.clip((sse0 + sse1) / (2 * n), 0, None))
-
-
-def _plane_refine(boxes: np.ndarray, reg: np.ndarray, kept: np.ndarray, ridge: float,
-                  inlier_tol: float = 0.2) -> np.ndarray:
-    """Sub-cell boxes from a least-squares fit of the paper's plane to R inside each cell box.
-
-    Inside a box r1(p) = 1 - r0(p) = a . p + c with a = (w, h) / alpha^2: the fitted gradient a
-    gives the size (w, h) = a / |a|^2 and c the position along a (r1 = 0.5 at the centre); across
-    a the cell box's centre is kept. Only segmented cells within ``inlier_tol`` of the cell box's
-    own plane take part, then those within half that of the fitted plane (cells of an
-    overlapping person drop out); a ridge term pulls a towards
-    the cell box's gradient where the cells do not determine it (one row or column). Boxes with
-    fewer than 3 such cells stay as they are; sizes stay within [0.5, 2] x the cell box, the
-    centre within one cell. A loop over the boxes (tens per frame, each tens of cells).
-    """
-    out = boxes.copy()
-    t_map = (reg[1] + 1.0 - reg[0]) / 2.0  # both channels estimate the same plane
-    for i, (x0, y0, x1, y1) in enumerate(boxes.astype(np.int64)):
-        bw, bh = float(x1 - x0), float(y1 - y0)
-        a2 = bw * bw + bh * bh
-        a0 = np.array([bw / a2, bh / a2])
-        c0 = -(x0 * a0[0] + y0 * a0[1])
-        ys, xs = np.nonzero(kept[y0:y1, x0:x1])
-        px, py = xs + x0 + 0.5, ys + y0 + 0.5
-        t = t_map[ys + y0, xs + x0]
-        plane = (a0[0], a0[1], c0)
-        fitted = None
-        for tol in (inlier_tol, inlier_tol / 2):  # against the cell box's plane, then the fitted one
-            inl = np.abs(t - (plane[0] * px + plane[1] * py + plane[2])) < tol
-            if inl.sum() < 3:
-                break
-            qx, qy, qt = px[inl], py[inl], t[inl]
-            n = float(len(qt))
-            A = np.array([[qx @ qx + ridge * n, qx @ qy, qx.sum()],
-                          [qx @ qy, qy @ qy + ridge * n, qy.sum()],
-                          [qx.sum(), qy.sum(), n]])
-            rhs = np.array([qx @ qt + ridge * n * a0[0], qy @ qt + ridge * n * a0[1], qt.sum()])
-            try:
-                plane = fitted = tuple(np.linalg.solve(A, rhs))
-            except np.linalg.LinAlgError:
-                break
-        if fitted is None:
-            continue
-        ax, ay, c = fitted
-        if ax <= 1e-4 or ay <= 1e-4:
-            continue
-        norm2 = ax * ax + ay * ay
-        size = np.clip(np.array([ax, ay]) / norm2, 0.5 * np.array([bw, bh]), 2.0 * np.array([bw, bh]))
-        centre = np.array([(x0 + x1) / 2.0, (y0 + y1) / 2.0])
-        shift = (0.5 - c - centre @ np.array([ax, ay])) / norm2
-        centre = centre + np.clip(shift * np.array([ax, ay]), -1.0, 1.0)
-        out[i] = np.concatenate([centre - size / 2, centre + size / 2])
-    return out
 
 
 def _refine(boxes: np.ndarray, e1: np.ndarray, e2: np.ndarray, iterations: int = 2) -> np.ndarray:
@@ -303,8 +244,6 @@ def generate_boxes(seg_prob: np.ndarray, reg: np.ndarray, cfg: BoxConfig = BoxCo
     empty = (np.zeros((0, 4), np.float32), np.zeros((0,), np.float32))
     if seg.size == 0:
         return empty
-    if cfg.decoder not in DECODERS:
-        raise ValueError(f"expected decoder in {DECODERS}, got {cfg.decoder!r}")
     if cfg.decoder == "moments":
         boxes, scores = moment_boxes(seg, cfg)
         return boxes.astype(np.float32), scores.astype(np.float32)
@@ -329,7 +268,7 @@ def _corner_boxes(seg: np.ndarray, reg: np.ndarray, cfg: BoxConfig) -> tuple[np.
     labels = np.where(small[labels], 0, labels)
     kept = (labels > 0).astype(np.float32)
     seg_kept = seg * kept
-    r_prime = reg * (seg_kept if cfg.soft_mask else kept)[None]
+    r_prime = reg * seg_kept[None]
     r0, r1 = np.ascontiguousarray(r_prime[0]), np.ascontiguousarray(r_prime[1])
     tl = (r0 >= _half_window_max(r0, up_left=True)) & (r0 >= cfg.peak_min) & (kept > 0)
     br = (r1 >= _half_window_max(r1, up_left=False)) & (r1 >= cfg.peak_min) & (kept > 0)
@@ -347,14 +286,6 @@ def _corner_boxes(seg: np.ndarray, reg: np.ndarray, cfg: BoxConfig) -> tuple[np.
     bx0, by0, bx1, by1 = x1s[i1], y1s[i1], x2s[i2] + 1, y2s[i2] + 1
     e1 = 1.0 - reg[0][y1s[i1], x1s[i1]].astype(np.float64)
     e2 = 1.0 - reg[1][y2s[i2], x2s[i2]].astype(np.float64)
-    if cfg.component_boxes:  # each kept component's bounding box is a candidate too
-        comp = stats[1:][~small[1:]]
-        cx0, cy0 = comp[:, cv2.CC_STAT_LEFT], comp[:, cv2.CC_STAT_TOP]
-        cx1, cy1 = cx0 + comp[:, cv2.CC_STAT_WIDTH], cy0 + comp[:, cv2.CC_STAT_HEIGHT]
-        cw, ch = (cx1 - cx0).astype(np.float64), (cy1 - cy0).astype(np.float64)
-        e_flat = 0.5 * (cw + ch) / (cw * cw + ch * ch)  # the cell-aligned value: no refinement shift
-        bx0, by0, bx1, by1 = (np.concatenate([a, b]) for a, b in ((bx0, cx0), (by0, cy0), (bx1, cx1), (by1, cy1)))
-        e1, e2 = np.concatenate([e1, e_flat]), np.concatenate([e2, e_flat])
     if len(bx0) == 0:
         return empty
     cells = ((bx1 - bx0) * (by1 - by0)).astype(np.float64)
@@ -372,12 +303,7 @@ def _corner_boxes(seg: np.ndarray, reg: np.ndarray, cfg: BoxConfig) -> tuple[np.
     keep = scores >= cfg.min_score
     kept_idx = _dedup(boxes[keep], scores[keep], cfg)  # on the exact cell boxes, then refine
     boxes, scores = boxes[keep][kept_idx], scores[keep][kept_idx]
-    mode = {True: "diagonal", False: "none"}.get(cfg.refine, cfg.refine)
-    if mode not in ("plane", "diagonal", "none"):
-        raise ValueError(f"expected refine 'plane', 'diagonal' or 'none', got {cfg.refine!r}")
-    if mode == "plane" and len(boxes):
-        boxes = _plane_refine(boxes, reg, kept, cfg.plane_ridge)
-    elif mode == "diagonal" and len(boxes):
+    if cfg.refine == "diagonal" and len(boxes):
         boxes = _refine(boxes, e1[keep][kept_idx], e2[keep][kept_idx])
     return boxes, scores.astype(np.float64)
 
@@ -388,7 +314,7 @@ def _dedup(boxes: np.ndarray, scores: np.ndarray, cfg: BoxConfig) -> np.ndarray:
         return np.zeros((0,), np.int64)
     order = np.argsort(-scores, kind="stable")[: cfg.max_boxes]
     boxes, scores = boxes[order], scores[order]
-    iou, ioa = _iou_matrix(boxes, boxes)  # ioa[i, j] = |i & j| / |j|
+    iou, ioa = iou_matrix(boxes, boxes), ioa_matrix(boxes, boxes)  # ioa[i, j] = |i & j| / |j|
     area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
     # 1. unions of people: box u holds two distinct (IoU < 0.5) smaller boxes j, k that cover it
     inside = (ioa >= cfg.contain_ioa) & (area[None, :] < area[:, None])

@@ -1,5 +1,5 @@
 """The dense-proposal detector (issue 3's baseline): FCOS-style per-cell objectness, centerness and
-ltrb distances on POINet's backbone and neck, decoded by score threshold + NMS (cv2.dnn.NMSBoxes).
+ltrb distances on POINet's backbone and neck, decoded by score threshold + NMS.
 
 Same backbone, same F_t and the same stride as POINet, so ActivityNet crops from either, and the
 same training command (``--model dense-baseline``), so the two compare at equal budget.
@@ -12,11 +12,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 import torch
 from torch import Tensor, nn
 
+from drone_agent.perception.nms import nms
 from drone_agent.perception.poinet import SEG_PRIOR, Head, POINetConfig, Trunk
 
 SCORE_THRESHOLD = 0.05
@@ -61,7 +61,5 @@ def decode_dense(out: dict[str, Tensor]) -> tuple[np.ndarray, np.ndarray]:
     cx, cy = xs + 0.5, ys + 0.5
     l, t, r, b = (ltrb[k, ys, xs] for k in range(4))
     boxes = np.stack([cx - l, cy - t, cx + r, cy + b], axis=1)
-    keep = cv2.dnn.NMSBoxes([[float(a), float(c), float(e - a), float(d - c)] for a, c, e, d in boxes],
-                            s.astype(float).tolist(), SCORE_THRESHOLD, NMS_IOU)
-    keep = np.asarray(keep, int).reshape(-1)
+    keep = nms(boxes, s, NMS_IOU)
     return boxes[keep].astype(np.float32), s[keep].astype(np.float32)

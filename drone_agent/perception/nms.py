@@ -35,6 +35,12 @@ def ios_matrix(a_xyxy: np.ndarray, b_xyxy: np.ndarray) -> np.ndarray:
     return np.where(small > 0, inter / np.where(small > 0, small, 1.0), 0.0)
 
 
+def ioa_matrix(a_xyxy: np.ndarray, b_xyxy: np.ndarray) -> np.ndarray:
+    """Intersection over the area of b (N, M): 1 where box b lies inside box a; 0 where b has no area."""
+    inter, _, area_b = _overlaps(a_xyxy, b_xyxy)
+    return np.where(area_b[None, :] > 0, inter / np.where(area_b[None, :] > 0, area_b[None, :], 1.0), 0.0)
+
+
 def nms(xyxy: np.ndarray, scores: np.ndarray, iou_thr: float = 0.5, score_thr: float = 0.0,
         groups: np.ndarray | None = None) -> np.ndarray:
     """Indices (K,) int64 of the boxes kept, by decreasing score.

@@ -2,8 +2,18 @@
 
 Stages are named methods (after torchvision's detection models): ``prepare`` (resize, BGR->RGB,
 [0, 1]), ``detect_raw`` (the network and the box generator: boxes in map cells + F_t), and the
-mapping back to frame pixels (``boxes.map_boxes_to_frame``). ``__call__`` chains them. A
-"joint" checkpoint (tracks + actions) extends this class; it reuses ``detect_raw``.
+mapping back to frame pixels (``boxes.map_boxes_to_frame``). ``__call__`` chains them.
+``JointPerception``, for a "joint" checkpoint, adds the tracker and ActivityNet after
+``detect_raw``: candidate boxes -> tracker (after the global image shift, for the camera's own
+motion) -> crops + attention -> one batched BNLSTM step for all tracks -> heads -> confidence ->
+NMS -> Detections with track ids, primary_p, secondary_p and conf = the ActivityNet confidence.
+Every setting after the networks comes from the checkpoint's ``postprocess.PostConfig``.
+
+Checkpoint (CONTRACTS.md): ``config`` holds the detector's POINetConfig keys and "input_wh",
+"post" (PostConfig), and for a joint model "activity" (ActivityConfig) and "detector" (which
+network: "poinet", the default when absent, or "dense-baseline"); a joint model's
+``state_dict`` keys are "poinet.*" (the detector part, whichever network it is: the name
+predates the choice) and "activity.*".
 
 For inference the network's conv + BN pairs are fused and it runs channels-last (NHWC), then
 ``network`` traces it once per input shape with TorchScript, freezes it and runs
@@ -29,9 +39,11 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from common.actions import PRIMARY, SECONDARY_WITH_NONE
 from common.errors import WeightsError
+from drone_agent.perception.activity import ActivityConfig, ActivityNet, ActivityRuntime, GlobalShift
 from drone_agent.perception.boxes import BoxConfig, generate_boxes, map_boxes_to_frame
 from drone_agent.perception.dense import DenseBaseline, DenseBaselineConfig, decode_dense
 from drone_agent.perception.poinet import POINet, POINetConfig
+from drone_agent.perception.postprocess import PostConfig
 from drone_agent.perception.quantize import TupleOutputs, load_int8
 from drone_agent.perception.refine import second_look
 from drone_agent.perception.types import Detections
@@ -154,13 +166,32 @@ class RawDetections:
         return map_boxes_to_frame(self.boxes_map, self.stride, self.scale_xy, self.frame_wh)
 
 
+def split_state_dict(state_dict: dict, prefixes: tuple[str, ...], where: str) -> dict[str, dict]:
+    """{"poinet": {...}, "activity": {...}} from keys "poinet.*", "activity.*"; WeightsError otherwise."""
+    parts: dict[str, dict] = {p: {} for p in prefixes}
+    for key, value in state_dict.items():
+        head, _, rest = key.partition(".")
+        if head not in parts or not rest:
+            raise WeightsError(f"expected state_dict keys starting with {prefixes} in {where}, got {key!r}")
+        parts[head][rest] = value
+    return parts
+
+
+def detector_part(ckpt: dict, where: str) -> tuple[str, dict]:
+    """(detector kind, its state_dict) of a detector or joint checkpoint."""
+    if ckpt["model"] != "joint":
+        return ckpt["model"], ckpt["state_dict"]
+    kind = ckpt["config"].get("detector", POINet.KIND)
+    return kind, split_state_dict(ckpt["state_dict"], ("poinet", "activity"), where)["poinet"]
+
+
 class Perception:
-    def __init__(self, model: nn.Module, kind: str, model_id: str, box_cfg: BoxConfig = BoxConfig(),
+    def __init__(self, model: nn.Module, kind: str, model_id: str, post: PostConfig = PostConfig(),
                  input_wh: tuple[int, int] = DEFAULT_INPUT_WH, threads: int = 2, optimise: bool = True,
                  int8: nn.Module | None = None):
         self.kind = kind
         self.model_id = model_id
-        self.box_cfg = box_cfg
+        self.post = post
         self.input_wh = tuple(input_wh)
         self.threads = threads
         torch.set_num_threads(threads)
@@ -181,19 +212,14 @@ class Perception:
     def load(cls, weights: str | Path | None = None, threads: int = 2, int8: bool = True) -> "Perception":
         """The pipeline of a checkpoint; ``int8=False`` runs the float network of a quantised one."""
         ckpt, path = read_checkpoint(weights)
-        kind = ckpt["model"]
-        if kind == "joint":
-            # the joint (tracks + actions) pipeline extends this class in its own module
-            from drone_agent.perception.joint_pipeline import JointPerception  # noqa: PLC0415
-
+        if ckpt["model"] == "joint":
             return JointPerception.from_checkpoint(ckpt, path, threads, int8)
-        model = build_detector(kind, ckpt["config"])
+        kind, cfg = ckpt["model"], ckpt["config"]
+        model = build_detector(kind, cfg)
         load_state(model, ckpt["state_dict"], str(path))
-        width = ckpt["config"].get("width", "?")
-        model_id = f"{kind}-w{width}-{file_sha256(path)[:8]}"
-        box_cfg = BoxConfig.from_dict(ckpt["config"].get("box"))
-        input_wh = tuple(ckpt["config"].get("input_wh", DEFAULT_INPUT_WH))
-        return cls(model, kind, model_id, box_cfg, input_wh, threads, int8=int8_network(ckpt, model, path, int8))
+        model_id = f"{kind}-w{cfg.get('width', '?')}-{file_sha256(path)[:8]}"
+        return cls(model, kind, model_id, PostConfig.from_checkpoint_config(cfg),
+                   tuple(cfg.get("input_wh", DEFAULT_INPUT_WH)), threads, int8=int8_network(ckpt, model, path, int8))
 
     def reset(self) -> None:
         """New video: the detector keeps no state between frames (joint pipelines do)."""
@@ -255,9 +281,9 @@ class Perception:
     def detect_raw(self, frame_bgr: np.ndarray) -> RawDetections:
         x, scale_xy = self.prepare(frame_bgr)
         out = self.network(x)
-        boxes_map, scores, seg = decode_detector(self.model, out, self.box_cfg)
-        if getattr(self.model, "box_refiner", None) is not None:
-            boxes_map, scores = second_look(self.model.box_refiner, self.model.config, out["features"], seg, x,
+        boxes_map, scores, seg = decode_detector(self.model, out, self.post.box)
+        if self.model.box_refiner is not None:
+            boxes_map, scores = second_look(self.model.box_refiner, self.post.refiner, out["features"], seg, x,
                                             boxes_map, scores, self.stride)
         h, w = frame_bgr.shape[:2]
         return RawDetections(boxes_map, scores, out["features"], self.stride, scale_xy, (w, h))
@@ -277,3 +303,48 @@ def checkpoint_dict(kind: str, config: dict, state_dict: dict, meta: dict) -> di
         "classes": {"primary": list(PRIMARY), "secondary": list(SECONDARY_WITH_NONE)},
         "meta": meta,
     }
+
+
+class JointPerception(Perception):
+    """A "joint" checkpoint's pipeline: the detector, then tracks, actions and confidence."""
+
+    def __init__(self, model: nn.Module, activity: ActivityNet, model_id: str, post: PostConfig = PostConfig(),
+                 input_wh: tuple[int, int] = DEFAULT_INPUT_WH, threads: int = 2, optimise: bool = True,
+                 int8: nn.Module | None = None):
+        super().__init__(model, "joint", model_id, post, input_wh, threads, optimise, int8)
+        activity.eval()
+        if optimise:
+            fuse_conv_bn(activity)
+        self.activity = activity
+        self.runtime = ActivityRuntime(activity, post.runtime)
+        self.shift = GlobalShift()
+
+    @classmethod
+    def from_checkpoint(cls, ckpt: dict, path: Path, threads: int = 2, int8: bool = True) -> "JointPerception":
+        cfg = ckpt["config"]
+        if not isinstance(cfg.get("activity"), dict):
+            raise WeightsError(f"expected config['activity'] (ActivityConfig) in the joint checkpoint {path}, got none")
+        kind, detector_state = detector_part(ckpt, str(path))
+        detector = build_detector(kind, cfg)
+        activity = ActivityNet(ActivityConfig.from_dict(cfg["activity"]))
+        load_state(detector, detector_state, f"{path} (detector)")
+        load_state(activity, split_state_dict(ckpt["state_dict"], ("poinet", "activity"), str(path))["activity"],
+                   f"{path} (activity)")
+        model_id = f"joint-w{cfg.get('width', '?')}-{file_sha256(path)[:8]}"
+        return cls(detector, activity, model_id, PostConfig.from_checkpoint_config(cfg),
+                   tuple(cfg.get("input_wh", DEFAULT_INPUT_WH)), threads, int8=int8_network(ckpt, detector, path, int8))
+
+    def reset(self) -> None:
+        """New video: drop the tracks and their recurrent state."""
+        self.runtime.reset()
+        self.shift.reset()
+
+    def __call__(self, frame_bgr: np.ndarray) -> Detections:
+        raw = self.detect_raw(frame_bgr)
+        boxes_in = np.asarray(raw.boxes_map, np.float32).reshape(-1, 4) * raw.stride
+        shift_xy = None
+        if self.activity.config.ego_motion:  # frame pixels -> network-input pixels
+            shift_xy = self.shift(frame_bgr) * np.asarray(raw.scale_xy)
+        act = self.runtime(raw.features, boxes_in, raw.scores, shift_xy)
+        xyxy = map_boxes_to_frame(act.xyxy / raw.stride, raw.stride, raw.scale_xy, raw.frame_wh)
+        return Detections(xyxy, act.conf, act.track, act.primary_p, act.secondary_p)

@@ -4,15 +4,12 @@
 each backbone stage (strides 4, 8, 16, 32) goes through a 1x1 conv + BN + ReLU to
 ``lateral_channels`` channels, is resized to ``stride`` (bilinear up / average-pool down) and the
 four maps are concatenated: F_t has ``feat_channels = 4 * lateral_channels`` channels.
-``neck = "fpn"`` first runs a top-down pass over the laterals, as in a feature pyramid: each
-level adds the upsampled coarser one and goes through a depthwise-separable 3x3 block, so the
-fine stride-4 map sees the deep features before the concatenation. ``neck = "concat"`` is the
-plain concatenation: the default, what the shipped weights use (fpn scored lower in a 12-min
-trial, see the model card) and what checkpoints without a "neck" entry mean. The heads
+The heads
 are depthwise-separable: 3x3 depthwise + 1x1 to ``head_channels`` + ReLU + 1x1 to the output
 (S: 1 channel of logits; R: 2 channels through a sigmoid, so r0, r1 lie in [0, 1]).
 ``box_refiner = True`` adds ``BoxRefiner`` (refine.py), which corrects each decoded box from
-crops of F_t, S and the input image; ``Perception`` runs it after the box generator.
+crops of F_t, S and the input image; ``Perception`` runs it after the box generator, with the
+checkpoint's post-processing settings (postprocess.RefinerPost).
 """
 
 from __future__ import annotations
@@ -27,12 +24,15 @@ from torch import Tensor, nn
 
 from drone_agent.perception.backbone import STRIDES, MobileNetV2Backbone
 from drone_agent.perception.refine import BoxRefiner
+from drone_agent.perception.settings import retired_settings
 
 SEG_PRIOR = 0.01  # initial foreground probability of the S head (focal-loss style bias)
 # ImageNet normalisation, applied inside the model so callers pass RGB in [0, 1]
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-NECKS = ("concat", "fpn")
+# settings of removed modes and the value that meant "off" (perception/settings.py); the refiner's
+# post-processing keys (refiner_split, refiner_nms_iou, ...) are read by postprocess.PostConfig
+RETIRED = {"neck": "concat", "refiner_passes": 1}
 
 
 def checked_input(x: Tensor) -> Tensor:
@@ -52,17 +52,11 @@ class POINetConfig:
     stride: int = 4  # output stride of F_t, S and R
     lateral_channels: int = 16  # channels each backbone stage contributes to F_t
     head_channels: int = 32  # hidden channels of the S and R heads
-    neck: str = "concat"  # "concat" or "fpn" (top-down pass before the concatenation)
     box_refiner: bool = False  # a second look at each decoded box (perception/refine.py; not in the paper)
     refiner_score: bool = False  # the refiner also predicts each box's IoU, which then ranks the boxes
     refiner_hidden: int = 128  # width of the refiner's MLPs
     refiner_image_crop: int = 16  # side of the refiner's image crops (8, 16, 32 or 64)
-    refiner_passes: int = 1  # refinement passes at inference
-    refiner_score_weight: float = 1.0  # a in score = box score^(1 - a) x predicted IoU^a
-    refiner_nms_iou: float = 1.0  # NMS after a scoring refiner (1 = none)
-    refiner_split: float = 0.0  # boxes this elongated (long / short side) are also proposed as two halves (0 = off)
-    refiner_hypotheses: int = 1  # boxes the refiner predicts from each box (2: a pair of touching people; one pass)
-    refiner_set_nms: bool = False  # the hypotheses of one box do not suppress each other in the refiner's NMS
+    refiner_hypotheses: int = 1  # boxes the refiner predicts from each box (2: a pair of touching people)
 
     @property
     def feat_channels(self) -> int:  # channels of F_t
@@ -73,14 +67,12 @@ class POINetConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "POINetConfig":
-        names = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in names})
+        """From a checkpoint's config; keys of other parts (post-processing, ActivityNet) are ignored."""
+        return cls(**retired_settings(d, RETIRED, {f.name for f in fields(cls)}, "detector"))
 
     def __post_init__(self) -> None:
         if self.stride not in STRIDES:
             raise ValueError(f"expected stride in {STRIDES}, got {self.stride}")
-        if self.neck not in NECKS:
-            raise ValueError(f"expected neck in {NECKS}, got {self.neck!r}")
 
 
 def conv_bn_relu(c_in: int, c_out: int, kernel: int = 1, groups: int = 1) -> nn.Sequential:
@@ -105,27 +97,18 @@ class Head(nn.Sequential):
 
 
 class MultiScaleNeck(nn.Module):
-    """Backbone stages -> 1x1 lateral convs -> (top-down pass) -> one stride -> concatenation (F_t)."""
+    """Backbone stages -> 1x1 lateral convs -> one stride -> concatenation (F_t)."""
 
-    def __init__(self, in_channels: dict[int, int], lateral: int, stride: int, top_down: bool = False):
+    def __init__(self, in_channels: dict[int, int], lateral: int, stride: int):
         super().__init__()
         self.stride = stride
         self.laterals = nn.ModuleDict({str(s): conv_bn_relu(c, lateral) for s, c in sorted(in_channels.items())})
-        # one 3x3 depthwise + 1x1 block per level below the coarsest, after adding the coarser level
-        self.smooth = nn.ModuleDict({str(s): nn.Sequential(conv_bn_relu(lateral, lateral, 3, groups=lateral),
-                                                           conv_bn_relu(lateral, lateral))
-                                     for s in STRIDES[:-1]}) if top_down else None
 
     def forward(self, feats: dict[int, Tensor]) -> Tensor:
         target = feats[self.stride].shape[-2:]
-        levels = {s: self.laterals[str(s)](feats[s]) for s in STRIDES}
-        if self.smooth is not None:
-            for coarse, s in zip(STRIDES[::-1], STRIDES[-2::-1]):
-                up = F.interpolate(levels[coarse], size=levels[s].shape[-2:], mode="bilinear", align_corners=False)
-                levels[s] = self.smooth[str(s)](levels[s] + up)
         maps = []
         for s in STRIDES:
-            m = levels[s]
+            m = self.laterals[str(s)](feats[s])
             if s > self.stride:
                 m = F.interpolate(m, size=target, mode="bilinear", align_corners=False)
             elif s < self.stride:
@@ -143,8 +126,7 @@ class Trunk(nn.Module):
         super().__init__()
         self.config = config
         self.backbone = MobileNetV2Backbone(config.width)
-        self.neck = MultiScaleNeck(self.backbone.channels, config.lateral_channels, config.stride,
-                                   top_down=config.neck == "fpn")
+        self.neck = MultiScaleNeck(self.backbone.channels, config.lateral_channels, config.stride)
         self.box_refiner = (BoxRefiner(config.feat_channels, config.refiner_hidden, config.refiner_score,
                                        config.refiner_image_crop, config.refiner_hypotheses)
                             if config.box_refiner else None)

@@ -8,19 +8,19 @@ small conv branches, then an MLP to a correction of the box in the R-CNN paramet
 shift over the square's side, log width and height ratios. With ``score=True`` a second MLP on the same crops predicts the IoU
 the refined box will have with its person (a second-stage score, as in IoU-Net): ``Perception``
 then ranks boxes by it and drops the duplicates it exposes (NMS), so the box generator may
-propose more boxes than it could rank alone. ``refine_boxes`` may run several passes.
+propose more boxes than it could rank alone.
 
-Two people side by side often come out of the box generator as one elongated box. With
-``refiner_split`` set, every box at least that elongated is also proposed as its two halves along
+Two people side by side often come out of the box generator as one elongated box. With the
+post-processing's ``split`` set (postprocess.RefinerPost), every box at least that elongated is also proposed as its two halves along
 its longer side, in training and at inference, and the refiner and its score sort them out.
 
-With ``hypotheses`` = 2 (``refiner_hypotheses``) the refiner predicts two boxes and two scores
+With ``hypotheses`` = 2 (POINetConfig's ``refiner_hypotheses``) the refiner predicts two boxes and two scores
 from each proposal, as in "Detection in Crowded Scenes: One Proposal, Multiple Predictions"
 (Chu et al., CVPR 2020): a proposal around two touching people may then return both. Training
 pairs the two predictions with the proposal's two nearest people in whichever order costs less
 (the paper's EMD loss); a proposal with one person nearby trains its other prediction's score
 towards 0. Both predictions of every proposal then go to ``rescore`` with the rest (with
-``refiner_set_nms``, the two do not suppress each other there: set NMS).
+``set_nms``, the two do not suppress each other there: set NMS).
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ from torch import Tensor, nn
 
 from drone_agent.perception.crops import crop_features, expand_square
 from drone_agent.perception.nms import nms
+from drone_agent.perception.postprocess import RefinerPost
 
 REFINE_EXPAND = 2.0  # side of the square crop / the box's longer side
 MAX_LOG_SCALE = 1.0  # |log size ratio| the refiner may apply (e = 2.7x)
@@ -113,38 +114,35 @@ def box_iou_pairs(a: Tensor, b: Tensor) -> Tensor:
 
 
 @torch.no_grad()
-def refine_boxes(refiner: BoxRefiner, features: Tensor, seg_prob: np.ndarray, image: Tensor, boxes_map, stride: int,
-                 passes: int = 1) -> tuple[np.ndarray, np.ndarray | None]:
+def refine_boxes(refiner: BoxRefiner, features: Tensor, seg_prob: np.ndarray, image: Tensor, boxes_map,
+                 stride: int) -> tuple[np.ndarray, np.ndarray | None]:
     """(refined boxes (N * K, 4) in map cells, predicted IoU (N * K,) or None without a score head),
-    numpy float32, for one image's boxes in map cells after ``passes`` passes (the score is the last
-    pass's; box i's K hypotheses come at rows i * K ..., and a refiner with K > 1 makes one pass);
+    numpy float32, for one image's boxes in map cells (box i's K hypotheses come at rows i * K ...);
     features (1, C, h, w), seg_prob (h, w) (S as the box generator saw it), image (1, 3, H, W)."""
     if len(boxes_map) == 0:
         return boxes_map, (np.zeros((0,), np.float32) if refiner.score is not None else None)
     b = torch.as_tensor(np.asarray(boxes_map, np.float32)) * stride
     idx = torch.zeros(len(b), dtype=torch.int64)
     seg = torch.from_numpy(np.ascontiguousarray(seg_prob, np.float32))[None, None]
-    logits = None
-    for _ in range(max(1, passes) if refiner.hypotheses == 1 else 1):
-        maps, img, log_wh, sq = refiner.inputs(features, seg, image, b, idx, stride)
-        deltas, logits = refiner(maps, img, log_wh)
-        b = apply_hypotheses(b, sq, deltas)
+    maps, img, log_wh, sq = refiner.inputs(features, seg, image, b, idx, stride)
+    deltas, logits = refiner(maps, img, log_wh)
+    b = apply_hypotheses(b, sq, deltas)
     iou = None if logits is None else torch.sigmoid(logits).reshape(-1).numpy().astype(np.float32)
     return (b / stride).numpy().astype(np.float32), iou
 
 
-def rescore(config, boxes_map: np.ndarray, scores: np.ndarray, iou: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-    """Refined boxes ranked as a POINetConfig says: without a score head (iou None) as they were;
-    with one, score = box score^(1 - a) x predicted IoU^a (a = ``refiner_score_weight``), then NMS
-    at ``refiner_nms_iou`` (with ``refiner_set_nms``, the K = ``refiner_hypotheses`` boxes of one box in,
-    consecutive rows, do not drop each other). Boxes and scores, float32."""
+def rescore(post: RefinerPost, hypotheses: int, boxes_map: np.ndarray, scores: np.ndarray,
+            iou: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """Refined boxes ranked: without a score head (iou None) as they were; with one, score = box
+    score^(1 - a) x predicted IoU^a (a = ``post.score_weight``), then NMS at ``post.nms_iou`` (with
+    ``post.set_nms``, the ``hypotheses`` boxes of one box in, consecutive rows, do not drop each
+    other). Boxes and scores, float32."""
     if iou is None:
         return boxes_map, scores
-    a = config.refiner_score_weight
+    a = post.score_weight
     scores = (np.clip(scores, 1e-6, 1.0) ** (1.0 - a) * iou ** a).astype(np.float32)
-    k = config.refiner_hypotheses
-    groups = np.arange(len(scores)) // k if k > 1 and config.refiner_set_nms else None
-    keep = nms(boxes_map, scores, config.refiner_nms_iou, groups=groups)
+    groups = np.arange(len(scores)) // hypotheses if hypotheses > 1 and post.set_nms else None
+    keep = nms(boxes_map, scores, post.nms_iou, groups=groups)
     return boxes_map[keep], scores[keep]
 
 
@@ -168,10 +166,10 @@ def split_proposals(boxes: np.ndarray, scores: np.ndarray, ratio: float) -> tupl
     return np.concatenate(out_boxes), np.concatenate(out_scores)
 
 
-def second_look(refiner: BoxRefiner, config, features: Tensor, seg_prob: np.ndarray, image: Tensor, boxes_map: np.ndarray,
-                scores: np.ndarray, stride: int) -> tuple[np.ndarray, np.ndarray]:
-    """The refiner on one image's decoded boxes (map cells) and scores, with ``split_proposals`` at
-    ``config.refiner_split``: ``config.refiner_passes`` passes of ``refine_boxes``, then ``rescore``."""
-    boxes_map, scores = split_proposals(boxes_map, scores, config.refiner_split)
-    refined, iou = refine_boxes(refiner, features, seg_prob, image, boxes_map, stride, config.refiner_passes)
-    return rescore(config, refined, np.repeat(scores, refiner.hypotheses), iou)
+def second_look(refiner: BoxRefiner, post: RefinerPost, features: Tensor, seg_prob: np.ndarray, image: Tensor,
+                boxes_map: np.ndarray, scores: np.ndarray, stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """The refiner on one image's decoded boxes (map cells) and scores: ``split_proposals`` at
+    ``post.split``, ``refine_boxes``, then ``rescore``."""
+    boxes_map, scores = split_proposals(boxes_map, scores, post.split)
+    refined, iou = refine_boxes(refiner, features, seg_prob, image, boxes_map, stride)
+    return rescore(post, refiner.hypotheses, refined, np.repeat(scores, refiner.hypotheses), iou)

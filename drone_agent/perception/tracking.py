@@ -13,14 +13,9 @@ the camera's global image shift since the last frame (``update(..., shift_xy)``,
 on), every track first moves with the ground, so the velocity is the person's own and a drone
 that pans or drifts does not pull its boxes away from their tracks.
 
-Association in two stages when ``birth_score`` > 0 and the boxes' scores are given (as ByteTrack,
-Zhang et al., ECCV 2022): the boxes scoring at least ``birth_score`` are matched first, then the
-tracks left over are matched to the lower-scored boxes. A low-scored box can carry a track on
-through a weak frame but starts none: a faint second box on a person (a detector that proposes two
-boxes from each box makes many) would otherwise become a second track and take the person over.
-With ``duplicate_ios`` too, this mode also keeps a person from holding two tracks: a faint box that
-is a copy of a box taken in the first stage carries no track, and new tracks are started strongest
-first, none on a copy of a box taken this frame or of a stronger newborn's box.
+With ``duplicate_ios`` > 0, a box that no track took and that overlaps the box a confirmed track
+took this frame (intersection over the smaller area at least ``duplicate_ios``) is a second box on
+a tracked person: it starts no track and is dropped, so a person does not hold two tracks.
 """
 
 from __future__ import annotations
@@ -43,7 +38,6 @@ class TrackerConfig:
     ego_motion: bool = True     # move the tracks by the image shift given to update() before matching
     duplicate_ios: float = 0.0  # > 0: an unmatched box overlapping a confirmed track's box of this frame by at least
     #                             this (intersection over the smaller area) is a duplicate: no track, dropped (0 = off)
-    birth_score: float = 0.0    # > 0: boxes scoring under this only continue tracks (second stage), start none (0 = off)
 
     def __post_init__(self) -> None:
         if not 0.0 < self.iou_gate <= 1.0:
@@ -54,8 +48,6 @@ class TrackerConfig:
             raise ConfigError(f"expected velocity_gain in (0, 1], got {self.velocity_gain}")
         if not 0.0 <= self.duplicate_ios <= 1.0:
             raise ConfigError(f"expected duplicate_ios in [0, 1], got {self.duplicate_ios}")
-        if not 0.0 <= self.birth_score <= 1.0:
-            raise ConfigError(f"expected birth_score in [0, 1], got {self.birth_score}")
 
 
 @dataclass(slots=True)
@@ -78,7 +70,7 @@ class TrackUpdate:
     key: np.ndarray          # (N,) int64 per detection: the track's key (>= 0; -1 when dropped)
     died: tuple[int, ...]    # keys of the tracks that ended this frame
     dropped: np.ndarray      # (N,) bool: no track, key -1, not to be reported: a second box on a tracked person
-    #                          (``duplicate_ios``) or a box under ``birth_score`` that no track took
+    #                          (``duplicate_ios``)
 
 
 class Tracker:
@@ -97,43 +89,29 @@ class Tracker:
     def live_keys(self) -> tuple[int, ...]:
         return tuple(t.key for t in self._tracks)
 
-    def update(self, xyxy: np.ndarray, shift_xy: np.ndarray | None = None, scores: np.ndarray | None = None) -> TrackUpdate:
+    def update(self, xyxy: np.ndarray, shift_xy: np.ndarray | None = None) -> TrackUpdate:
         """Associate this frame's boxes (N, 4) with the live tracks. shift_xy: the global image
-        shift (dx, dy) since the previous frame (a static ground point at p is now at p + shift);
-        scores (N,): the boxes' detector scores (used with ``birth_score``)."""
+        shift (dx, dy) since the previous frame (a static ground point at p is now at p + shift)."""
         boxes = np.asarray(xyxy, dtype=np.float64).reshape(-1, 4)
         if shift_xy is not None and self.config.ego_motion:
             move = np.tile(np.asarray(shift_xy, np.float64).reshape(2), 2)
             for trk in self._tracks:
                 trk.xyxy = trk.xyxy + move
         n = len(boxes)
-        dup = self.config.duplicate_ios
-        two_stage = self.config.birth_score > 0 and scores is not None
-        score = np.zeros(n) if scores is None else np.asarray(scores, np.float64).reshape(n)
-        low = score < self.config.birth_score if two_stage else np.zeros(n, dtype=bool)
         det_track = np.zeros(n, dtype=np.int64)
         matched_det = np.zeros(n, dtype=bool)
         matched_trk = np.zeros(len(self._tracks), dtype=bool)
         held = np.zeros(n, dtype=bool)  # matched to a confirmed track
         if n and self._tracks:
-            predicted = np.stack([t.predicted() for t in self._tracks])
-            iou = iou_matrix(predicted, boxes)
-            for second, stage in ((False, np.flatnonzero(~low)), (True, np.flatnonzero(low))):
-                if second and dup > 0 and len(stage) and matched_det.any():  # no copies of a box taken first
-                    stage = stage[ios_matrix(boxes[stage], boxes[matched_det]).max(axis=1) < dup]
-                free = np.flatnonzero(~matched_trk)
-                if not len(stage) or not len(free):
+            iou = iou_matrix(np.stack([t.predicted() for t in self._tracks]), boxes)
+            for t, d in zip(*linear_sum_assignment(-iou)):
+                if iou[t, d] < self.config.iou_gate:
                     continue
-                sub = iou[np.ix_(free, stage)]
-                for r, c in zip(*linear_sum_assignment(-sub)):
-                    if sub[r, c] < self.config.iou_gate:
-                        continue
-                    t, d = free[r], stage[c]
-                    trk = self._tracks[t]
-                    self._observe(trk, boxes[d])
-                    det_track[d] = trk.key
-                    matched_det[d] = matched_trk[t] = True
-                    held[d] = trk.confirmed
+                trk = self._tracks[t]
+                self._observe(trk, boxes[d])
+                det_track[d] = trk.key
+                matched_det[d] = matched_trk[t] = True
+                held[d] = trk.confirmed
         died = []
         survivors = []
         for trk, hit in zip(self._tracks, matched_trk):
@@ -143,7 +121,10 @@ class Tracker:
                     died.append(trk.key)
                     continue
             survivors.append(trk)
-        dropped = self._dropped(boxes, score, low, matched_det, held, two_stage)
+        dropped = np.zeros(n, dtype=bool)
+        free = np.flatnonzero(~matched_det)
+        if self.config.duplicate_ios > 0 and len(free) and held.any():
+            dropped[free] = ios_matrix(boxes[free], boxes[held]).max(axis=1) >= self.config.duplicate_ios
         det_track[dropped] = -1
         for c in np.flatnonzero(~matched_det & ~dropped):
             trk = _Track(key=self._next_key, xyxy=boxes[c].copy())
@@ -155,24 +136,6 @@ class Tracker:
         confirmed = {t.key for t in self._tracks if t.confirmed}
         public = np.array([k if k in confirmed else -1 for k in det_track], dtype=np.int64)
         return TrackUpdate(track=public, key=det_track, died=tuple(died), dropped=dropped)
-
-    def _dropped(self, boxes: np.ndarray, score: np.ndarray, low: np.ndarray, matched: np.ndarray, held: np.ndarray,
-                 two_stage: bool) -> np.ndarray:
-        """(N,) bool: the unmatched boxes that start no track: faint ones (two stages) and, with
-        ``duplicate_ios``, copies of a box a confirmed track took (one stage) or, in two stages, of
-        any box taken this frame or a stronger newborn's."""
-        dup = self.config.duplicate_ios
-        dropped = ~matched & low
-        free = np.flatnonzero(~matched & ~low)
-        if dup > 0 and len(free) and two_stage:  # newborns strongest first
-            taken = list(boxes[matched])
-            for c in free[np.argsort(-score[free], kind="stable")]:
-                dropped[c] = bool(taken) and ios_matrix(boxes[c:c + 1], np.array(taken)).max() >= dup
-                if not dropped[c]:
-                    taken.append(boxes[c])
-        elif dup > 0 and len(free) and held.any():
-            dropped[free] = ios_matrix(boxes[free], boxes[held]).max(axis=1) >= dup
-        return dropped
 
     def _observe(self, trk: _Track, box: np.ndarray) -> None:
         dt = trk.misses + 1

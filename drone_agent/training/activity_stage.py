@@ -8,7 +8,7 @@ ActivityNet's encoder would receive for each box (``ActivityNet.crop``: the M x 
 plus the attention channel) with the box, its previous box moved by the camera's image shift,
 and its targets. The box sequences are the joint stage's (``joint.ClipSequences``): jittered
 ground-truth tracks, shifted ground-truth boxes, drifting background boxes and the detector's
-own boxes tracked as at inference (with the birth and duplicate rules of --init's runtime, if it
+own boxes tracked as at inference (with the duplicate rule of --init's runtime, if it
 has one), cut into chunks of ``--chunk`` frames per video. Training then draws windows of
 ``--clip-len`` consecutive observations of a sequence, ``--batch`` at a time, and runs encoder +
 BNLSTM + heads with the joint loss's action and confidence terms.
@@ -33,8 +33,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from common.errors import ConfigError
-from drone_agent.perception.activity import ActivityNet, GlobalShift, frame_context
-from drone_agent.perception.joint_pipeline import runtime_config_from_dict
+from drone_agent.perception.activity import ActivityNet, GlobalShift
+from drone_agent.perception.postprocess import PostConfig
 from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, Perception, file_sha256, network_size, read_checkpoint
 from drone_agent.perception.tracking import TrackerConfig
 from drone_agent.training.clips import FrameTruth
@@ -55,7 +55,6 @@ class ActivityCache:
     crops: Tensor      # (N, C + 1, M, M) float16: ActivityNet.crop with the attention channel (last)
     xyxy: Tensor       # (N, 4) float32, input pixels
     prev: Tensor       # (N, 4) float32: the sequence's previous box moved by the image shift (= xyxy at its start)
-    ctx_h: Tensor      # (N,) float32: activity.frame_context of the detector's boxes in the observation's frame
     conf: Tensor       # (N,) float32 confidence target
     primary: Tensor    # (N,) int64, -1 = no target
     secondary: Tensor  # (N,) int64, -1 = no target
@@ -79,7 +78,7 @@ def _frame_truth(labels, scale_xy: tuple[float, float]) -> FrameTruth:
     )
 
 
-def build_cache(model: JointModel, box_cfg, input_wh, dataset, chunk: int, loss_cfg: JointLossConfig,
+def build_cache(model: JointModel, post: PostConfig, input_wh, dataset, chunk: int, loss_cfg: JointLossConfig,
                 seed: int = 0, threads: int = 2, max_frames: int | None = None, progress: bool = True,
                 tracker: TrackerConfig = SEQUENCE_TRACKER) -> ActivityCache:
     """Run the frozen detector over every frame of ``dataset`` (in order, per video) and keep the
@@ -91,11 +90,11 @@ def build_cache(model: JointModel, box_cfg, input_wh, dataset, chunk: int, loss_
 
     if chunk < 2:
         raise ConfigError(f"expected --chunk >= 2 frames, got {chunk}")
-    det = Perception(copy.deepcopy(model.poinet), model.poinet.KIND, "cache", box_cfg, input_wh, threads)
+    det = Perception(copy.deepcopy(model.poinet), model.poinet.KIND, "cache", post, input_wh, threads)
     cropper = ActivityNet(replace(model.activity.config, attention=True))  # only its crop(): weights unused
     stride = det.stride
     ego = model.activity.config.motion and model.activity.config.ego_motion
-    obs: dict[tuple, list] = {}  # sequence key -> [(crop, xyxy, prev, ctx_h, conf, pri, sec), ...]
+    obs: dict[tuple, list] = {}  # sequence key -> [(crop, xyxy, prev, conf, pri, sec), ...]
     videos = list(dataset.videos)
     counts = [len(v.frame_paths) if max_frames is None else min(max_frames, len(v.frame_paths)) for v in videos]
     with tqdm(total=sum(counts), desc="activity cache", unit="frame", disable=not progress, mininterval=5.0) as bar:
@@ -125,9 +124,8 @@ def build_cache(model: JointModel, box_cfg, input_wh, dataset, chunk: int, loss_
                     with torch.inference_mode():
                         crops = cropper.crop(raw.features, box_t, torch.from_numpy(bidx)).half()
                     conf, pri, sec = match_targets(xyxy, bidx, [truth[t]], loss_cfg.match_iou)
-                    ctx_h = frame_context(pred[0])
                     for i, k in enumerate(keys):
-                        obs.setdefault((v, c0, k), []).append((crops[i], xyxy[i], prev[i], ctx_h, conf[i], pri[i], sec[i]))
+                        obs.setdefault((v, c0, k), []).append((crops[i], xyxy[i], prev[i], conf[i], pri[i], sec[i]))
     if not obs:
         raise ConfigError("expected boxes to train ActivityNet on, got none (no people and no detections)")
     seqs_list = list(obs.values())
@@ -137,10 +135,9 @@ def build_cache(model: JointModel, box_cfg, input_wh, dataset, chunk: int, loss_
         crops=torch.stack([r[0] for r in rows]),
         xyxy=torch.from_numpy(np.array([r[1] for r in rows], np.float32)),
         prev=torch.from_numpy(np.array([r[2] for r in rows], np.float32)),
-        ctx_h=torch.from_numpy(np.array([r[3] for r in rows], np.float32)),
-        conf=torch.from_numpy(np.array([r[4] for r in rows], np.float32)),
-        primary=torch.from_numpy(np.array([r[5] for r in rows], np.int64)),
-        secondary=torch.from_numpy(np.array([r[6] for r in rows], np.int64)),
+        conf=torch.from_numpy(np.array([r[3] for r in rows], np.float32)),
+        primary=torch.from_numpy(np.array([r[4] for r in rows], np.int64)),
+        secondary=torch.from_numpy(np.array([r[5] for r in rows], np.int64)),
         seq_start=np.concatenate([[0], np.cumsum(lens)[:-1]]), seq_len=lens,
     )
 
@@ -192,7 +189,7 @@ def window_loss(net: ActivityNet, cache: ActivityCache, idx: np.ndarray, cfg: Jo
         box = cache.xyxy[ii]
         prev = box if t == 0 else cache.prev[ii]  # a window starts like a new track: no motion yet
         x = cache.crops[ii].float()
-        z = net.encode_crops(x if net.config.attention else x[:, :-1], box, prev, cache.ctx_h[ii])
+        z = net.encode_crops(x if net.config.attention else x[:, :-1], box, prev)
         hn, cn, out = net.step(z, h[:n], c[:n], torch.full((n,), t, dtype=torch.long))
         h, c = torch.cat([hn, h[n:]]), torch.cat([cn, c[n:]])
         sums["conf"] = sums["conf"] + F.binary_cross_entropy_with_logits(out["conf"], cache.conf[ii], reduction="sum")
@@ -213,8 +210,6 @@ def window_loss(net: ActivityNet, cache: ActivityCache, idx: np.ndarray, cfg: Jo
 def train_activity(args) -> int:
     """``drone-agent train --stage activity --init DETECTOR_OR_JOINT.pt``: see the module docstring."""
     from drone_agent.data.okutama import DataSet
-    from drone_agent.perception.boxes import BoxConfig
-
     if getattr(args, "resume", False):
         raise ConfigError("--stage activity does not resume (it is short); run it again, or --stage joint --resume")
     if not getattr(args, "init", None):
@@ -227,8 +222,8 @@ def train_activity(args) -> int:
     torch.set_num_threads(threads)
     torch.manual_seed(args.seed)
     init, init_path = read_checkpoint(args.init)
-    runtime = runtime_config_from_dict(init["config"].get("runtime"))  # a joint --init keeps its tuned settings
-    tracker = training_tracker(runtime)
+    post = PostConfig.from_checkpoint_config(init["config"])  # a joint --init keeps its tuned settings
+    tracker = training_tracker(post.runtime)
     model, detector_config = _build_model(args, init)
     model.eval()
     net = model.activity
@@ -245,22 +240,21 @@ def train_activity(args) -> int:
     if not dataset.videos:
         raise ConfigError(f"expected videos of the train split in {args.data}, got none (a test or validation set?)")
     max_frames = getattr(args, "max_frames", None)
-    box_cfg = BoxConfig.from_dict(detector_config.get("box"))
     progress = not getattr(args, "no_progress", False)
     a = model.activity.config
     cache_seed = args.seed if getattr(args, "cache_seed", None) is None else int(args.cache_seed)
-    key = {"format": 3, "init_sha256": file_sha256(init_path), "chunk": int(args.chunk), "seed": cache_seed, "max_frames": max_frames,
+    key = {"format": 4, "init_sha256": file_sha256(init_path), "chunk": int(args.chunk), "seed": cache_seed, "max_frames": max_frames,
            "crop_size": a.crop_size, "alpha_e": a.alpha_e, "sigma_scale": list(a.sigma_scale), "stride": a.stride,
-           "duplicate_ios": tracker.duplicate_ios, "birth_score": tracker.birth_score}
+           "duplicate_ios": tracker.duplicate_ios}
     cache_path = Path(args.cache) if getattr(args, "cache", None) else None
     cache = cached(cache_path, {**key, "data": str(Path(args.data).resolve())}, lambda: build_cache(
-        model, box_cfg, input_wh, dataset, int(args.chunk), loss_cfg, cache_seed, threads, max_frames, progress, tracker))
+        model, post, input_wh, dataset, int(args.chunk), loss_cfg, cache_seed, threads, max_frames, progress, tracker))
     val = None
     if getattr(args, "val_data", None):
         val_path = None if cache_path is None else cache_path.with_name(cache_path.stem + ".val" + cache_path.suffix)
         val_set = DataSet.open(args.val_data, split="test")
         val = cached(val_path, {**key, "data": str(Path(args.val_data).resolve())}, lambda: build_cache(
-            model, box_cfg, input_wh, val_set, int(args.chunk), loss_cfg, cache_seed, threads, max_frames, progress, tracker))
+            model, post, input_wh, val_set, int(args.chunk), loss_cfg, cache_seed, threads, max_frames, progress, tracker))
         val_idx = sample_windows(val, VAL_WINDOWS, length, np.random.default_rng([cache_seed, 1]))
     cache_s = time.time() - t0
     log.info("activity cache: %d observations in %d sequences (%.0f MB) in %.0f s",
@@ -326,7 +320,7 @@ def train_activity(args) -> int:
                 val_curve=[{k: h[k] for k in ("step", "val_loss", "val_primary", "val_secondary", "val_conf")}
                            for h in history if "val_loss" in h],
                 saved_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
-    torch.save(joint_checkpoint(model, detector_config, runtime, meta), out)
+    torch.save(joint_checkpoint(model, detector_config, post, meta), out)
     save_loss_curve(history, out.with_name(out.stem + "_curve.png"), "ActivityNet pre-training (POINet frozen)")
     print(f"wrote {out} ({len(history)} steps, {time.time() - t0:.0f} s, of which the cache {cache_s:.0f} s)")
     return 0

@@ -48,29 +48,12 @@ def dense_encode(boxes_px: np.ndarray, map_hw: tuple[int, int], stride: int) -> 
     return {"obj": obj[None], "ctr": ctr[None], "ltrb": ltrb}
 
 
-def giou_ltrb(pred: Tensor, target: Tensor) -> Tensor:
-    """Generalised IoU of the boxes two ltrb maps (B, 4, h, w) give about the same cell centre: (B, 1, h, w)."""
-    pl, pt, pr, pb = pred.unbind(1)
-    tl, tt, tr, tb = target.unbind(1)
-    inter = (torch.minimum(pl, tl) + torch.minimum(pr, tr)) * (torch.minimum(pt, tt) + torch.minimum(pb, tb))
-    union = (pl + pr) * (pt + pb) + (tl + tr) * (tt + tb) - inter
-    hull = (torch.maximum(pl, tl) + torch.maximum(pr, tr)) * (torch.maximum(pt, tt) + torch.maximum(pb, tb))
-    return (inter / union - (hull - union) / hull).unsqueeze(1)
-
-
-def dense_loss(out: dict[str, Tensor], t: dict[str, Tensor], giou_weight: float = 0.0) -> dict[str, Tensor]:
-    """Focal loss on objectness, BCE on centerness and L1 on log ltrb, both at positive cells;
-    plus ``giou_weight`` x (1 - GIoU) of the boxes at positive cells (0: off, as ``dense.pt`` was trained)."""
+def dense_loss(out: dict[str, Tensor], t: dict[str, Tensor]) -> dict[str, Tensor]:
+    """Focal loss on objectness, BCE on centerness and L1 on log ltrb, both at positive cells."""
     pos = t["obj"]
     l_obj = focal_loss(out["obj_logits"], pos)
     n = pos.sum().clamp(min=1.0)
     l_ctr = (F.binary_cross_entropy_with_logits(out["ctr_logits"], t["ctr"], reduction="none") * pos).sum() / n
     log_err = torch.abs(torch.log(out["ltrb"].clamp(min=1e-4)) - torch.log(t["ltrb"])) * pos
     l_box = log_err.sum() / (4 * n)
-    losses = {"seg": l_obj, "ctr": l_ctr, "ltrb": l_box}
-    total = l_obj + l_ctr + l_box
-    if giou_weight:
-        l_giou = ((1.0 - giou_ltrb(out["ltrb"], t["ltrb"])) * pos).sum() / n
-        losses["giou"] = l_giou
-        total = total + giou_weight * l_giou
-    return {"loss": total, **losses}
+    return {"loss": l_obj + l_ctr + l_box, "seg": l_obj, "ctr": l_ctr, "ltrb": l_box}

@@ -24,6 +24,7 @@ import logging
 import math
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -34,12 +35,13 @@ from torch import Tensor
 from tqdm import tqdm
 
 from common.errors import ConfigError, WeightsError
-from drone_agent.perception.boxes import BoxConfig, _iou_matrix
-from drone_agent.perception.joint_pipeline import detector_part
+from drone_agent.perception.nms import iou_matrix
 from drone_agent.perception.pipeline import (
-    DEFAULT_INPUT_WH, Perception, build_detector, decode_detector, file_sha256, read_checkpoint,
+    DEFAULT_INPUT_WH, Perception, build_detector, decode_detector, detector_part, file_sha256, read_checkpoint,
 )
+from drone_agent.perception.postprocess import PostConfig, RefinerPost, with_post
 from drone_agent.perception.refine import apply_deltas, box_iou_pairs, split_proposals, target_deltas
+from drone_agent.training.base import lr_at, training_samples
 
 log = logging.getLogger(__name__)
 
@@ -75,15 +77,15 @@ def collect_examples(per: Perception, paths: list[str], boxes: list[np.ndarray],
             continue
         x, scale_xy = per.prepare(frame)
         out = per.network(x)
-        found, found_scores, seg = decode_detector(per.model, out, per.box_cfg)
-        found, _ = split_proposals(found, found_scores, per.model.config.refiner_split)
+        found, found_scores, seg = decode_detector(per.model, out, per.post.box)
+        found, _ = split_proposals(found, found_scores, per.post.refiner.split)
         seg = torch.from_numpy(seg)[None, None]
         truth = (boxes[i] * np.array([scale_xy[0], scale_xy[1]] * 2, np.float32)).astype(np.float64)
         props = np.concatenate([found.astype(np.float64) * per.stride, _jitter(truth, rng)])
         if len(props) == 0:
             continue
         people = truth if len(truth) else NOBODY
-        iou = _iou_matrix(props, people)[0]
+        iou = iou_matrix(props, people)
         order = np.argsort(-iou, axis=1, kind="stable")
         rows = np.arange(len(props))
         best = order[:, 0]
@@ -162,8 +164,6 @@ def pair_loss(deltas: Tensor, logits: Tensor | None, batch: dict) -> Tensor:
 
 
 def train_box_refiner(args) -> int:
-    from drone_agent.training.train import lr_at, training_samples
-
     if not args.init:
         raise ConfigError("expected --init W.pt (a poinet or joint checkpoint) for --stage box-refiner, got none")
     device = args.device  # a torch.device: train.main resolved --device
@@ -171,6 +171,7 @@ def train_box_refiner(args) -> int:
     torch.manual_seed(args.seed)
     ckpt, path = read_checkpoint(args.init)
     kind, det_state = detector_part(ckpt, str(path))
+    post = PostConfig.from_checkpoint_config(ckpt["config"])
     if args.refiner_continue:  # the refiner of --init, settings and weights, trains on
         if not ckpt["config"].get("box_refiner"):
             raise ConfigError(f"expected a checkpoint with a box refiner for --refiner-continue, got none in {path}")
@@ -178,18 +179,19 @@ def train_box_refiner(args) -> int:
     else:
         config = {**ckpt["config"], "box_refiner": True, "refiner_score": bool(args.refiner_score),
                   "refiner_hidden": args.refiner_hidden, "refiner_image_crop": args.refiner_image_crop,
-                  "refiner_split": args.refiner_split, "refiner_hypotheses": args.refiner_hypotheses,
-                  "refiner_set_nms": bool(args.refiner_set_nms), "refiner_nms_iou": args.refiner_nms_iou,
-                  "refiner_score_weight": args.refiner_score_weight}
+                  "refiner_hypotheses": args.refiner_hypotheses}
+        post = replace(post, refiner=RefinerPost(split=args.refiner_split, score_weight=args.refiner_score_weight,
+                                                 nms_iou=args.refiner_nms_iou, set_nms=bool(args.refiner_set_nms)))
         det_state = {k: v for k, v in det_state.items() if not k.startswith("box_refiner.")}  # a new refiner
     net = build_detector(kind, config)
     missing, unexpected = net.load_state_dict(det_state, strict=False)
     if unexpected or any(args.refiner_continue or not k.startswith("box_refiner.") for k in missing):
         raise WeightsError(f"expected the weights of a {kind} in {path}, got missing {missing[:4]}, unexpected {unexpected[:4]}")
     refiner = net.box_refiner
-    box_cfg = BoxConfig.from_dict({**config.get("box", {}), **({"decoder": args.decoder} if args.decoder else {})})
+    # the training proposals may come from another decoder; the checkpoint keeps its own
+    proposals = replace(post, box=replace(post.box, decoder=args.decoder)) if args.decoder else post
     # a fused, channels-last copy collects the examples (fusing in place would change the saved weights)
-    per = Perception(copy.deepcopy(net), kind, "box-refiner-training", box_cfg,
+    per = Perception(copy.deepcopy(net), kind, "box-refiner-training", proposals,
                      tuple(config.get("input_wh", DEFAULT_INPUT_WH)), threads=args.threads)
 
     t0 = time.time()
@@ -235,14 +237,15 @@ def train_box_refiner(args) -> int:
         "box_refiner": {
             "command": " ".join(["drone-agent"] + sys.argv[1:]), "data": data_meta, "frames": min(frames, len(paths)),
             "examples": n, "matched": int(ex["matched"].sum()), "steps": step, "score": bool(config["refiner_score"]),
-            "split": config.get("refiner_split", 0.0), "hypotheses": config.get("refiner_hypotheses", 1),
-            "decoder": box_cfg.decoder, "collect_s": round(collect_s, 1), "train_s": round(train_s, 1),
+            "split": post.refiner.split, "hypotheses": config.get("refiner_hypotheses", 1),
+            "decoder": proposals.box.decoder, "collect_s": round(collect_s, 1), "train_s": round(train_s, 1),
             "batch": batch, "lr": args.lr, "device": str(device), "init": {"path": str(path), "sha256": file_sha256(path)}, "curve": curve,
             "saved_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             **({"continued": ckpt["meta"]["box_refiner"]} if args.refiner_continue and "box_refiner" in ckpt.get("meta", {}) else {}),
         },
     }
-    out = {**{k: v for k, v in ckpt.items() if k != "train"}, "config": config, "state_dict": state, "meta": meta}
+    out = {**{k: v for k, v in ckpt.items() if k != "train"}, "config": with_post(config, post), "state_dict": state,
+           "meta": meta}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     torch.save(out, args.out)
     print(f"wrote {args.out} (box refiner: {n} examples, {step} steps, {collect_s + train_s:.0f} s; the rest of {path} unchanged)")

@@ -35,8 +35,10 @@ from torch import Tensor
 from common.cli import (EXIT_RUNTIME, EXIT_USAGE, EXIT_WEIGHTS, ensure_writable_file, fail, positive_int,
                         set_examples)
 from common.errors import ConfigError, WeightsError
-from drone_agent.perception.joint_pipeline import detector_part
-from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, build_detector, file_sha256, fuse_conv_bn, load_state, read_checkpoint
+from drone_agent.perception.pipeline import (
+    DEFAULT_INPUT_WH, build_detector, detector_part, file_sha256, fuse_conv_bn, load_state, read_checkpoint,
+)
+from drone_agent.perception.postprocess import PostConfig, RefinerPost
 from drone_agent.perception.refine import apply_hypotheses
 
 
@@ -75,8 +77,8 @@ def _check(path: Path, inputs: dict, ref) -> float:
     return diff
 
 
-def _export_refiner(model, x: Tensor, out: Path, opset: int, check: bool) -> dict:
-    """Writes ``<out stem>.refiner.onnx``; returns its sidecar entry."""
+def _export_refiner(model, post: RefinerPost, x: Tensor, out: Path, opset: int, check: bool) -> dict:
+    """Writes ``<out stem>.refiner.onnx``; returns its sidecar entry (with the post-processing around it)."""
     stride, cfg = int(model.config.stride), model.config
     graph = RefinerGraph(model.box_refiner, stride).eval()
     gen = torch.Generator().manual_seed(1)
@@ -97,12 +99,12 @@ def _export_refiner(model, x: Tensor, out: Path, opset: int, check: bool) -> dic
             torch.onnx.export(graph, maps + (some_boxes(5),), str(path), dynamo=False, input_names=list(REFINER_INPUTS),
                               output_names=outputs, opset_version=max(opset, 16),  # grid_sample needs opset 16
                               dynamic_axes={"boxes": {0: "n"}, **{k: {0: "n_out"} for k in outputs}})
-        entry = {"file": path.name, "inputs": list(REFINER_INPUTS), "outputs": outputs, "passes": cfg.refiner_passes,
-                 "score_weight": cfg.refiner_score_weight if cfg.refiner_score else None,
-                 "nms_iou": cfg.refiner_nms_iou if cfg.refiner_score else None,
-                 "split": cfg.refiner_split,  # perception/refine.py: split_proposals before the refiner
+        entry = {"file": path.name, "inputs": list(REFINER_INPUTS), "outputs": outputs, "passes": 1,
+                 "score_weight": post.score_weight if cfg.refiner_score else None,
+                 "nms_iou": post.nms_iou if cfg.refiner_score else None,
+                 "split": post.split,  # perception/refine.py: split_proposals before the refiner
                  "hypotheses": cfg.refiner_hypotheses,  # boxes out per box in
-                 "set_nms": cfg.refiner_set_nms}  # the hypotheses of one box in do not drop each other
+                 "set_nms": post.set_nms}  # the hypotheses of one box in do not drop each other
         if check:
             boxes = some_boxes(11)  # not the traced count: the box axis is dynamic
             entry["max_abs_diff"] = _check(path, dict(zip(REFINER_INPUTS, maps + (boxes,))), graph(*maps, boxes))
@@ -142,7 +144,8 @@ def export_onnx(weights: str | Path | None, out: Path, size_wh: tuple[int, int] 
     if check:
         sidecar["max_abs_diff"] = _check(out, {"image": x}, [ref[k] for k in model.OUTPUTS])
     if model.box_refiner is not None:  # it runs per box after the box generator: a second graph
-        sidecar["box_refiner"] = _export_refiner(model, x, out, opset, check)
+        sidecar["box_refiner"] = _export_refiner(model, PostConfig.from_checkpoint_config(ckpt["config"]).refiner, x, out,
+                                                 opset, check)
     Path(str(out) + ".json").write_text(json.dumps(sidecar, indent=1))
     return sidecar
 

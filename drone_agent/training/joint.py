@@ -36,9 +36,10 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from common.errors import ConfigError, WeightsError
-from drone_agent.perception.activity import ActivityConfig, ActivityNet, GlobalShift, RuntimeConfig, frame_context
+from drone_agent.perception.activity import ActivityConfig, ActivityNet, GlobalShift
 from drone_agent.perception.bnlstm import TrackStates
-from drone_agent.perception.joint_pipeline import detector_part, runtime_config_from_dict, runtime_config_to_dict, split_state_dict
+from drone_agent.perception.pipeline import detector_part, split_state_dict
+from drone_agent.perception.postprocess import PostConfig, RefinerPost, RuntimeConfig, network_config
 from drone_agent.perception.nms import iou_matrix
 from drone_agent.perception.poinet import POINet
 from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, build_detector, checkpoint_dict, file_sha256, load_state, read_checkpoint
@@ -152,7 +153,7 @@ class ClipSequences:
             add(b, neg0 + np.concatenate([vel, vel], 1) * t, [("neg", b, k) for k in range(len(neg0))])
             pred_xyxy, pred_score = predicted[b]
             top = np.argsort(-pred_score, kind="stable")[: cfg.max_pred]
-            upd = self.trackers[b].update(pred_xyxy[top], None if shifts is None else shifts[b], pred_score[top])
+            upd = self.trackers[b].update(pred_xyxy[top], None if shifts is None else shifts[b])
             kept = ~upd.dropped  # boxes the runtime's tracker would not report carry no sequence either
             add(b, pred_xyxy[top][kept], [("det", b, int(k)) for k in upd.key[kept]])
             ended.extend(("det", b, int(k)) for k in upd.died)
@@ -163,8 +164,8 @@ class ClipSequences:
 
 def training_tracker(runtime: RuntimeConfig) -> TrackerConfig:
     """The tracker of the detector's box sequences in training: a track from its first box on, with the
-    runtime's rules for which boxes start or carry none (``birth_score``, ``duplicate_ios``)."""
-    return replace(SEQUENCE_TRACKER, duplicate_ios=runtime.tracker.duplicate_ios, birth_score=runtime.tracker.birth_score)
+    runtime's rule for which boxes start none (``duplicate_ios``)."""
+    return replace(SEQUENCE_TRACKER, duplicate_ios=runtime.tracker.duplicate_ios)
 
 
 def match_targets(xyxy: np.ndarray, bidx: np.ndarray, truth_t: list[FrameTruth], match_iou: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -188,7 +189,7 @@ def match_targets(xyxy: np.ndarray, bidx: np.ndarray, truth_t: list[FrameTruth],
 def joint_loss(
     model: JointModel, images: Tensor, truth: list[tuple[FrameTruth, ...]], cfg: JointLossConfig,
     det_loss_fn: DetLossFn, box_fn: BoxFn, rng: np.random.Generator, freeze_detector: bool = False,
-    tracker: TrackerConfig = SEQUENCE_TRACKER,
+    tracker: TrackerConfig = SEQUENCE_TRACKER, refiner_post: RefinerPost = RefinerPost(),
 ) -> tuple[Tensor, dict[str, float]]:
     """The joint loss of a batch: images (B, T, 3, H, W), truth per clip and frame.
 
@@ -225,7 +226,7 @@ def joint_loss(
             boxes_map, scores = box_fn(seg[b], reg[b])
             if refiner is not None:  # the boxes inference would give: the refiner's second look
                 with torch.no_grad():
-                    boxes_map, scores = second_look(refiner, model.poinet.config, out["features"][b : b + 1].detach(),
+                    boxes_map, scores = second_look(refiner, refiner_post, out["features"][b : b + 1].detach(),
                                                     seg[b], x[b : b + 1], boxes_map, scores, stride)
             predicted.append((np.asarray(boxes_map, np.float64).reshape(-1, 4) * stride, np.asarray(scores).reshape(-1)))
         xyxy, bidx, keys, ended = seqs.boxes_at(t, predicted, shift)
@@ -235,10 +236,7 @@ def joint_loss(
         prev = np.stack([prev_box.get(k, box) for k, box in zip(keys, xyxy)])
         prev_box.update(zip(keys, xyxy))
         box_t = torch.from_numpy(xyxy.astype(np.float32))
-        ctx = None
-        if model.activity.config.context:
-            ctx = torch.tensor([frame_context(p[0]) for p in predicted], dtype=torch.float32)[torch.from_numpy(bidx)]
-        z = model.activity.encode(out["features"], box_t, torch.from_numpy(bidx), torch.from_numpy(prev.astype(np.float32)), ctx)
+        z = model.activity.encode(out["features"], box_t, torch.from_numpy(bidx), torch.from_numpy(prev.astype(np.float32)))
         h, c, step = states.gather(keys, z)
         h, c, heads = model.activity.step(z, h, c, step)
         states.scatter(keys, h, c, step)
@@ -272,9 +270,9 @@ def make_optimizer(model: JointModel, lr: float, activity_lr: float | None = Non
     return torch.optim.Adam(groups, betas=(0.9, 0.999), eps=1e-8)
 
 
-def joint_checkpoint(model: JointModel, detector_config: dict, runtime: RuntimeConfig, meta: dict) -> dict:
-    """The "joint" checkpoint: the detector's config with the ActivityNet and runtime configs added."""
-    config = {**detector_config, "activity": model.activity.config.to_dict(), "runtime": runtime_config_to_dict(runtime)}
+def joint_checkpoint(model: JointModel, detector_config: dict, post: PostConfig, meta: dict) -> dict:
+    """The "joint" checkpoint: the detector's network config, ActivityNet's config and the post-processing."""
+    config = {**detector_config, "activity": model.activity.config.to_dict(), "post": post.to_dict()}
     state = {k: v.detach().clone() for k, v in model.state_dict().items()}
     return checkpoint_dict("joint", config, state, meta)
 
@@ -349,8 +347,6 @@ def add_joint_arguments(parser: argparse.ArgumentParser) -> None:
     _add(parser, "--val-every", type=int, default=500, help="activity: steps between validation losses (with --val-data; the best step ships)")
     _add(parser, "--dropout", type=float, default=0.0, help="ActivityNet: dropout on the encoded crop in training")
     _add(parser, "--embed-dims", type=int, default=0, help="ActivityNet: Linear + ReLU bottleneck of the encoded crop to N dims (0: none)")
-    _add(parser, "--context", action="store_true",
-         help="ActivityNet: also feed log(box height / the frame's median candidate-box height) to the BNLSTM")
     _add(parser, "--weight-decay", type=float, default=0.0, help="activity: Adam weight decay of ActivityNet")
     _add(parser, "--max-clips", type=int, default=None, help="joint: use at most N training clips (evenly spaced)")
     _add(parser, "--seed", type=int, default=0)
@@ -404,7 +400,7 @@ def _freeze_bn_stats(module: nn.Module) -> None:
 def _build_model(args, init: dict) -> tuple[JointModel, dict]:
     cfg = init["config"]
     kind, det_state = detector_part(init, "--init")
-    detector_config = {**{k: v for k, v in cfg.items() if k not in ("activity", "runtime")}, "detector": kind}
+    detector_config = {**{k: v for k, v in network_config(cfg).items() if k != "activity"}, "detector": kind}
     poinet = build_detector(kind, detector_config)
     load_state(poinet, det_state, "--init (detector)")
     if init["model"] == "joint":
@@ -417,7 +413,7 @@ def _build_model(args, init: dict) -> tuple[JointModel, dict]:
             alpha_e=args.expand, attention=not args.no_attention, motion=not args.no_motion,
             ego_motion=not args.no_ego_motion, hidden=args.hidden,
             enc_channels=args.enc_channels, max_steps=args.clip_len, dropout=float(getattr(args, "dropout", 0.0) or 0.0),
-            embed_dims=int(getattr(args, "embed_dims", 0) or 0), context=bool(getattr(args, "context", False)),
+            embed_dims=int(getattr(args, "embed_dims", 0) or 0),
         ))
     return JointModel(poinet, activity), detector_config
 
@@ -435,7 +431,7 @@ def train_joint(args) -> int:
     from tqdm import tqdm
 
     from drone_agent.data.okutama import DataSet
-    from drone_agent.perception.boxes import BoxConfig, generate_boxes
+    from drone_agent.perception.boxes import generate_boxes
     from drone_agent.training.clips import ClipConfig, ClipDataset, collate_clips
 
     defaults = argparse.ArgumentParser(add_help=False)
@@ -482,8 +478,8 @@ def train_joint(args) -> int:
     max_steps = getattr(args, "max_steps", None)
     budget_s = None if getattr(args, "time_budget_min", None) is None else 60.0 * args.time_budget_min
     loss_cfg = JointLossConfig(lambda_w=args.lambda_w)
-    box_cfg = BoxConfig.from_dict(detector_config.get("box"))
-    box_fn = lambda s, r: generate_boxes(s, r, box_cfg)  # noqa: E731
+    post = PostConfig.from_checkpoint_config(init["config"])  # --init's post-processing, kept as tuned
+    box_fn = lambda s, r: generate_boxes(s, r, post.box)  # noqa: E731
     det_loss_fn = poinet_det_loss(model.poinet.config.stride, _opt(args, "seg_loss", "bce"))
     opt = make_optimizer(model, args.lr, args.activity_lr)
     history: list[dict] = []
@@ -507,8 +503,7 @@ def train_joint(args) -> int:
         "batch": batch, "lr": args.lr, "activity_lr": args.activity_lr, "lambda_w": args.lambda_w,
         "train_bn": bool(args.train_bn), "frozen_frac": float(getattr(args, "frozen_frac", 0.0) or 0.0), "seed": args.seed, "threads": torch.get_num_threads(), "torch": str(torch.__version__),
     }
-    runtime = runtime_config_from_dict(init["config"].get("runtime"))  # a joint --init keeps its tuned settings
-    tracker = training_tracker(runtime)
+    tracker = training_tracker(post.runtime)
     t_start = time.time()
     last_save = t_start
     skipped = 0
@@ -527,7 +522,7 @@ def train_joint(args) -> int:
         m = {**meta, "steps": len(history), "epochs": round(len(history) / batches_per_epoch, 3), "wall_s": round(wall(), 1),
              "skipped_batches": skipped, "final_loss": history[-1]["loss"] if history else None,
              "saved_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-        ckpt = joint_checkpoint(model, detector_config, runtime, m)
+        ckpt = joint_checkpoint(model, detector_config, post, m)
         ckpt["train"] = {"optimizer": opt.state_dict(), "history": history, "wall_s": wall(), **position}
         tmp = out.with_name(out.name + ".tmp")
         torch.save(ckpt, tmp)
@@ -553,7 +548,8 @@ def train_joint(args) -> int:
         for k, (images, truth) in enumerate(loader, start=first_batch):
             rng = np.random.default_rng([args.seed, epoch, k])
             frozen = in_frozen_phase()
-            loss, parts = joint_loss(model, images, truth, loss_cfg, det_loss_fn, box_fn, rng, freeze_detector=frozen, tracker=tracker)
+            loss, parts = joint_loss(model, images, truth, loss_cfg, det_loss_fn, box_fn, rng, freeze_detector=frozen, tracker=tracker,
+                                     refiner_post=post.refiner)
             parts["frozen"] = int(frozen)
             position["batch"] = k + 1
             if not math.isfinite(parts["loss"]):

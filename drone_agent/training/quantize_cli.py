@@ -23,8 +23,7 @@ from tqdm import tqdm
 from common.cli import EXIT_RUNTIME, EXIT_USAGE, EXIT_WEIGHTS, ensure_writable_file, fail, positive_int, set_examples
 from common.errors import ConfigError, DataSetError, LabelFormatError, WeightsError
 from drone_agent.data.okutama import DataSet, read_frame
-from drone_agent.perception.joint_pipeline import detector_part
-from drone_agent.perception.pipeline import Perception, build_detector, file_sha256, load_state, read_checkpoint
+from drone_agent.perception.pipeline import Perception, build_detector, detector_part, file_sha256, load_state, read_checkpoint
 from drone_agent.perception.quantize import int8_entry, quantise
 
 log = logging.getLogger(__name__)

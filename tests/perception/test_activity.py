@@ -3,8 +3,8 @@ import pytest
 import torch
 
 from common.errors import ConfigError, WeightsError
-from drone_agent.perception.activity import MOTION_DIMS, MOTION_SCALE, ActivityConfig, ActivityNet, ActivityRuntime, RuntimeConfig, motion_features
-from drone_agent.perception.activity import context_features, frame_context
+from drone_agent.perception.activity import MOTION_DIMS, MOTION_SCALE, ActivityConfig, ActivityNet, ActivityRuntime, motion_features
+from drone_agent.perception.postprocess import RuntimeConfig
 from drone_agent.perception.tracking import TrackerConfig
 
 torch.set_num_threads(1)
@@ -32,18 +32,14 @@ def test_motion_features():
     np.testing.assert_allclose(motion_features(prev, prev)[0, [0, 1, 3]].numpy(), 0.0)
 
 
-def test_context_feature_and_bottleneck():
+def test_bottleneck():
     boxes = np.array([[0.0, 0.0, 5.0, 10.0], [0.0, 0.0, 5.0, 20.0], [0.0, 0.0, 5.0, 40.0]])
-    assert frame_context(boxes) == 20.0 and frame_context(np.zeros((0, 4))) == 0.0
-    got = context_features(torch.tensor(boxes, dtype=torch.float32), torch.tensor([20.0, 20.0, 0.0]))[:, 0].numpy()
-    np.testing.assert_allclose(got, [np.log(0.5), 0.0, 0.0], atol=1e-6)  # unknown context (0): no signal
     torch.manual_seed(0)
-    net = ActivityNet(ActivityConfig(feat_channels=4, hidden=8, enc_channels=4, embed_dims=6, context=True))
+    net = ActivityNet(ActivityConfig(feat_channels=4, hidden=8, enc_channels=4, embed_dims=6))
     feats = torch.randn(1, 4, 16, 16)
     box = torch.tensor(boxes[:2], dtype=torch.float32)
-    z = net.encode(feats, box, torch.zeros(2, dtype=torch.long), box, torch.tensor([20.0, 20.0]))
-    assert z.shape == (2, 6 + MOTION_DIMS + 1) and net.lstm.input_size == z.shape[1]
-    np.testing.assert_allclose(z[:, -1].detach().numpy(), [np.log(0.5), 0.0], atol=1e-6)
+    z = net.encode(feats, box, torch.zeros(2, dtype=torch.long), box)
+    assert z.shape == (2, 6 + MOTION_DIMS) and net.lstm.input_size == z.shape[1]
     rt = ActivityRuntime(net.eval(), RuntimeConfig(min_conf=0.0))
     out = rt(feats, boxes, np.ones(3))
     assert len(out.xyxy) == 3 and out.primary_p.shape == (3, 5)
@@ -51,8 +47,15 @@ def test_context_feature_and_bottleneck():
         ActivityConfig(feat_channels=4, embed_dims=-1)
 
 
+def test_retired_context_setting_loads_only_when_off():
+    cfg = ActivityConfig(feat_channels=4).to_dict()
+    assert ActivityConfig.from_dict({**cfg, "context": False}) == ActivityConfig.from_dict(cfg)
+    with pytest.raises(WeightsError, match="context"):
+        ActivityConfig.from_dict({**cfg, "context": True})
+
+
 def test_config_roundtrip_and_errors():
-    cfg = ActivityConfig(feat_channels=4, sigma_scale=(0.3, 0.7), attention=False, embed_dims=8, context=True)
+    cfg = ActivityConfig(feat_channels=4, sigma_scale=(0.3, 0.7), attention=False, embed_dims=8)
     assert ActivityConfig.from_dict(cfg.to_dict()) == cfg and cfg.ego_motion
     old = {k: v for k, v in cfg.to_dict().items() if k != "ego_motion"}
     assert ActivityConfig.from_dict(old).ego_motion is False  # checkpoints from before the option
@@ -106,18 +109,6 @@ def test_runtime_drops_second_boxes_on_tracked_people():
 
 
 
-def test_runtime_reports_no_faint_box_that_no_track_took():
-    torch.manual_seed(0)
-    net = ActivityNet(ActivityConfig(feat_channels=4, hidden=8, enc_channels=4))
-    feats = torch.randn(1, 4, 32, 32)
-    person, faint = np.array([20.0, 20.0, 30.0, 40.0]), np.array([80.0, 80.0, 90.0, 100.0])
-    for birth, want in ((0.0, 2), (0.3, 1)):
-        rt = ActivityRuntime(net, RuntimeConfig(tracker=TrackerConfig(min_hits=1, birth_score=birth), min_conf=0.0))
-        out = rt(feats, np.stack([person, faint]), np.array([0.9, 0.1]))
-        assert len(out.xyxy) == want and len(rt.states) == want
-    out = rt(feats, np.stack([person + 1.0]), np.array([0.1]))  # a faint box still carries the person's track
-    assert out.track.tolist() == [0] and len(rt.states) == 1
-
 def test_runtime_blends_the_detector_score_into_conf():
     feats = torch.randn(1, 4, 32, 32)
     boxes = np.array([[20.0, 20.0, 30.0, 40.0], [80.0, 80.0, 90.0, 100.0]])
@@ -164,7 +155,7 @@ def _joint_checkpoint(path, **activity_kw):
 
 
 def test_joint_perception_tracks_and_actions_in_frame_pixels(tmp_path, monkeypatch):
-    from drone_agent.perception.joint_pipeline import JointPerception
+    from drone_agent.perception.pipeline import JointPerception
     from drone_agent.perception.pipeline import Perception, RawDetections
 
     _joint_checkpoint(tmp_path / "joint.pt")
@@ -232,7 +223,7 @@ def test_runtime_takes_the_camera_shift_out_of_the_motion(monkeypatch):
     rt = _runtime()
     seen = []
     real = rt.net.encode
-    monkeypatch.setattr(rt.net, "encode", lambda f, b, i, p, c: seen.append(p.numpy().copy()) or real(f, b, i, p, c))
+    monkeypatch.setattr(rt.net, "encode", lambda f, b, i, p: seen.append(p.numpy().copy()) or real(f, b, i, p))
     feats = torch.randn(1, 4, 32, 32)
     box = np.array([[20.0, 20.0, 30.0, 40.0]])
     rt(feats, box, np.ones(1), np.zeros(2))

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from common.errors import ConfigError, WeightsError
 from drone_agent.perception.boxes import BoxConfig, generate_boxes, map_boxes_to_frame
 from drone_agent.training.targets import encode_targets
 
@@ -94,10 +95,10 @@ def test_hand_layouts_come_back_exactly(boxes):
     assert len(found) <= len(b) + 1
 
 
-@pytest.mark.parametrize("refine, mean_iou", [("none", 0.75), ("diagonal", 0.8), ("plane", 0.83)])
+@pytest.mark.parametrize("refine, mean_iou", [("none", 0.75), ("diagonal", 0.8)])
 def test_sub_cell_boxes_keep_most_of_their_overlap(refine, mean_iou):
-    """Isolated boxes at arbitrary sub-cell positions: the cells quantise them; the refinements
-    recover part of the sub-cell extent (measured means: 0.78 none, 0.83 diagonal, 0.85 plane)."""
+    """Isolated boxes at arbitrary sub-cell positions: the cells quantise them; the refinement
+    recovers part of the sub-cell extent (measured means: 0.78 none, 0.83 diagonal)."""
     rng = np.random.default_rng(7)
     ious = []
     for _ in range(300):
@@ -112,10 +113,15 @@ def test_sub_cell_boxes_keep_most_of_their_overlap(refine, mean_iou):
     assert (ious >= 0.5).mean() >= 0.9 and ious.mean() >= mean_iou
 
 
-def test_bad_refine_mode():
-    seg, reg = encode_targets(np.array([[8, 8, 24, 40]]), (H, W), 4)
-    with pytest.raises(ValueError, match="refine"):
-        generate_boxes(seg, reg, BoxConfig(refine="cubic"))
+def test_bad_modes_and_retired_settings():
+    for bad in ({"refine": "cubic"}, {"refine": "plane"}, {"decoder": "magic"}):
+        with pytest.raises(ConfigError, match=next(iter(bad))):
+            BoxConfig(**bad)
+    old = {**BoxConfig().to_dict(), "plane_ridge": 0.02, "component_boxes": False, "soft_mask": True}
+    assert BoxConfig.from_dict(old) == BoxConfig()  # a checkpoint from before, with the removed modes off
+    for on in ({"component_boxes": True}, {"soft_mask": False}):
+        with pytest.raises(WeightsError, match=next(iter(on))):
+            BoxConfig.from_dict({**old, **on})
 
 
 def test_empty_and_below_threshold_maps():
@@ -188,8 +194,8 @@ def test_pooled_decoders_and_a_bad_decoder_name():
     corners, _ = generate_boxes(seg, reg, BoxConfig())
     both, _ = generate_boxes(seg, reg, BoxConfig(decoder="both"))
     assert len(corners) == len(both) == 2  # the moment boxes of the same people are deduplicated
-    with pytest.raises(ValueError, match="decoder"):
-        generate_boxes(seg, reg, BoxConfig(decoder="magic"))
+    with pytest.raises(ConfigError, match="decoder"):
+        BoxConfig(decoder="magic")
 
 
 def test_moment_decoder_splits_touching_people_at_a_dip():

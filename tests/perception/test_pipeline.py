@@ -184,7 +184,7 @@ def test_export_onnx_matches_torch(tmp_path, ckpt):
     assert cli_main(["export", "--weights", str(ckpt), "--out", str(out), "--size", "90x60"]) == 0
     side = json.loads((tmp_path / "m.onnx.json").read_text())
     assert side["input_wh"] == [96, 64] and side["max_abs_diff"] < 1e-3 and out.stat().st_size > 0
-    assert cli_main(["export", "--weights", str(tmp_path / "none.pt"), "--out", str(out)]) == 2
+    assert cli_main(["export", "--weights", str(tmp_path / "none.pt"), "--out", str(out)]) == 3  # no weights
     assert cli_main(["export", "--weights", str(ckpt), "--out", str(out), "--size", "big"]) == 2
 
 
@@ -226,7 +226,7 @@ def test_export_with_a_scoring_refiner_gives_the_same_boxes_through_onnxruntime(
     image = x.contiguous().numpy()
     features, seg_logits, reg = ort.InferenceSession(str(out)).run(None, {"image": image})
     seg = 1.0 / (1.0 + np.exp(-seg_logits))
-    boxes, scores = generate_boxes(seg[0, 0], reg[0], per.box_cfg)
+    boxes, scores = generate_boxes(seg[0, 0], reg[0], per.post.box)
     assert len(boxes) >= 2
     refined, iou = ort.InferenceSession(str(tmp_path / side["file"])).run(
         None, {"features": features, "seg_prob": seg, "image": image, "boxes": boxes * per.stride})
@@ -236,7 +236,7 @@ def test_export_with_a_scoring_refiner_gives_the_same_boxes_through_onnxruntime(
     np.testing.assert_allclose(refined / per.stride, want, atol=1e-3)
     np.testing.assert_allclose(iou, want_iou, atol=1e-3)
     if hypotheses == 1:  # (two random hypotheses make near-duplicates that NMS may keep or drop on a rounding)
-        got, got_scores = rescore(per.model.config, refined / per.stride, scores, iou)
+        got, got_scores = rescore(per.post.refiner, hypotheses, refined / per.stride, scores, iou)
         np.testing.assert_allclose(got, raw.boxes_map, atol=1e-3)
         np.testing.assert_allclose(got_scores, raw.scores, atol=1e-3)
 
@@ -253,13 +253,14 @@ def test_export_of_a_dense_detector_with_its_refiner(tmp_path):
 
 
 def test_shipped_poinet_detector_refines_with_two_hypotheses_and_finds_people():
-    """drone_agent/weights/poinet.pt: POINet v4 with session 14's two-hypothesis refiner and set NMS (model card)."""
+    """drone_agent/weights/poinet.pt: POINet with a two-hypothesis refiner and set NMS (model card)."""
     path = DEFAULT_WEIGHTS.parent / "poinet.pt"
     assert path.stat().st_size < 10 * 2**20
     ckpt, _ = read_checkpoint(path)
-    assert ckpt["model"] == "poinet" and ckpt["config"]["refiner_hypotheses"] == 2 and ckpt["config"]["refiner_set_nms"]
+    assert ckpt["model"] == "poinet" and ckpt["config"]["refiner_hypotheses"] == 2
     per = Perception.load(path, threads=1)
-    assert per.model.box_refiner.hypotheses == 2 and per.int8 is not None  # shipped with an int8 network (session 17)
+    assert per.post.refiner.set_nms and per.post.refiner.nms_iou == 0.5 and per.post.box.decoder == "moments"
+    assert per.model.box_refiner.hypotheses == 2 and per.int8 is not None  # shipped with an int8 network
     frame = cv2.imread(str(Path(__file__).resolve().parents[2] / "docs" / "synth_sample.jpg"), cv2.IMREAD_COLOR)
     det = per(frame)
     assert (det.conf > 0.5).sum() >= 10 and np.all((det.conf >= 0) & (det.conf <= 1))

@@ -3,6 +3,7 @@
 import pytest
 import torch
 
+from common.errors import WeightsError
 from drone_agent.perception.poinet import POINet, POINetConfig
 
 torch.set_num_threads(1)
@@ -14,8 +15,6 @@ torch.set_num_threads(1)
         (POINetConfig(), (64, 96)),
         (POINetConfig(width=0.75, stride=8, lateral_channels=8), (96, 64)),
         (POINetConfig(width=1.0, stride=4, lateral_channels=8, head_channels=16), (32, 32)),
-        (POINetConfig(neck="fpn"), (64, 96)),
-        (POINetConfig(stride=8, lateral_channels=8, neck="fpn"), (96, 64)),
     ],
 )
 def test_output_shapes(cfg, hw):
@@ -46,8 +45,8 @@ def test_config_round_trip_and_bad_stride():
         POINetConfig(stride=2)
 
 
-def test_fpn_neck_lets_the_coarse_levels_reach_the_fine_map_and_bad_neck():
-    net = POINet(POINetConfig(lateral_channels=4, head_channels=4, neck="fpn")).eval()
-    assert set(net.neck.smooth) == {"4", "8", "16"}  # one block per level below the coarsest
-    with pytest.raises(ValueError, match="neck"):
-        POINetConfig(neck="bifpn")
+def test_retired_settings_load_only_at_their_off_value():
+    assert POINetConfig.from_dict({"neck": "concat", "refiner_passes": 1, "refiner_nms_iou": 0.5}) == POINetConfig()
+    for bad in ({"neck": "fpn"}, {"refiner_passes": 2}):
+        with pytest.raises(WeightsError, match=next(iter(bad))):
+            POINetConfig.from_dict(bad)

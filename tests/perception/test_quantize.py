@@ -83,16 +83,16 @@ def test_malformed_int8_entries_are_clear_errors(quantised, tmp_path):
         Perception.load(tmp_path / "short.pt")
 
 
-def test_quantize_refuses_to_overwrite_its_input(quantised):
+def test_quantize_refuses_to_overwrite_its_input(quantised, capsys):
     src, _, data = quantised
-    from common.errors import ConfigError
-
-    with pytest.raises(ConfigError, match="differ"):
-        cli_main(["quantize", "--weights", str(src), "--data", str(data), "--out", str(src), "--threads", "1"])
+    capsys.readouterr()
+    assert cli_main(["quantize", "--weights", str(src), "--data", str(data), "--out", str(src), "--threads", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("drone-agent quantize: ") and "differ" in err[0]
 
 
 def test_joint_checkpoint_quantises_its_detector(quantised, tmp_path):
-    from drone_agent.perception.joint_pipeline import JointPerception
+    from drone_agent.perception.pipeline import JointPerception
 
     _, _, data = quantised
     _joint_checkpoint(tmp_path / "joint.pt")

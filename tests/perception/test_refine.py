@@ -6,6 +6,7 @@ import torch
 
 from drone_agent.perception.pipeline import Perception, read_checkpoint
 from drone_agent.perception.poinet import POINet, POINetConfig
+from drone_agent.perception.postprocess import RefinerPost
 from drone_agent.perception.crops import expand_square
 from drone_agent.perception.refine import (
     REFINE_EXPAND, BoxRefiner, apply_deltas, box_iou_pairs, refine_boxes, second_look, split_proposals, target_deltas,
@@ -31,8 +32,7 @@ def test_a_fresh_refiner_leaves_boxes_alone():
     with torch.no_grad():
         out = net(x)
     boxes = np.array([[2.0, 3.0, 6.0, 9.0], [10.0, 1.0, 12.5, 4.0]], np.float32)
-    refined, iou = refine_boxes(net.box_refiner, out["features"], torch.sigmoid(out["seg_logits"])[0, 0].numpy(), x, boxes, 4,
-                                passes=3)
+    refined, iou = refine_boxes(net.box_refiner, out["features"], torch.sigmoid(out["seg_logits"])[0, 0].numpy(), x, boxes, 4)
     assert np.allclose(refined, boxes, atol=1e-5) and iou is None
     assert isinstance(net.box_refiner, BoxRefiner) and POINet(POINetConfig()).box_refiner is None
 
@@ -43,16 +43,17 @@ def test_box_iou_pairs():
     assert torch.allclose(box_iou_pairs(a, b), torch.tensor([1.0, 1 / 3, 0.0]))
 
 
-def _scoring_net(**cfg):
-    net = POINet(POINetConfig(box_refiner=True, refiner_score=True, **cfg)).eval()
+def _scoring_net(hypotheses: int = 1, **post):
+    """A fresh scoring refiner, its post-processing (RefinerPost; NMS off unless given) and one input's maps."""
+    net = POINet(POINetConfig(box_refiner=True, refiner_score=True, refiner_hypotheses=hypotheses)).eval()
     x = torch.rand(1, 3, 64, 96)
     with torch.no_grad():
         out = net(x)
-    return net, x, out, torch.sigmoid(out["seg_logits"])[0, 0].numpy()
+    return net, RefinerPost(**{"nms_iou": 1.0, **post}), x, out, torch.sigmoid(out["seg_logits"])[0, 0].numpy()
 
 
 def test_the_score_head_ranks_and_nms_drops_duplicates():
-    net, x, out, seg = _scoring_net(refiner_nms_iou=0.5, refiner_score_weight=1.0)
+    net, post, x, out, seg = _scoring_net(nms_iou=0.5, score_weight=1.0)
     with torch.no_grad():  # a score head that prefers tall boxes (log h is the last input)
         head = net.box_refiner.score[-1]
         head.weight.zero_(), head.bias.zero_()
@@ -62,18 +63,18 @@ def test_the_score_head_ranks_and_nms_drops_duplicates():
     boxes = np.array([[2.0, 2.0, 6.0, 6.0], [2.0, 2.0, 6.0, 6.5], [14.0, 2.0, 16.0, 12.0]], np.float32)
     refined, iou = refine_boxes(net.box_refiner, out["features"], seg, x, boxes, 4)
     assert iou.shape == (3,) and np.all((iou > 0) & (iou < 1)) and iou[2] > iou[1] > iou[0]
-    kept, scores = second_look(net.box_refiner, net.config, out["features"], seg, x, boxes, np.full(3, 0.9, np.float32), 4)
+    kept, scores = second_look(net.box_refiner, post, out["features"], seg, x, boxes, np.full(3, 0.9, np.float32), 4)
     assert np.allclose(kept, boxes[[2, 1]], atol=1e-5)  # the first two overlap at IoU 0.89: the lower score goes
     assert np.allclose(scores, iou[[2, 1]], atol=1e-6) and scores.dtype == np.float32
 
 
 def test_the_score_weight_mixes_the_box_score_in():
-    net, x, out, seg = _scoring_net(refiner_score_weight=0.5)
+    net, post, x, out, seg = _scoring_net(score_weight=0.5)
     boxes = np.array([[2.0, 2.0, 6.0, 6.0]], np.float32)
     _, iou = refine_boxes(net.box_refiner, out["features"], seg, x, boxes, 4)
-    _, scores = second_look(net.box_refiner, net.config, out["features"], seg, x, boxes, np.array([0.25], np.float32), 4)
+    _, scores = second_look(net.box_refiner, post, out["features"], seg, x, boxes, np.array([0.25], np.float32), 4)
     assert np.allclose(scores, np.sqrt(0.25 * iou), atol=1e-6)
-    empty, s0 = second_look(net.box_refiner, net.config, out["features"], seg, x, np.zeros((0, 4), np.float32),
+    empty, s0 = second_look(net.box_refiner, post, out["features"], seg, x, np.zeros((0, 4), np.float32),
                             np.zeros((0,), np.float32), 4)
     assert empty.shape == (0, 4) and s0.shape == (0,)
 
@@ -93,19 +94,19 @@ def test_split_proposals_adds_the_halves_of_elongated_boxes_only():
 
 
 def test_second_look_refines_the_split_halves_too():
-    net, x, out, seg = _scoring_net(refiner_split=1.6)  # fresh refiner: identity deltas, NMS off
+    net, post, x, out, seg = _scoring_net(split=1.6)  # fresh refiner: identity deltas, NMS off
     boxes = np.array([[2.0, 2.0, 10.0, 6.0]], np.float32)
-    kept, scores = second_look(net.box_refiner, net.config, out["features"], seg, x, boxes, np.array([0.5], np.float32), 4)
+    kept, scores = second_look(net.box_refiner, post, out["features"], seg, x, boxes, np.array([0.5], np.float32), 4)
     assert sorted(map(tuple, kept.tolist())) == [(2.0, 2.0, 6.0, 6.0), (2.0, 2.0, 10.0, 6.0), (6.0, 2.0, 10.0, 6.0)]
     assert scores.shape == (3,)
 
 
 def test_a_two_hypothesis_refiner_returns_two_boxes_for_each():
-    net, x, out, seg = _scoring_net(refiner_hypotheses=2, refiner_nms_iou=1.0)  # fresh: both hypotheses are the identity
+    net, post, x, out, seg = _scoring_net(hypotheses=2, nms_iou=1.0)  # fresh: both hypotheses are the identity
     boxes = np.array([[2.0, 3.0, 6.0, 9.0], [10.0, 1.0, 12.5, 4.0]], np.float32)
-    refined, iou = refine_boxes(net.box_refiner, out["features"], seg, x, boxes, 4, passes=3)
+    refined, iou = refine_boxes(net.box_refiner, out["features"], seg, x, boxes, 4)
     assert np.allclose(refined, boxes[[0, 0, 1, 1]], atol=1e-5) and iou.shape == (4,)
-    kept, scores = second_look(net.box_refiner, net.config, out["features"], seg, x, boxes, np.array([0.9, 0.8], np.float32), 4)
+    kept, scores = second_look(net.box_refiner, post, out["features"], seg, x, boxes, np.array([0.9, 0.8], np.float32), 4)
     assert kept.shape == (4, 4) and scores.shape == (4,)
     with torch.no_grad():  # hypothesis 1 moves its box right by a quarter of the square's side
         net.box_refiner.mlp[-1].bias[4] = 0.25
@@ -150,10 +151,10 @@ def test_set_nms_keeps_both_hypotheses_of_a_box():
 
     from drone_agent.perception.refine import rescore
 
-    config = POINetConfig(box_refiner=True, refiner_score=True, refiner_hypotheses=2, refiner_nms_iou=0.5)
+    post = RefinerPost(nms_iou=0.5)
     boxes = np.array([[0, 0, 10, 10], [1, 0, 11, 10], [0, 1, 10, 11], [30, 0, 40, 10]], np.float32)  # two boxes in, two out each
     scores, iou = np.ones(4, np.float32), np.array([0.9, 0.8, 0.7, 0.6], np.float32)
-    kept, _ = rescore(config, boxes, scores, iou)
+    kept, _ = rescore(post, 2, boxes, scores, iou)
     assert kept.tolist() == boxes[[0]].tolist() + boxes[[3]].tolist()
-    kept, s = rescore(replace(config, refiner_set_nms=True), boxes, scores, iou)
+    kept, s = rescore(replace(post, set_nms=True), 2, boxes, scores, iou)
     assert kept.tolist() == boxes[[0, 1, 3]].tolist() and np.allclose(s, [0.9, 0.8, 0.6])

@@ -19,7 +19,7 @@ def _cache(seq_lens, channels=3, m=4, seed=0):
     lens = np.asarray(seq_lens, np.int64)
     return ActivityCache(
         crops=torch.from_numpy(rng.normal(0, 1, (n, channels, m, m))).half(),
-        xyxy=torch.from_numpy(xyxy), prev=torch.from_numpy(xyxy - 1.0), ctx_h=torch.full((n,), 20.0),
+        xyxy=torch.from_numpy(xyxy), prev=torch.from_numpy(xyxy - 1.0),
         conf=torch.from_numpy((rng.random(n) > 0.5).astype(np.float32)),
         primary=torch.from_numpy(rng.integers(-1, 5, n)), secondary=torch.from_numpy(rng.integers(-1, 8, n)),
         seq_start=np.concatenate([[0], np.cumsum(lens)[:-1]]), seq_len=lens,
@@ -65,32 +65,8 @@ def test_window_loss_learns_a_separable_action():
     assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:5])
 
 
-def test_context_feature_carries_height_against_the_frame():
-    """Primary = 1 where the box is short against its frame's context height; the crops are blank
-    and the boxes' motion and aspect (all that ActivityNet sees of them without the context) are
-    the same for both."""
-    torch.manual_seed(0)
-    rng = np.random.default_rng(2)
-    cache = _cache([6] * 60, channels=4, m=4)
-    n = len(cache)
-    ctx = np.repeat(rng.uniform(10, 40, 60), 6).astype(np.float32)
-    short = np.repeat(rng.random(60) < 0.5, 6)
-    h = np.where(short, 0.6, 1.0) * ctx
-    xyxy = np.stack([np.full(n, 10.0), np.full(n, 10.0), 10.0 + 0.4 * h, 10.0 + h], 1).astype(np.float32)
-    cache = ActivityCache(**{**cache.__dict__, "crops": torch.zeros_like(cache.crops), "xyxy": torch.from_numpy(xyxy),
-                             "prev": torch.from_numpy(xyxy), "ctx_h": torch.from_numpy(ctx),
-                             "primary": torch.from_numpy(short.astype(np.int64))})
-    finals = {}
-    for context in (False, True):
-        torch.manual_seed(0)
-        net = ActivityNet(ActivityConfig(feat_channels=3, crop_size=4, hidden=8, enc_channels=4, max_steps=4,
-                                         embed_dims=4, context=context))
-        finals[context] = np.mean(_primary_losses(net, cache, 80)[-10:])
-    assert finals[True] < 0.3 and finals[True] < 0.5 * finals[False]
-
-
 def test_train_activity_writes_a_joint_checkpoint_that_runs(tmp_path):
-    from drone_agent.perception.joint_pipeline import JointPerception
+    from drone_agent.perception.pipeline import JointPerception
     from drone_agent.perception.pipeline import Perception, read_checkpoint
 
     _tiny_dataset(tmp_path / "d")
@@ -108,7 +84,7 @@ def test_train_activity_writes_a_joint_checkpoint_that_runs(tmp_path):
     assert isinstance(p, JointPerception)
     assert p(np.zeros((64, 96, 3), np.uint8)).primary_p is not None
     ckpt = read_checkpoint(tmp_path / "act.pt")[0]
-    ckpt["config"]["runtime"]["det_weight"] = 0.3  # as scripts/tune_runtime.py --write leaves it
+    ckpt["config"]["post"]["runtime"]["det_weight"] = 0.3  # a tuned setting
     torch.save(ckpt, tmp_path / "tuned.pt")
     args.init = str(tmp_path / "tuned.pt")  # a joint checkpoint can start the joint stage
     from drone_agent.training.joint import train_joint
@@ -116,7 +92,7 @@ def test_train_activity_writes_a_joint_checkpoint_that_runs(tmp_path):
     args.out = str(tmp_path / "joint.pt")
     args.max_steps = 1
     assert train_joint(args) == 0
-    assert read_checkpoint(tmp_path / "joint.pt")[0]["config"]["runtime"]["det_weight"] == 0.3  # kept from --init
+    assert read_checkpoint(tmp_path / "joint.pt")[0]["config"]["post"]["runtime"]["det_weight"] == 0.3  # kept from --init
 
 
 def test_activity_stage_on_the_dense_detector_gives_a_joint_model_that_runs_and_exports(tmp_path):
@@ -178,7 +154,7 @@ def test_activity_stage_from_the_command_line(tmp_path):
     assert meta["steps"] == 2 and meta["frames"] == 6 and meta["clip_len"] == 3
 
 
-def test_runs_with_another_seed_share_a_cache_through_cache_seed(tmp_path):
+def test_runs_with_another_seed_share_a_cache_through_cache_seed(tmp_path, capsys):
     from drone_agent.cli import main as cli_main
     from drone_agent.perception.pipeline import read_checkpoint
 
@@ -198,5 +174,6 @@ def test_runs_with_another_seed_share_a_cache_through_cache_seed(tmp_path):
     assert cache.stat().st_mtime_ns == built  # loaded, not rebuilt
     meta = read_checkpoint(tmp_path / "b.pt")[0]["meta"]
     assert meta["seed"] == 1 and meta["cache_seed"] == 0
-    with pytest.raises(ConfigError, match="activity cache"):  # another seed's jitter: a different cache
-        run("c.pt", "--seed", "1")
+    assert run("c.pt", "--seed", "1") == 2  # another seed's jitter: a different cache, refused in one line
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("drone-agent train: expected the activity cache")

@@ -45,27 +45,3 @@ def test_forward_shapes_and_loss():
     losses = dense_loss(out, batch)
     assert set(losses) == {"loss", "seg", "ctr", "ltrb"} and torch.isfinite(losses["loss"])
     losses["loss"].backward()
-
-
-def test_giou_of_ltrb_boxes_about_one_centre():
-    from drone_agent.training.baseline import giou_ltrb
-
-    def ltrb(*v):
-        return torch.tensor(v, dtype=torch.float32).view(1, 4, 1, 1)
-
-    assert giou_ltrb(ltrb(1, 2, 3, 4), ltrb(1, 2, 3, 4)).item() == pytest.approx(1.0)
-    assert giou_ltrb(ltrb(1, 1, 1, 1), ltrb(2, 2, 2, 2)).item() == pytest.approx(0.25)  # 2x2 inside 4x4
-    # 2 wide x 4 tall against 4 wide x 2 tall, same centre: inter 4, union 12, hull 16
-    assert giou_ltrb(ltrb(1, 2, 1, 2), ltrb(2, 1, 2, 1)).item() == pytest.approx(4 / 12 - 4 / 16)
-
-
-def test_giou_term_is_added_only_when_weighted():
-    torch.manual_seed(0)
-    net = DenseBaseline(DenseBaselineConfig(lateral_channels=4, head_channels=8)).train()
-    out = net(torch.rand(1, 3, 64, 64))
-    t = dense_encode(np.array([[8, 8, 20, 40]]), (16, 16), 4)
-    batch = {k: torch.from_numpy(v[None]) for k, v in t.items()}
-    plain, weighted = dense_loss(out, batch), dense_loss(out, batch, giou_weight=2.0)
-    assert "giou" not in plain and 0.0 < weighted["giou"].item() <= 2.0
-    assert weighted["loss"].item() == pytest.approx(plain["loss"].item() + 2.0 * weighted["giou"].item(), rel=1e-5)
-    weighted["loss"].backward()

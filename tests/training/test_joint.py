@@ -9,7 +9,7 @@ from torch import nn
 from common.errors import ConfigError, WeightsError
 from drone_agent.perception.activity import ActivityConfig, ActivityNet
 from drone_agent.perception.boxes import BoxConfig, generate_boxes
-from drone_agent.perception.joint_pipeline import runtime_config_from_dict
+from drone_agent.perception.postprocess import RuntimeConfig
 from drone_agent.perception.tracking import TrackerConfig
 from drone_agent.training.clips import FrameTruth
 from drone_agent.training.joint import (
@@ -158,22 +158,21 @@ def test_detector_tracks_take_out_the_camera_shift():
 
 
 def test_detector_sequences_follow_the_runtime_tracker_rules():
-    """With the runtime's birth_score, a faint box on nobody's track starts no sequence (it is not reported
-    at inference either); a faint box on a live track continues it. Off (the default), every box has one."""
+    """The training sequences take the runtime's duplicate rule (a second box on a tracked person starts no
+    sequence, as it is not reported at inference) and start a sequence at every other box's first frame."""
+    rt = RuntimeConfig.from_dict({"tracker": {"duplicate_ios": 0.5, "min_hits": 3}})
+    tracker = training_tracker(rt)
+    assert tracker.min_hits == 1 and tracker.duplicate_ios == 0.5
     clips = [(FrameTruth.empty(),) * 2]
     cfg = JointLossConfig(negatives=0, shifted=0)
-    strong, faint = np.array([[10.0, 10.0, 20.0, 30.0]]), np.array([[60.0, 10.0, 70.0, 30.0]])
-    frame0 = (np.concatenate([strong, faint]), np.array([0.9, 0.05]))
-    frame1 = (strong + 1.0, np.array([0.05]))
-    rt = runtime_config_from_dict({"tracker": {"birth_score": 0.2, "duplicate_ios": 0.5, "min_hits": 3}})
-    tracker = training_tracker(rt)
-    assert tracker.min_hits == 1 and tracker.birth_score == 0.2 and tracker.duplicate_ios == 0.5
-    for trk, n0 in ((tracker, 1), (TrackerConfig(min_hits=1), 2)):
+    person, apart = np.array([[10.0, 10.0, 20.0, 30.0]]), np.array([[60.0, 10.0, 70.0, 30.0]])
+    frame0 = (np.concatenate([person, apart]), np.array([0.9, 0.8]))
+    frame1 = (np.concatenate([person + 1.0, person + [[1.0, 12.0, 1.0, 1.0]]]), np.array([0.9, 0.3]))  # + a box inside
+    for trk, n1 in ((tracker, 1), (TrackerConfig(min_hits=1), 2)):
         seqs = ClipSequences(clips, (128, 64), cfg, np.random.default_rng(0), trk)
-        boxes0, _, keys0, _ = seqs.boxes_at(0, [frame0])
+        _, _, keys0, _ = seqs.boxes_at(0, [frame0])
         _, _, keys1, _ = seqs.boxes_at(1, [frame1])
-        assert len(keys0) == n0 and keys1 == keys0[:1]
-        np.testing.assert_allclose(boxes0[0], strong[0])
+        assert len(keys0) == 2 and len(keys1) == n1 and keys1[0] == keys0[0]
 
 
 def test_joint_loss_feeds_the_refiner_boxes_when_the_detector_has_a_refiner(monkeypatch):
@@ -184,7 +183,7 @@ def test_joint_loss_feeds_the_refiner_boxes_when_the_detector_has_a_refiner(monk
     model.poinet.config = type("Cfg", (), {"stride": 4, "feat_channels": 8})()
     calls = []
 
-    def fake_second_look(refiner, config, features, seg_prob, image, boxes_map, scores, stride):
+    def fake_second_look(refiner, post, features, seg_prob, image, boxes_map, scores, stride):
         assert refiner is model.poinet.box_refiner and not features.requires_grad
         assert features.shape[0] == 1 and image.shape[0] == 1 and seg_prob.ndim == 2 and stride == 4
         calls.append(len(boxes_map))
@@ -301,7 +300,7 @@ def _args(tmp_path, **kw):
 
 
 def test_train_joint_command_writes_a_loadable_checkpoint_and_resumes(tmp_path):
-    from drone_agent.perception.joint_pipeline import JointPerception
+    from drone_agent.perception.pipeline import JointPerception
     from drone_agent.perception.pipeline import Perception
     from drone_agent.training.joint import train_joint
 

@@ -10,7 +10,8 @@ from drone_agent.perception.pipeline import Perception, read_checkpoint
 from drone_agent.perception.poinet import POINet, POINetConfig
 from drone_agent.training.losses import poinet_loss
 from drone_agent.training.targets import encode_targets
-from drone_agent.training.train import curve_png_path, lr_at, strip_training_state
+from drone_agent.training.base import curve_png_path, lr_at
+from drone_agent.training.detector_stage import strip_training_state
 
 torch.set_num_threads(1)
 
@@ -75,13 +76,23 @@ def test_tiny_overfit_reduces_the_loss():
     "step, progress, expected",
     [(0, 0.0, 1e-4), (50, 0.0, 5.5e-4), (100, 0.0, 1e-3), (100, 1.0, 5e-5), (100, 0.5, 5.25e-4)],
 )
-def test_lr_schedule(step, progress, expected):
+def test_lr_schedule(step, progress, expected, capsys):
     assert lr_at(progress, step, 1e-3, 100, 0.05) == pytest.approx(expected)
 
 
 def _train(data, out, *extra):
-    return cli_main(["train", "--data", str(data), "--out", str(out), "--batch", "2", "--size", "64",
-                     "--workers", "0", "--threads", "1", "--log-every", "1", "--no-progress", *extra])
+    detector = "--stage" not in extra or extra[list(extra).index("--stage") + 1] == "detector"
+    crops = ["--size", "64", "--workers", "0"] if detector else []  # options of the detector stage only
+    return cli_main(["train", "--data", str(data), "--out", str(out), "--batch", "2", *crops,
+                     "--threads", "1", "--log-every", "1", "--no-progress", *extra])
+
+
+def _refused(capsys, code, match, *args):
+    """The train command refuses: exit ``code``, one line on stderr naming the fault."""
+    capsys.readouterr()
+    assert _train(*args) == code
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("drone-agent train: ") and match in err[0], err
 
 
 def test_training_flushes_subnormal_floats(tiny_data, tmp_path):
@@ -127,29 +138,23 @@ def test_dense_baseline_trains_and_runs(tiny_data, tmp_path):
     assert det.xyxy.shape == (len(det), 4)
 
 
-def test_bad_arguments(tiny_data, tmp_path):
-    with pytest.raises(ConfigError, match="multiple of 32"):
-        _train(tiny_data, tmp_path / "x.pt", "--size", "50")
-    with pytest.raises(WeightsError, match="resume"):
-        _train(tiny_data, tmp_path / "none.pt", "--resume")
+def test_bad_arguments(tiny_data, tmp_path, capsys):
+    _refused(capsys, 2, "multiple of 32", tiny_data, tmp_path / "x.pt", "--size", "50")
+    _refused(capsys, 3, "resume", tiny_data, tmp_path / "none.pt", "--resume")
 
 
-def test_device_that_is_not_there_is_refused_before_any_work(tiny_data, tmp_path):
-    with pytest.raises(ConfigError, match="cpu, cuda or cuda:N"):
-        _train(tiny_data, tmp_path / "x.pt", "--device", "tpu")
-    with pytest.raises(ConfigError, match="only the detector and box-refiner stages"):
-        _train(tiny_data, tmp_path / "x.pt", "--stage", "activity", "--device", "cuda")
+def test_device_that_is_not_there_is_refused_before_any_work(tiny_data, tmp_path, capsys):
+    _refused(capsys, 2, "cpu, cuda or cuda:N", tiny_data, tmp_path / "x.pt", "--device", "tpu")
+    _refused(capsys, 2, "only the detector and box-refiner stages", tiny_data, tmp_path / "x.pt", "--stage", "activity", "--device", "cuda")
     if not torch.cuda.is_available():
         for stage in ("detector", "box-refiner"):
-            with pytest.raises(ConfigError, match="no CUDA"):
-                _train(tiny_data, tmp_path / "x.pt", "--stage", stage, "--device", "cuda", "--init", "unread.pt")
+            _refused(capsys, 2, "no CUDA", tiny_data, tmp_path / "x.pt", "--stage", stage, "--device", "cuda", "--init", "unread.pt")
     else:
-        with pytest.raises(ConfigError, match="among the"):
-            _train(tiny_data, tmp_path / "x.pt", "--device", f"cuda:{torch.cuda.device_count()}")
+        _refused(capsys, 2, "among the", tiny_data, tmp_path / "x.pt", "--device", f"cuda:{torch.cuda.device_count()}")
     assert not (tmp_path / "x.pt").exists()
 
 
-def test_init_run_records_its_start_and_scale_range(tiny_data, tmp_path):
+def test_init_run_records_its_start_and_scale_range(tiny_data, tmp_path, capsys):
     first = tmp_path / "first.pt"
     assert _train(tiny_data, first, "--max-steps", "2") == 0
     out = tmp_path / "ft.pt"
@@ -160,8 +165,7 @@ def test_init_run_records_its_start_and_scale_range(tiny_data, tmp_path):
     assert meta["init"]["wall_s"] == read_checkpoint(first)[0]["meta"]["wall_s"]  # the start's own training time
     assert _train(tiny_data, out, "--max-steps", "3", "--resume") == 0
     assert read_checkpoint(out)[0]["meta"]["init"]["sha256"] == meta["init"]["sha256"]  # carried through resumes
-    with pytest.raises(ConfigError, match="scale range"):
-        _train(tiny_data, tmp_path / "x.pt", "--scale-range", "2.0", "1.0")
+    _refused(capsys, 2, "scale range", tiny_data, tmp_path / "x.pt", "--scale-range", "2.0", "1.0")
 
 
 def test_scale_jitter_is_log_uniform_in_range():
@@ -209,8 +213,8 @@ def test_crop_is_the_scaled_frame_cut_where_the_boxes_say():
         assert hits, f"seed {seed}: the crop is no cut of the scaled frame"
 
 
-def test_weight_average_is_what_the_checkpoint_holds_and_resume_keeps_both(tiny_data, tmp_path):
-    from drone_agent.training.train import WeightAverage
+def test_weight_average_is_what_the_checkpoint_holds_and_resume_keeps_both(tiny_data, tmp_path, capsys):
+    from drone_agent.training.detector_stage import WeightAverage
 
     net = torch.nn.Linear(2, 1)
     avg = WeightAverage(net, decay=0.5)
@@ -228,12 +232,11 @@ def test_weight_average_is_what_the_checkpoint_holds_and_resume_keeps_both(tiny_
     assert _train(tiny_data, out, "--max-steps", "4", "--resume", "--lr", "1e-2", "--ema", "0.9") == 0
     resumed, _ = read_checkpoint(out)
     assert resumed["meta"]["steps"] == 4 and not torch.equal(resumed["state_dict"][key], ckpt["state_dict"][key])
-    with pytest.raises(ConfigError, match="--ema"):
-        _train(tiny_data, tmp_path / "x.pt", "--ema", "1.0")
+    _refused(capsys, 2, "--ema", tiny_data, tmp_path / "x.pt", "--ema", "1.0")
 
 
 def test_recalibrate_bn_sets_the_plain_average_over_the_batches():
-    from drone_agent.training.train import recalibrate_bn
+    from drone_agent.training.detector_stage import recalibrate_bn
 
     net = torch.nn.Sequential(torch.nn.Conv2d(3, 2, 1), torch.nn.BatchNorm2d(2)).eval()
     net[1].running_mean.fill_(5.0)  # stale statistics, as an average of weights leaves them
@@ -245,7 +248,7 @@ def test_recalibrate_bn_sets_the_plain_average_over_the_batches():
     assert not net.training and net[1].momentum == 0.1  # left as it was found
 
 
-def test_box_refiner_stage_keeps_the_rest_of_the_checkpoint(tiny_data, tmp_path):
+def test_box_refiner_stage_keeps_the_rest_of_the_checkpoint(tiny_data, tmp_path, capsys):
     det = tmp_path / "det.pt"
     assert _train(tiny_data, det, "--max-steps", "2") == 0
     out = tmp_path / "ref.pt"
@@ -259,8 +262,7 @@ def test_box_refiner_stage_keeps_the_rest_of_the_checkpoint(tiny_data, tmp_path)
     assert any(k.startswith("box_refiner.") for k in after["state_dict"])
     det_out = Perception.load(out, threads=1)(np.zeros((64, 96, 3), np.uint8))
     assert det_out.xyxy.shape[1] == 4
-    with pytest.raises(ConfigError, match="--init"):
-        _train(tiny_data, tmp_path / "x.pt", "--stage", "box-refiner")
+    _refused(capsys, 2, "--init", tiny_data, tmp_path / "x.pt", "--stage", "box-refiner")
 
 
 def test_detector_stage_can_start_from_a_checkpoint_with_a_refiner(tiny_data, tmp_path):
@@ -284,11 +286,11 @@ def test_box_refiner_stage_with_a_score_head_and_another_decoder(tiny_data, tmp_
     assert _train(tiny_data, out, "--stage", "box-refiner", "--init", str(det), "--max-steps", "3", "--max-frames", "4",
                   "--refiner-score", "--decoder", "both", "--refiner-split", "1.4") == 0
     ckpt = read_checkpoint(out)[0]
-    assert ckpt["config"]["refiner_score"] is True and ckpt["config"]["refiner_split"] == 1.4
+    assert ckpt["config"]["refiner_score"] is True and ckpt["config"]["post"]["refiner"]["split"] == 1.4
     # a new refiner is written with the NMS every shipped file uses, not POINetConfig's 1.0 (no NMS at all)
-    assert ckpt["config"]["refiner_nms_iou"] == 0.5 and ckpt["config"]["refiner_score_weight"] == 1.0
+    assert ckpt["config"]["post"]["refiner"]["nms_iou"] == 0.5 and ckpt["config"]["post"]["refiner"]["score_weight"] == 1.0
     assert ckpt["meta"]["box_refiner"]["split"] == 1.4
-    assert ckpt["config"]["box"] == read_checkpoint(det)[0]["config"]["box"]  # --decoder is for the training proposals
+    assert ckpt["config"]["post"]["box"] == read_checkpoint(det)[0]["config"]["post"]["box"]  # --decoder is for the training proposals
     assert ckpt["meta"]["box_refiner"]["score"] is True and ckpt["meta"]["box_refiner"]["decoder"] == "both"
     assert 0 < ckpt["meta"]["box_refiner"]["matched"] <= ckpt["meta"]["box_refiner"]["examples"]
     assert any(k.startswith("box_refiner.score.") for k in ckpt["state_dict"])
@@ -307,7 +309,7 @@ def test_box_refiner_stage_with_two_hypotheses(tiny_data, tmp_path):
                   "--refiner-score", "--refiner-hypotheses", "2", "--refiner-set-nms") == 0
     ckpt = read_checkpoint(out)[0]
     assert ckpt["config"]["refiner_hypotheses"] == 2 and ckpt["meta"]["box_refiner"]["hypotheses"] == 2
-    assert ckpt["config"]["refiner_set_nms"] is True
+    assert ckpt["config"]["post"]["refiner"]["set_nms"] is True
     assert ckpt["state_dict"]["box_refiner.mlp.2.weight"].shape[0] == 8
     per = Perception.load(out, threads=1)
     assert per.model.box_refiner.hypotheses == 2
@@ -317,11 +319,10 @@ def test_box_refiner_stage_with_two_hypotheses(tiny_data, tmp_path):
     assert det_out.xyxy.shape[1] == 4 and np.all((det_out.conf >= 0) & (det_out.conf <= 1))
 
 
-def test_box_refiner_stage_continues_a_refiner(tiny_data, tmp_path):
+def test_box_refiner_stage_continues_a_refiner(tiny_data, tmp_path, capsys):
     det = tmp_path / "det.pt"
     assert _train(tiny_data, det, "--max-steps", "2") == 0
-    with pytest.raises(ConfigError, match="--refiner-continue"):
-        _train(tiny_data, tmp_path / "x.pt", "--stage", "box-refiner", "--init", str(det), "--refiner-continue")
+    _refused(capsys, 2, "--refiner-continue", tiny_data, tmp_path / "x.pt", "--stage", "box-refiner", "--init", str(det), "--refiner-continue")
     first = tmp_path / "ref1.pt"
     assert _train(tiny_data, first, "--stage", "box-refiner", "--init", str(det), "--max-steps", "3", "--max-frames", "4",
                   "--refiner-score", "--refiner-hypotheses", "2") == 0
