@@ -158,7 +158,7 @@ class Intrinsics:
         if not (self.fx > 0 and self.fy > 0 and self.width > 0 and self.height > 0):
             raise GeoError(f"expected fx, fy, width, height > 0, got {self.fx}, {self.fy}, {self.width}, {self.height}")
 
-    def scaled(self, width: int, height: int) -> "Intrinsics":
+    def scaled(self, width: int, height: int) -> Intrinsics:
         """The same camera at another image size (a resized frame)."""
         sx, sy = width / self.width, height / self.height
         return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, width, height)
@@ -186,7 +186,8 @@ def load_intrinsics(path: str | Path) -> Intrinsics:
         return Intrinsics(float(doc["fx"]), float(doc["fy"]), float(doc["cx"]), float(doc["cy"]),
                           int(doc["width"]), int(doc["height"]))
     except (KeyError, TypeError, ValueError) as exc:
-        raise GeoError(f"expected fx, fy, cx, cy, width, height (or camera_matrix, image_width, image_height) in {path}, got {exc!r}") from exc
+        raise GeoError(f"expected fx, fy, cx, cy, width, height (or camera_matrix, image_width, image_height) in {path}, "
+                       f"got {exc!r}") from exc
 
 
 def intrinsics_to_pose_pixels(intrinsics: Intrinsics, pose: CameraPose, uv: np.ndarray) -> np.ndarray:

@@ -21,7 +21,7 @@ import sys
 import threading
 import time
 from collections import deque
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 from common.cli import EXIT_RUNTIME, ensure_file, fail, make_parser
 from common.errors import ConfigError
@@ -187,7 +187,7 @@ class RouterProcess:
         self.proc.stdout.close()
         return self.proc.returncode, "".join(self._stderr)
 
-    def __enter__(self) -> "RouterProcess":
+    def __enter__(self) -> RouterProcess:
         return self
 
     def __exit__(self, *_exc) -> None:

@@ -160,7 +160,7 @@ def build_config(settings: ZenohSettings):
     return conf
 
 
-def client_config(connect: str | list[str] | tuple[str, ...], **kwargs) -> "Any":
+def client_config(connect: str | list[str] | tuple[str, ...], **kwargs) -> Any:
     """Shortcut: a client ``zenoh.Config`` connecting to ``connect`` (one endpoint or several)."""
     endpoints = (connect,) if isinstance(connect, str) else tuple(connect)
     return build_config(ZenohSettings(mode="client", connect=endpoints, **kwargs))

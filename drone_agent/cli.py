@@ -43,6 +43,10 @@ EXAMPLES = (
 _USAGE_ERRORS = (ConfigError, DataSetError, LabelFormatError, SourceError, KeyExprError)
 
 
+# what the training side needs beyond the on-board install: pip install ".[train]" (scripts/setup.sh adds it)
+TRAINING_EXTRAS = ("pycocotools", "matplotlib", "onnx")
+
+
 def build_parser(command: str | None) -> argparse.ArgumentParser:
     """The parser; only the module of ``command`` is imported (none for the top-level help)."""
     parser = make_parser(PROG, "On-board perception and tools of the drone fleet.", EXAMPLES)
@@ -58,9 +62,9 @@ def build_parser(command: str | None) -> argparse.ArgumentParser:
         try:
             module = importlib.import_module(module_name)
         except ModuleNotFoundError as exc:
-            if exc.name != module_name:
+            if exc.name != module_name and (exc.name or "").split(".")[0] not in TRAINING_EXTRAS:
                 raise
-            p.set_defaults(_missing=module_name)
+            p.set_defaults(_missing=exc.name)
             continue
         module.add_arguments(p)
         p.set_defaults(_main=module.main)
@@ -89,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     prog = f"{PROG} {args.command}"
     if getattr(args, "_missing", None):
-        return fail(prog, f"not available in this build ({args._missing} missing)")
+        return fail(prog, f"expected the training extras for this command, got {args._missing} missing (pip install '.[train]')")
     try:
         return int(args._main(args) or 0)
     except KeyboardInterrupt:

@@ -76,7 +76,7 @@ class AgentNode:
         self._reconnects = 0
         self._open_attempts = 0
 
-    def open(self) -> "AgentNode":
+    def open(self) -> AgentNode:
         """Start connecting (ConfigError at once if the settings are invalid)."""
         if self._thread is not None:
             raise RuntimeError("AgentNode.open called twice")
@@ -226,7 +226,7 @@ class AgentNode:
         if session is not None:
             session.close()
 
-    def __enter__(self) -> "AgentNode":
+    def __enter__(self) -> AgentNode:
         return self.open()
 
     def __exit__(self, *exc) -> None:

@@ -27,14 +27,13 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from types import ModuleType
-from typing import Callable
 
 import numpy as np
 
-from common.cli import (EXIT_RUNTIME, EXIT_USAGE, EXIT_WEIGHTS, ensure_file, fail, positive_float, positive_int,
-                        set_examples, unit_interval)
+from common.cli import EXIT_RUNTIME, EXIT_USAGE, EXIT_WEIGHTS, ensure_file, fail, positive_float, positive_int, set_examples, unit_interval
 from common.errors import ConfigError, FleetError, GeoError, SourceError, TelemetryError, WeightsError
 from common.geo import CameraMount, CameraPose, camera_pose_from_vehicle, en_to_latlon, feet_pixels, geolocate_pixels
 from common.report import MAX_TRACK, PersonReport, Report, Status, clip_xyxy, encode_report, encode_status

@@ -30,8 +30,8 @@ import struct
 import sys
 import threading
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Callable, Iterator
 
 import numpy as np
 
@@ -176,7 +176,7 @@ class SimFlightController:
             self._mav.close()
             self._mav = None
 
-    def __enter__(self) -> "SimFlightController":
+    def __enter__(self) -> SimFlightController:
         self.start()
         return self
 
@@ -275,7 +275,8 @@ class SimFlightController:
                 self.requested_intervals_us[msg_id] = interval_us
                 ok = msg_id in self._intervals
                 if ok:
-                    self._intervals[msg_id] = None if interval_us < 0 else (self._default_interval_s if interval_us == 0 else max(self._tick_s, interval_us * 1e-6))
+                    self._intervals[msg_id] = None if interval_us < 0 else (
+                        self._default_interval_s if interval_us == 0 else max(self._tick_s, interval_us * 1e-6))
                 self._mav.mav.command_ack_send(CMD_SET_MESSAGE_INTERVAL, 0 if ok else 3)  # ACCEPTED / UNSUPPORTED
             else:
                 self._mav.mav.command_ack_send(msg.command, 3)

@@ -19,19 +19,20 @@ the scene's epoch; endless; each frame carries the scene's camera pose and origi
 
 from __future__ import annotations
 
-from common.naming import natural_key
 import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Protocol
+from typing import Protocol
 
 import numpy as np
 
 from common.errors import SourceError
 from common.geo import CameraPose
+from common.naming import natural_key
 
 log = logging.getLogger(__name__)
 
@@ -346,7 +347,7 @@ class FrameSource:
         self._last_error: str | None = None
 
     # -- the interface
-    def open(self) -> "FrameSource":
+    def open(self) -> FrameSource:
         """Start grabbing (the device opens in the grabber thread; see ``ok``)."""
         if self._thread is not None:
             raise SourceError(f"expected a source opened once, got a second open of {self.reader.name!r}")
@@ -392,7 +393,7 @@ class FrameSource:
             if self._thread.is_alive():
                 log.warning("grabber of %s did not stop within %.1f s", self.reader.name, timeout_s)
 
-    def __enter__(self) -> "FrameSource":
+    def __enter__(self) -> FrameSource:
         return self.open()
 
     def __exit__(self, *exc) -> None:

@@ -22,7 +22,8 @@ same clock) and kept in bounded rings; ``pose_at(stamp_s)`` interpolates positio
 (angles across the 0/360 wrap) and dead-reckons at most ``max_extrapolate_s`` past the newest
 position with its velocity (not while the link is lost). It returns None when it cannot say (no
 data yet, a stamp before the history or past its newest sample while the link is lost or by more
-than ``max_extrapolate_s``, or inside a gap longer than ``max_gap_s`` in the data), and a pose with ``gps_fix=False`` while the GPS has no 3D fix (GPS_RAW_INT fix_type < 3,
+than ``max_extrapolate_s``, or inside a gap longer than ``max_gap_s`` in the data), and a pose with
+``gps_fix=False`` while the GPS has no 3D fix (GPS_RAW_INT fix_type < 3,
 or lat = lon = 0): callers then leave positions out of the report.
 """
 
@@ -36,7 +37,7 @@ import os
 import socket
 import threading
 import time
-from typing import Callable
+from collections.abc import Callable
 
 from common.errors import TelemetryError
 from common.geo import VehiclePose
@@ -68,7 +69,8 @@ _UDP_RCVBUF_BYTES = 1 << 20
 def parse_connection(conn: str, baud: int) -> tuple[str, str, int]:
     """Validate a connection string -> (kind "net" | "file" | "serial", device, baud)."""
     if not isinstance(conn, str) or not conn.strip():
-        raise TelemetryError(f"expected a MAVLink connection (udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, /dev/ttyUSB0, FILE.tlog), got {conn!r}")
+        raise TelemetryError("expected a MAVLink connection (udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, /dev/ttyUSB0, "
+                             f"FILE.tlog), got {conn!r}")
     conn = conn.strip()
     if conn.startswith(_NET_PREFIXES):
         address = conn.split(":", 1)[1]
@@ -89,7 +91,8 @@ def parse_connection(conn: str, baud: int) -> tuple[str, str, int]:
         if baud <= 0:
             raise TelemetryError(f"expected a baud rate > 0, got {baud}")
         return "serial", device, baud
-    raise TelemetryError(f"expected udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, tcpin:HOST:PORT, a serial device or a .tlog file, got {conn!r}")
+    raise TelemetryError("expected udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, tcpin:HOST:PORT, a serial device or a .tlog "
+                         f"file, got {conn!r}")
 
 
 def _wrap180(deg: float) -> float:
@@ -198,7 +201,7 @@ class Telemetry:
                 log.debug("closing %s: %s", self.conn, exc)
             self._mav = None
 
-    def __enter__(self) -> "Telemetry":
+    def __enter__(self) -> Telemetry:
         self.start()
         return self
 

@@ -16,9 +16,9 @@ newest report (by capture stamp) updates the UAV's pose and people.
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
-from typing import Sequence
 
 from common.actions import PRIMARY
 from common.report import Report, Status
@@ -86,7 +86,7 @@ class FleetSnapshot:
     uavs: tuple[UavView, ...]
     people: tuple[PersonView, ...]
 
-    def with_people(self, people: Sequence[PersonView]) -> "FleetSnapshot":
+    def with_people(self, people: Sequence[PersonView]) -> FleetSnapshot:
         return replace(self, people=tuple(people))
 
     def uav(self, uav: str) -> UavView | None:

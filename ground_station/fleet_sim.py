@@ -34,12 +34,22 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Sequence
+from typing import IO
 
-from common.cli import (EXIT_RUNTIME, EXIT_USAGE, EXIT_WEIGHTS, ensure_writable_dir, fail, make_parser,
-                        non_negative_int, positive_float, positive_int)
+from common.cli import (
+    EXIT_RUNTIME,
+    EXIT_USAGE,
+    EXIT_WEIGHTS,
+    ensure_writable_dir,
+    fail,
+    make_parser,
+    non_negative_int,
+    positive_float,
+    positive_int,
+)
 from common.errors import ConfigError
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -87,7 +97,7 @@ class Child:
 
     @classmethod
     def start(cls, name: str, cmd: Sequence[str], log_dir: Path | None, *, stdout_pipe: bool = False,
-              die_with_parent: bool = False, cwd: Path = REPO_ROOT) -> "Child":
+              die_with_parent: bool = False, cwd: Path = REPO_ROOT) -> Child:
         """Start ``cmd``; stderr (and stdout unless piped) go to ``log_dir/<name>.log``.
 
         ``die_with_parent`` uses a pre-exec hook: only safe while this process has one thread.

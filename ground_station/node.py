@@ -24,9 +24,10 @@ import queue
 import threading
 import time
 from collections import deque
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Protocol, Sequence
+from typing import Protocol
 
 from common import keys
 from common.errors import ConfigError, KeyExprError, ReportDecodeError
@@ -245,7 +246,7 @@ class FleetLink:
             if self.session is not None and not self.session.is_closed():
                 self.session.close()
 
-    def __enter__(self) -> "FleetLink":
+    def __enter__(self) -> FleetLink:
         return self
 
     def __exit__(self, *_exc) -> None:
@@ -426,7 +427,7 @@ class GroundStation:
     # -- the loop -------------------------------------------------------------------------
 
     def run(self, stop: threading.Event, duration_s: float | None = None,
-            on_tick: Callable[["GroundStation"], None] | None = None, max_batch: int = 512) -> None:
+            on_tick: Callable[[GroundStation], None] | None = None, max_batch: int = 512) -> None:
         """Process until ``stop`` is set or ``duration_s`` has passed; final tick and stats."""
         t0 = time.monotonic()
         end = None if duration_s is None else t0 + duration_s

@@ -13,7 +13,8 @@ from __future__ import annotations
 import json
 import sys
 import time
-from typing import Sequence, TextIO
+from collections.abc import Sequence
+from typing import TextIO
 
 from common.actions import PRIMARY, SECONDARY_WITH_NONE
 from common.report import Alert

@@ -93,7 +93,8 @@ def main() -> int:
 
     res = {
         "model": perception.model_id, "threads": args.threads, "input": list(x.shape),
-        "machine": f"{platform.machine()} {platform.processor() or ''} {torch.get_num_threads()} torch threads, torch {torch.__version__}".strip(),
+        "machine": f"{platform.machine()} {platform.processor() or ''} {torch.get_num_threads()} torch threads, "
+                   f"torch {torch.__version__}".strip(),
         "network_eager_inference_mode": stats(timed(net_eager, args.runs, args.warmup)),
         "network_fused_channels_last": stats(timed(net_fused, args.runs, args.warmup)),
         "network_traced": stats(timed(lambda: float_perception.network(x), args.runs, args.warmup)),

@@ -24,7 +24,6 @@ import os
 import random
 import signal
 import sqlite3
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -277,7 +276,8 @@ def main(argv: list[str] | None = None) -> int:
               f"GS CPU {load['gs_cpu_pct_of_core']}% of one core ({load['gs_cpu_s']} s / {load['wall_s']} s), "
               f"latency median {load['latency_ms_median']} ms p99 {load['latency_ms_p99']} ms")
     load = result["load"]
-    ok = load["lost"] == 0 and load["gs_cpu_pct_of_core"] < 25 and all(v["typical"] <= (100 if n in ("0", "1") else 500) for n, v in rb.items())
+    sizes_ok = all(v["typical"] <= (100 if n in ("0", "1") else 500) for n, v in rb.items())
+    ok = load["lost"] == 0 and load["gs_cpu_pct_of_core"] < 25 and sizes_ok
     result["pass"] = ok
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")

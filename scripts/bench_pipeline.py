@@ -95,13 +95,15 @@ def main(argv: list[str] | None = None) -> int:
             out_boxes.append(len(dets))
     rest = [a - b for a, b in zip(full, det)]
     res = {
-        "model": perception.model_id, "threads": args.threads, "traced": perception.trace, "int8": perception.int8 is not None, "frame_wh": list(frames[0].image.shape[1::-1]),
+        "model": perception.model_id, "threads": args.threads, "traced": perception.trace, "int8": perception.int8 is not None,
+        "frame_wh": list(frames[0].image.shape[1::-1]),
         "gt_boxes": args.gt_boxes, "people_mean": float(np.mean(people)), "detections_mean": float(np.mean(out_boxes)),
         "full": stats(full), "detector": stats(det), "after_detector": stats(rest),
     }
     for name in ("full", "detector", "after_detector"):
         s = res[name]
-        print(f"{name:15s} median {s['median_ms']:7.2f} ms  mean {s['mean_ms']:7.2f} ms  2sigma {s['2sigma_ms']:6.2f} ms  ({s['runs']} runs)")
+        print(f"{name:15s} median {s['median_ms']:7.2f} ms  mean {s['mean_ms']:7.2f} ms  2sigma {s['2sigma_ms']:6.2f} ms  "
+              f"({s['runs']} runs)")
     print(f"model {res['model']}, {args.threads} threads, {res['people_mean']:.1f} people in view, "
           f"{res['detections_mean']:.1f} detections per frame{' (ground-truth boxes fed)' if args.gt_boxes else ''}")
     if args.json:

@@ -11,6 +11,6 @@ if [[ -f "$stamp" ]]; then exit 0; fi
 python3 -m venv .venv
 .venv/bin/python -m pip install --quiet --upgrade pip
 .venv/bin/python -m pip install --quiet "${TORCH_SPEC:-torch==2.13.0}"
-.venv/bin/python -m pip install --quiet -e ".[test]"
+.venv/bin/python -m pip install --quiet -e ".[train,test]"
 rm -f .venv/.installed-*
 touch "$stamp"

@@ -38,7 +38,7 @@ class FakePerception:
         self.frames = 0
 
     @classmethod
-    def load(cls, weights=None, threads: int = 2) -> "FakePerception":
+    def load(cls, weights=None, threads: int = 2) -> FakePerception:
         return cls(weights, threads)
 
     def reset(self) -> None:

@@ -25,8 +25,8 @@ from common.actions import PRIMARY, SECONDARY_WITH_NONE
 from common.errors import ConfigError
 from drone_agent.perception.attention import attention_map
 from drone_agent.perception.bnlstm import BNLSTMCell, TrackStates
+from drone_agent.perception.box_ops import nms
 from drone_agent.perception.crops import crop_features, expand_square
-from drone_agent.perception.nms import nms
 from drone_agent.perception.postprocess import RuntimeConfig
 from drone_agent.perception.settings import retired_settings
 from drone_agent.perception.tracking import Tracker, TrackUpdate
@@ -69,7 +69,7 @@ class ActivityConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "ActivityConfig":
+    def from_dict(cls, d: dict) -> ActivityConfig:
         d = retired_settings(d, {"context": False}, {f.name for f in fields(cls)}, "ActivityNet", strict=True)
         if "sigma_scale" in d:
             d["sigma_scale"] = tuple(float(v) for v in d["sigma_scale"])

@@ -50,7 +50,7 @@ import cv2
 import numpy as np
 
 from common.errors import ConfigError
-from drone_agent.perception.nms import ioa_matrix, iou_matrix
+from drone_agent.perception.box_ops import ioa_matrix, iou_matrix
 from drone_agent.perception.settings import retired_settings
 
 
@@ -85,7 +85,7 @@ class BoxConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict | None) -> "BoxConfig":
+    def from_dict(cls, d: dict | None) -> BoxConfig:
         """From a checkpoint's "box" entry (``retired_settings`` checks keys of removed modes)."""
         return cls(**retired_settings(d or {}, RETIRED, {f.name for f in fields(cls)}, "box"))
 

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from drone_agent.perception.nms import nms
+from drone_agent.perception.box_ops import nms
 from drone_agent.perception.poinet import SEG_PRIOR, Head, POINetConfig, Trunk
 
 SCORE_THRESHOLD = 0.05
@@ -45,7 +45,8 @@ class DenseBaseline(Trunk):
         f_t = self.features(x)
         cls = self.cls_head(f_t)
         # log ltrb clamped on both sides: TorchScript's inference fusion fails on a clamp with only an upper bound
-        return {"features": f_t, "obj_logits": cls[:, :1], "ctr_logits": cls[:, 1:], "ltrb": torch.exp(self.box_head(f_t).clamp(-20.0, 6.0))}
+        ltrb = torch.exp(self.box_head(f_t).clamp(-20.0, 6.0))
+        return {"features": f_t, "obj_logits": cls[:, :1], "ctr_logits": cls[:, 1:], "ltrb": ltrb}
 
 
 def decode_dense(out: dict[str, Tensor]) -> tuple[np.ndarray, np.ndarray]:
@@ -59,7 +60,7 @@ def decode_dense(out: dict[str, Tensor]) -> tuple[np.ndarray, np.ndarray]:
     top = np.argsort(-s, kind="stable")[:TOP_K]
     ys, xs, s = ys[top], xs[top], s[top]
     cx, cy = xs + 0.5, ys + 0.5
-    l, t, r, b = (ltrb[k, ys, xs] for k in range(4))
-    boxes = np.stack([cx - l, cy - t, cx + r, cy + b], axis=1)
+    left, top_, right, bottom = (ltrb[k, ys, xs] for k in range(4))
+    boxes = np.stack([cx - left, cy - top_, cx + right, cy + bottom], axis=1)
     keep = nms(boxes, s, NMS_IOU)
     return boxes[keep].astype(np.float32), s[keep].astype(np.float32)

@@ -209,7 +209,7 @@ class Perception:
         self._traced: dict[tuple[int, ...], torch.jit.ScriptModule | None] = {}
 
     @classmethod
-    def load(cls, weights: str | Path | None = None, threads: int = 2, int8: bool = True) -> "Perception":
+    def load(cls, weights: str | Path | None = None, threads: int = 2, int8: bool = True) -> Perception:
         """The pipeline of a checkpoint; ``int8=False`` runs the float network of a quantised one."""
         ckpt, path = read_checkpoint(weights)
         if ckpt["model"] == "joint":
@@ -320,7 +320,7 @@ class JointPerception(Perception):
         self.shift = GlobalShift()
 
     @classmethod
-    def from_checkpoint(cls, ckpt: dict, path: Path, threads: int = 2, int8: bool = True) -> "JointPerception":
+    def from_checkpoint(cls, ckpt: dict, path: Path, threads: int = 2, int8: bool = True) -> JointPerception:
         cfg = ckpt["config"]
         if not isinstance(cfg.get("activity"), dict):
             raise WeightsError(f"expected config['activity'] (ActivityConfig) in the joint checkpoint {path}, got none")

@@ -66,7 +66,7 @@ class POINetConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "POINetConfig":
+    def from_dict(cls, d: dict) -> POINetConfig:
         """From a checkpoint's config; keys of other parts (post-processing, ActivityNet) are ignored."""
         return cls(**retired_settings(d, RETIRED, {f.name for f in fields(cls)}, "detector"))
 

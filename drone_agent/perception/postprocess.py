@@ -59,7 +59,7 @@ class RuntimeConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict | None) -> "RuntimeConfig":
+    def from_dict(cls, d: dict | None) -> RuntimeConfig:
         d = dict(d or {})
         tracker = retired_settings(d.pop("tracker", {}), TRACKER_RETIRED, {f.name for f in fields(TrackerConfig)},
                                    "tracker", strict=True)
@@ -85,7 +85,7 @@ class PostConfig:
         return {"box": self.box.to_dict(), "refiner": asdict(self.refiner), "runtime": self.runtime.to_dict()}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "PostConfig":
+    def from_dict(cls, d: dict) -> PostConfig:
         unknown = set(d) - {"box", "refiner", "runtime"}
         if unknown:
             raise WeightsError(f"expected post-processing parts box, refiner, runtime, got unknown {sorted(unknown)}")
@@ -97,7 +97,7 @@ class PostConfig:
         return cls(BoxConfig.from_dict(d.get("box")), refiner, RuntimeConfig.from_dict(d.get("runtime")))
 
     @classmethod
-    def from_checkpoint_config(cls, config: dict) -> "PostConfig":
+    def from_checkpoint_config(cls, config: dict) -> PostConfig:
         """The post-processing of a checkpoint's ``config``, in either layout; WeightsError if invalid."""
         try:
             if "post" in config:

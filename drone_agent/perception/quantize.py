@@ -30,7 +30,7 @@ import copy
 import hashlib
 import logging
 import warnings
-from typing import Iterable
+from collections.abc import Iterable
 
 import torch
 from torch import Tensor, nn

@@ -29,8 +29,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from drone_agent.perception.box_ops import nms
 from drone_agent.perception.crops import crop_features, expand_square
-from drone_agent.perception.nms import nms
 from drone_agent.perception.postprocess import RefinerPost
 
 REFINE_EXPAND = 2.0  # side of the square crop / the box's longer side
@@ -103,14 +103,6 @@ def target_deltas(boxes_px: Tensor, squares: Tensor, truth_px: Tensor) -> Tensor
     d_c = ((truth_px[:, :2] + truth_px[:, 2:]) - (boxes_px[:, :2] + boxes_px[:, 2:])) * 0.5 / side[:, None]
     d_s = torch.log((truth_px[:, 2:] - truth_px[:, :2]).clamp(min=0.5) / (boxes_px[:, 2:] - boxes_px[:, :2]).clamp(min=0.5))
     return torch.cat([d_c, d_s.clamp(-MAX_LOG_SCALE, MAX_LOG_SCALE)], dim=1)
-
-
-def box_iou_pairs(a: Tensor, b: Tensor) -> Tensor:
-    """IoU (N,) of box a[i] with box b[i], xyxy."""
-    wh = (torch.minimum(a[:, 2:], b[:, 2:]) - torch.maximum(a[:, :2], b[:, :2])).clamp(min=0)
-    inter = wh[:, 0] * wh[:, 1]
-    area = lambda t: (t[:, 2] - t[:, 0]).clamp(min=0) * (t[:, 3] - t[:, 1]).clamp(min=0)  # noqa: E731
-    return inter / (area(a) + area(b) - inter).clamp(min=1e-6)
 
 
 @torch.no_grad()

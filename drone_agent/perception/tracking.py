@@ -26,7 +26,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from common.errors import ConfigError
-from drone_agent.perception.nms import iou_matrix, ios_matrix
+from drone_agent.perception.box_ops import ios_matrix, iou_matrix
 
 
 @dataclass(frozen=True, slots=True)

@@ -42,7 +42,7 @@ class Detections:
     def __len__(self) -> int:
         return len(self.xyxy)
 
-    def select(self, keep: np.ndarray) -> "Detections":
+    def select(self, keep: np.ndarray) -> Detections:
         """The subset at indices (or boolean mask) keep."""
         pick = lambda a: None if a is None else a[keep]  # noqa: E731
         return Detections(self.xyxy[keep], self.conf[keep], pick(self.track), pick(self.primary_p), pick(self.secondary_p))

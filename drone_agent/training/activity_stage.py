@@ -34,13 +34,21 @@ from torch import Tensor, nn
 
 from common.errors import ConfigError
 from drone_agent.perception.activity import ActivityNet, GlobalShift
-from drone_agent.perception.postprocess import PostConfig
 from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, Perception, file_sha256, network_size, read_checkpoint
+from drone_agent.perception.postprocess import PostConfig
 from drone_agent.perception.tracking import TrackerConfig
 from drone_agent.training.clips import FrameTruth
 from drone_agent.training.joint import (
-    SEQUENCE_TRACKER, ClipSequences, JointLossConfig, JointModel, _build_model, _opt, joint_checkpoint, match_targets,
-    save_loss_curve, training_tracker,
+    SEQUENCE_TRACKER,
+    ClipSequences,
+    JointLossConfig,
+    JointModel,
+    _build_model,
+    _opt,
+    joint_checkpoint,
+    match_targets,
+    save_loss_curve,
+    training_tracker,
 )
 
 log = logging.getLogger(__name__)
@@ -273,7 +281,8 @@ def train_activity(args) -> int:
         "frames": int(sum(len(v.frame_paths) if max_frames is None else min(max_frames, len(v.frame_paths)) for v in dataset.videos)),
         "chunk": int(args.chunk),
         "observations": len(cache), "sequences": len(cache.seq_len), "clip_len": length, "batch": batch,
-        "lr": lr, "lambda_w": args.lambda_w, "seed": args.seed, "cache_seed": cache_seed, "threads": threads, "torch": str(torch.__version__),
+        "lr": lr, "lambda_w": args.lambda_w, "seed": args.seed, "cache_seed": cache_seed, "threads": threads,
+        "torch": str(torch.__version__),
         "cache_s": round(cache_s, 1), "dropout": net.config.dropout, "weight_decay": weight_decay,
         "val_data": None if val is None else str(Path(args.val_data).resolve()),
     }

@@ -35,12 +35,18 @@ from torch import Tensor
 from tqdm import tqdm
 
 from common.errors import ConfigError, WeightsError
-from drone_agent.perception.nms import iou_matrix
+from drone_agent.perception.box_ops import iou_matrix
 from drone_agent.perception.pipeline import (
-    DEFAULT_INPUT_WH, Perception, build_detector, decode_detector, detector_part, file_sha256, read_checkpoint,
+    DEFAULT_INPUT_WH,
+    Perception,
+    build_detector,
+    decode_detector,
+    detector_part,
+    file_sha256,
+    read_checkpoint,
 )
 from drone_agent.perception.postprocess import PostConfig, RefinerPost, with_post
-from drone_agent.perception.refine import apply_deltas, box_iou_pairs, split_proposals, target_deltas
+from drone_agent.perception.refine import apply_deltas, split_proposals, target_deltas
 from drone_agent.training.base import lr_at, training_samples
 
 log = logging.getLogger(__name__)
@@ -50,6 +56,15 @@ JITTER_SHIFT = 0.15  # of the box size
 JITTER_LOG_SCALE = 0.3
 SCORE_LOSS_WEIGHT = 0.2  # of the score head's cross-entropy against the corrections' smooth L1
 NOBODY = np.array([[-1e4, -1e4, -1e4 + 1.0, -1e4 + 1.0]])  # the "person" of a frame without any
+
+
+def box_iou_pairs(a: Tensor, b: Tensor) -> Tensor:
+    """IoU (N,) of box a[i] with box b[i], xyxy, differentiable (the training losses' counterpart of
+    perception/box_ops.iou_matrix, which is numpy)."""
+    wh = (torch.minimum(a[:, 2:], b[:, 2:]) - torch.maximum(a[:, :2], b[:, :2])).clamp(min=0)
+    inter = wh[:, 0] * wh[:, 1]
+    area = lambda t: (t[:, 2] - t[:, 0]).clamp(min=0) * (t[:, 3] - t[:, 1]).clamp(min=0)  # noqa: E731
+    return inter / (area(a) + area(b) - inter).clamp(min=1e-6)
 
 
 def _jitter(boxes: np.ndarray, rng: np.random.Generator) -> np.ndarray:

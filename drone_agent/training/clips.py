@@ -56,7 +56,7 @@ class FrameTruth:
     secondary: np.ndarray  # (n,) int64, index in SECONDARY_WITH_NONE
 
     @classmethod
-    def empty(cls) -> "FrameTruth":
+    def empty(cls) -> FrameTruth:
         return cls(np.zeros((0, 4), np.float32), *(np.zeros(0, np.int64) for _ in range(3)))
 
 
@@ -106,7 +106,8 @@ def _truth(labels, scale: float, offset_xy: np.ndarray, window_wh: tuple[int, in
     )
 
 
-def _window_origin(labels, scale: float, image_wh: tuple[int, int], window_wh: tuple[int, int], rng: np.random.Generator | None) -> np.ndarray:
+def _window_origin(labels, scale: float, image_wh: tuple[int, int], window_wh: tuple[int, int],
+                   rng: np.random.Generator | None) -> np.ndarray:
     """Top-left corner (x, y) of the window: around a person of ``labels`` (random one and
     random placement with rng, else the first person, centred), inside the image where it fits."""
     (iw, ih), (w, h) = image_wh, window_wh

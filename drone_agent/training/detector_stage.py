@@ -17,9 +17,9 @@ import math
 import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
@@ -28,7 +28,13 @@ from torch import Tensor, nn
 from common.errors import ConfigError, DataSetError, WeightsError
 from drone_agent.perception.backbone import load_imagenet_state_dict
 from drone_agent.perception.pipeline import (
-    DEFAULT_INPUT_WH, Perception, build_detector, checkpoint_dict, file_sha256, load_state, read_checkpoint,
+    DEFAULT_INPUT_WH,
+    Perception,
+    build_detector,
+    checkpoint_dict,
+    file_sha256,
+    load_state,
+    read_checkpoint,
 )
 from drone_agent.perception.poinet import POINetConfig
 from drone_agent.perception.postprocess import PostConfig
@@ -140,7 +146,7 @@ class WeightAverage:
 BN_CALIBRATION_BATCHES = 100  # batches of training crops that set an averaged model's BN statistics
 
 
-def calibration_batches(dataset: "CropDataset", n_batches: int, batch: int, seed: int):
+def calibration_batches(dataset: CropDataset, n_batches: int, batch: int, seed: int):
     """``n_batches`` input batches of random training crops (the same ones for the same seed and epoch)."""
     rng = np.random.default_rng((seed, 7919))
     for _ in range(n_batches):

@@ -36,9 +36,9 @@ import copy
 import io
 import math
 import time
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable, Sequence
 
 import numpy as np
 from pycocotools.coco import COCO
@@ -47,7 +47,7 @@ from scipy.optimize import linear_sum_assignment
 
 from common.actions import PRIMARY, SECONDARY, SECONDARY_WITH_NONE
 from common.errors import ConfigError
-from drone_agent.perception.nms import iou_matrix
+from drone_agent.perception.box_ops import iou_matrix
 
 IOU_THRESHOLD = 0.5
 # COCO's recall thresholds 0, 0.01, ..., 1 (cocoeval's own array).
@@ -114,7 +114,7 @@ class GroundTruth:
         primary: Sequence[int] | None = None,
         secondary: Sequence[int] | None = None,
         crowd: Sequence[bool] | None = None,
-    ) -> "GroundTruth":
+    ) -> GroundTruth:
         """Validated table; missing columns default to track -1, no actions, no ignore regions."""
         boxes = _as_boxes(xyxy, "ground-truth")
         g = len(boxes)
@@ -147,7 +147,7 @@ class Predictions:
     secondary_p: np.ndarray | None
 
     @classmethod
-    def from_detections(cls, per_image: Sequence) -> "Predictions":
+    def from_detections(cls, per_image: Sequence) -> Predictions:
         """Concatenate one ``Detections`` per image (index = image). The action columns are
         present when any image carries them; then every image with boxes must (an empty one may
         leave them None)."""
@@ -200,7 +200,7 @@ class _Boxes:
     value: np.ndarray
 
     @classmethod
-    def tiled(cls, image, xyxy, value, k: int, area=None) -> "_Boxes":
+    def tiled(cls, image, xyxy, value, k: int, area=None) -> _Boxes:
         """The same boxes once per category 0..k-1 (``value`` and ``area``: (k * n,) or (n,))."""
         n = len(xyxy)
         height = xyxy[:, 3] - xyxy[:, 1]

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 from common.actions import PRIMARY, SECONDARY
@@ -59,7 +58,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "drone-agent evaluate --data data/synth --weights w.pt --split all --max-frames 60 --json r.json "
         "--predictions-out r_coco.json --bootstrap 200",
     ])
-    parser.add_argument("--data", required=True, type=Path, default=argparse.SUPPRESS, metavar="DIR", help="data set directory (Okutama-Action layout)")
+    parser.add_argument("--data", required=True, type=Path, default=argparse.SUPPRESS, metavar="DIR",
+                        help="data set directory (Okutama-Action layout)")
     parser.add_argument("--weights", type=Path, default=None, help="checkpoint (None: the shipped weights)")
     parser.add_argument("--split", default="test", choices=("train", "test", "all"), help="videos to evaluate")
     parser.add_argument("--json", required=True, type=Path, default=argparse.SUPPRESS, metavar="FILE", help="results JSON to write")

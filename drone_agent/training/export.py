@@ -32,15 +32,19 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from common.cli import (EXIT_RUNTIME, EXIT_USAGE, EXIT_WEIGHTS, ensure_writable_file, fail, positive_int,
-                        set_examples)
+from common.cli import EXIT_RUNTIME, EXIT_USAGE, EXIT_WEIGHTS, ensure_writable_file, fail, positive_int, set_examples
 from common.errors import ConfigError, WeightsError
 from drone_agent.perception.pipeline import (
-    DEFAULT_INPUT_WH, build_detector, detector_part, file_sha256, fuse_conv_bn, load_state, read_checkpoint,
+    DEFAULT_INPUT_WH,
+    build_detector,
+    detector_part,
+    file_sha256,
+    fuse_conv_bn,
+    load_state,
+    read_checkpoint,
 )
 from drone_agent.perception.postprocess import PostConfig, RefinerPost
 from drone_agent.perception.refine import apply_hypotheses
-
 
 REFINER_INPUTS = ("features", "seg_prob", "image", "boxes")
 CHECK_ATOL = 1e-3

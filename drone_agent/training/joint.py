@@ -26,9 +26,9 @@ import logging
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
@@ -38,11 +38,19 @@ from torch import Tensor, nn
 from common.errors import ConfigError, WeightsError
 from drone_agent.perception.activity import ActivityConfig, ActivityNet, GlobalShift
 from drone_agent.perception.bnlstm import TrackStates
-from drone_agent.perception.pipeline import detector_part, split_state_dict
-from drone_agent.perception.postprocess import PostConfig, RefinerPost, RuntimeConfig, network_config
-from drone_agent.perception.nms import iou_matrix
+from drone_agent.perception.box_ops import iou_matrix
+from drone_agent.perception.pipeline import (
+    DEFAULT_INPUT_WH,
+    build_detector,
+    checkpoint_dict,
+    detector_part,
+    file_sha256,
+    load_state,
+    read_checkpoint,
+    split_state_dict,
+)
 from drone_agent.perception.poinet import POINet
-from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, build_detector, checkpoint_dict, file_sha256, load_state, read_checkpoint
+from drone_agent.perception.postprocess import PostConfig, RefinerPost, RuntimeConfig, network_config
 from drone_agent.perception.refine import second_look
 from drone_agent.perception.tracking import Tracker, TrackerConfig
 from drone_agent.training.clips import FrameTruth
@@ -168,7 +176,8 @@ def training_tracker(runtime: RuntimeConfig) -> TrackerConfig:
     return replace(SEQUENCE_TRACKER, duplicate_ios=runtime.tracker.duplicate_ios)
 
 
-def match_targets(xyxy: np.ndarray, bidx: np.ndarray, truth_t: list[FrameTruth], match_iou: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def match_targets(xyxy: np.ndarray, bidx: np.ndarray, truth_t: list[FrameTruth],
+                  match_iou: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per box: (confidence target (N,) float32, primary (N,) int64, secondary (N,) int64) from
     the ground-truth box of highest IoU in its clip frame; -1 = no action target."""
     n = len(xyxy)
@@ -327,7 +336,8 @@ def add_joint_arguments(parser: argparse.ArgumentParser) -> None:
     _add(parser, "--window", default="384x288", help="joint: training window WxH cut from the resized frames (multiples of 32)")
     _add(parser, "--no-attention", action="store_true", help="joint: ActivityNet without the attention channel (ablation)")
     _add(parser, "--no-motion", action="store_true", help="joint: do not feed the box motion to the BNLSTM")
-    _add(parser, "--no-ego-motion", action="store_true", help="joint: do not take the camera motion (global image shift) out of the box motion")
+    _add(parser, "--no-ego-motion", action="store_true",
+         help="joint: do not take the camera motion (global image shift) out of the box motion")
     _add(parser, "--expand", type=float, default=1.5, help="joint: alpha_e, expansion of the square crop box")
     _add(parser, "--crop-size", type=int, default=8, help="joint: M, crop grid size")
     _add(parser, "--hidden", type=int, default=64, help="joint: BNLSTM hidden size")
@@ -340,11 +350,13 @@ def add_joint_arguments(parser: argparse.ArgumentParser) -> None:
          help="joint: first fraction of the run (of the time budget, else of the steps) with POINet frozen (action-head warm-up)")
     _add(parser, "--chunk", type=int, default=24, help="activity: frames per video chunk of box sequences (a new tracker / jitter each)")
     _add(parser, "--max-frames", type=int, default=None, help="activity: use at most the first N frames of each video")
-    _add(parser, "--cache", default=None, help="activity: file of the crop cache (built and saved if missing, reused if built for the same detector / data / settings)")
+    _add(parser, "--cache", default=None,
+         help="activity: file of the crop cache (built and saved if missing, reused if built for the same detector / data / settings)")
     _add(parser, "--cache-seed", type=int, default=None,
          help="activity: seed of the cached box jitter and validation windows (default: --seed); "
               "runs that differ only in --seed can then share one cache")
-    _add(parser, "--val-every", type=int, default=500, help="activity: steps between validation losses (with --val-data; the best step ships)")
+    _add(parser, "--val-every", type=int, default=500,
+         help="activity: steps between validation losses (with --val-data; the best step ships)")
     _add(parser, "--dropout", type=float, default=0.0, help="ActivityNet: dropout on the encoded crop in training")
     _add(parser, "--embed-dims", type=int, default=0, help="ActivityNet: Linear + ReLU bottleneck of the encoded crop to N dims (0: none)")
     _add(parser, "--weight-decay", type=float, default=0.0, help="activity: Adam weight decay of ActivityNet")
@@ -501,7 +513,8 @@ def train_joint(args) -> int:
         "init_sha8": init.get("meta", {}).get("init_sha8") if train_state else file_sha256(Path(args.init))[:8],
         "data": str(Path(args.data).resolve()), "clips": len(clips), "clip_len": clip_cfg.length, "window_wh": list(window),
         "batch": batch, "lr": args.lr, "activity_lr": args.activity_lr, "lambda_w": args.lambda_w,
-        "train_bn": bool(args.train_bn), "frozen_frac": float(getattr(args, "frozen_frac", 0.0) or 0.0), "seed": args.seed, "threads": torch.get_num_threads(), "torch": str(torch.__version__),
+        "train_bn": bool(args.train_bn), "frozen_frac": float(getattr(args, "frozen_frac", 0.0) or 0.0), "seed": args.seed,
+        "threads": torch.get_num_threads(), "torch": str(torch.__version__),
     }
     tracker = training_tracker(post.runtime)
     t_start = time.time()

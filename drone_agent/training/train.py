@@ -19,7 +19,14 @@ from pathlib import Path
 import torch
 
 from common.cli import (
-    EXIT_USAGE, EXIT_WEIGHTS, ensure_writable_file, fail, non_negative_float, non_negative_int, positive_float, positive_int,
+    EXIT_USAGE,
+    EXIT_WEIGHTS,
+    ensure_writable_file,
+    fail,
+    non_negative_float,
+    non_negative_int,
+    positive_float,
+    positive_int,
     set_examples,
 )
 from common.errors import ConfigError, FleetError, WeightsError
@@ -147,7 +154,8 @@ def main(args) -> int:
         args.device = training_device(args.device, args.stage)  # resolved (or refused) once, before any data is read
         ensure_writable_file(args.out, "checkpoint path (--out)")
         if not Path(args.data).is_dir():
-            raise ConfigError(f"expected a data set folder for --data, got {args.data} ({'a file' if Path(args.data).exists() else 'missing'})")
+            what = "a file" if Path(args.data).exists() else "missing"
+            raise ConfigError(f"expected a data set folder for --data, got {args.data} ({what})")
         if args.init is not None and not Path(args.init).is_file():
             raise WeightsError(f"expected a checkpoint file for --init, got missing path {args.init}")
         return run_stage(args)

@@ -8,10 +8,26 @@ import pytest
 from geographiclib.geodesic import Geodesic
 
 from common.errors import GeoError
-from common.geo import (CameraMount, CameraPose, Intrinsics, VehiclePose, camera_axes, camera_pose_from_vehicle,
-                        camera_rotation, en_to_latlon, feet_pixels, geolocate_pixels, ground_points, ground_to_pixel,
-                        intrinsics_to_pose_pixels, latlon_to_en, load_intrinsics, pixel_to_ground,
-                        pose_angles_from_axes, vehicle_attitude_for_camera)
+from common.geo import (
+    CameraMount,
+    CameraPose,
+    Intrinsics,
+    VehiclePose,
+    camera_axes,
+    camera_pose_from_vehicle,
+    camera_rotation,
+    en_to_latlon,
+    feet_pixels,
+    geolocate_pixels,
+    ground_points,
+    ground_to_pixel,
+    intrinsics_to_pose_pixels,
+    latlon_to_en,
+    load_intrinsics,
+    pixel_to_ground,
+    pose_angles_from_axes,
+    vehicle_attitude_for_camera,
+)
 
 W, H = 960, 544
 LAT0, LON0 = -35.3632, 149.1652

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from common.geo import en_to_latlon, latlon_to_en
-from ground_station.fusion import Fusion, FusedPerson, PersonObservation, observations_from_report
+from ground_station.fusion import FusedPerson, Fusion, PersonObservation, observations_from_report
 
 LAT0, LON0 = -35.3632, 149.1652
 

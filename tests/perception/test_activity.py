@@ -155,8 +155,7 @@ def _joint_checkpoint(path, **activity_kw):
 
 
 def test_joint_perception_tracks_and_actions_in_frame_pixels(tmp_path, monkeypatch):
-    from drone_agent.perception.pipeline import JointPerception
-    from drone_agent.perception.pipeline import Perception, RawDetections
+    from drone_agent.perception.pipeline import JointPerception, Perception, RawDetections
 
     _joint_checkpoint(tmp_path / "joint.pt")
     perception = Perception.load(tmp_path / "joint.pt", threads=1)

@@ -10,12 +10,18 @@ import torch
 
 from common.errors import WeightsError
 from drone_agent.cli import main as cli_main
+from drone_agent.perception import pipeline as pipeline_module
+from drone_agent.perception.box_ops import iou_matrix
 from drone_agent.perception.boxes import BoxConfig
 from drone_agent.perception.pipeline import (
-    DEFAULT_INPUT_WH, DEFAULT_WEIGHTS, Perception, build_detector, checkpoint_dict, network_size, read_checkpoint,
+    DEFAULT_INPUT_WH,
+    DEFAULT_WEIGHTS,
+    Perception,
+    build_detector,
+    checkpoint_dict,
+    network_size,
+    read_checkpoint,
 )
-from drone_agent.perception import pipeline as pipeline_module
-from drone_agent.perception.nms import iou_matrix
 from drone_agent.perception.poinet import POINetConfig
 from drone_agent.perception.refine import BoxRefiner, refine_boxes
 

@@ -146,8 +146,8 @@ def test_session17_int8_entries_keep_their_separate_relu6(quantised, tmp_path):
     """An entry without "relu6" was calibrated with an int8 ReLU6 after each conv: it loads as such."""
     from torch.ao.quantization.quantize_fx import convert_fx
 
-    from drone_agent.perception.quantize import _prepared
     from drone_agent.perception.pipeline import build_detector, load_state
+    from drone_agent.perception.quantize import _prepared
 
     src, out, _ = quantised
     ckpt = read_checkpoint(out)[0]

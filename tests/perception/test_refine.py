@@ -4,14 +4,19 @@ import numpy as np
 import pytest
 import torch
 
-from drone_agent.perception.pipeline import Perception, read_checkpoint
+from drone_agent.perception.crops import expand_square
 from drone_agent.perception.poinet import POINet, POINetConfig
 from drone_agent.perception.postprocess import RefinerPost
-from drone_agent.perception.crops import expand_square
 from drone_agent.perception.refine import (
-    REFINE_EXPAND, BoxRefiner, apply_deltas, box_iou_pairs, refine_boxes, second_look, split_proposals, target_deltas,
+    REFINE_EXPAND,
+    BoxRefiner,
+    apply_deltas,
+    refine_boxes,
+    second_look,
+    split_proposals,
+    target_deltas,
 )
-from drone_agent.training.box_refiner import pair_loss
+from drone_agent.training.box_refiner import box_iou_pairs, pair_loss
 
 torch.set_num_threads(1)
 

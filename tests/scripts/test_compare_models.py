@@ -9,9 +9,9 @@ from pathlib import Path
 import pytest
 
 from drone_agent.data.okutama import DataSet
+from tests.scripts import load_script
 from tests.training.doubles_perception import OracleConfig, OraclePerception
 from tests.training.test_evaluate_model import make_dataset
-from tests.scripts import load_script
 
 compare_models = load_script("compare_models")
 

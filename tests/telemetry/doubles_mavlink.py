@@ -90,7 +90,7 @@ class VehicleSocket:
         while time.monotonic() < deadline:
             try:
                 data, _ = self.sock.recvfrom(4096)
-            except socket.timeout:
+            except TimeoutError:
                 continue
             msgs = self._parser.parse_buffer(data) or []
             out.extend(m for m in msgs if m.get_type() != "BAD_DATA")

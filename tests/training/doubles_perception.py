@@ -46,7 +46,7 @@ class OraclePerception:
         self.calls: list[str] = []   # frame keys in call order
 
     @classmethod
-    def from_dataset(cls, dataset, config: OracleConfig = OracleConfig(), model_id: str = "oracle") -> "OraclePerception":
+    def from_dataset(cls, dataset, config: OracleConfig = OracleConfig(), model_id: str = "oracle") -> OraclePerception:
         labels = {}
         for video in dataset.videos:
             for f, path in enumerate(video.frame_paths):

@@ -66,8 +66,7 @@ def test_window_loss_learns_a_separable_action():
 
 
 def test_train_activity_writes_a_joint_checkpoint_that_runs(tmp_path):
-    from drone_agent.perception.pipeline import JointPerception
-    from drone_agent.perception.pipeline import Perception, read_checkpoint
+    from drone_agent.perception.pipeline import JointPerception, Perception, read_checkpoint
 
     _tiny_dataset(tmp_path / "d")
     _tiny_detector_checkpoint(tmp_path / "det.pt")

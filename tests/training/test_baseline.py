@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from drone_agent.perception.nms import iou_matrix
+from drone_agent.perception.box_ops import iou_matrix
 from drone_agent.perception.dense import DenseBaseline, DenseBaselineConfig, decode_dense
 from drone_agent.training.baseline import dense_encode, dense_loss
 

@@ -13,7 +13,13 @@ from drone_agent.perception.postprocess import RuntimeConfig
 from drone_agent.perception.tracking import TrackerConfig
 from drone_agent.training.clips import FrameTruth
 from drone_agent.training.joint import (
-    ClipSequences, JointLossConfig, JointModel, joint_loss, make_optimizer, match_targets, training_tracker,
+    ClipSequences,
+    JointLossConfig,
+    JointModel,
+    joint_loss,
+    make_optimizer,
+    match_targets,
+    training_tracker,
 )
 from drone_agent.training.targets import encode_targets
 
@@ -62,7 +68,7 @@ def fake_batch(t_len=3):
         frames = []
         for t in range(t_len):
             rows = [(x0 + 2 * t, y0, x1 + 2 * t, y1) for x0, y0, x1, y1, *_ in persons]
-            for (x0, y0, x1, y1), (*_, tr, p, s) in zip(rows, persons):
+            for (x0, y0, x1, y1), (*_, p, _) in zip(rows, persons):
                 images[b, t, :, y0:y1, x0:x1] = 0.2 + 0.15 * p
             frames.append(truth(rows, [p[4] for p in persons], [p[5] for p in persons], [p[6] for p in persons]))
         frames[-1] = truth(frames[-1].xyxy[:1], frames[-1].track[:1], frames[-1].primary[:1], frames[-1].secondary[:1]) if b == 0 else frames[-1]
@@ -300,8 +306,7 @@ def _args(tmp_path, **kw):
 
 
 def test_train_joint_command_writes_a_loadable_checkpoint_and_resumes(tmp_path):
-    from drone_agent.perception.pipeline import JointPerception
-    from drone_agent.perception.pipeline import Perception
+    from drone_agent.perception.pipeline import JointPerception, Perception
     from drone_agent.training.joint import train_joint
 
     _tiny_dataset(tmp_path / "d")

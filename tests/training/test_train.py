@@ -4,14 +4,13 @@ import numpy as np
 import pytest
 import torch
 
-from common.errors import ConfigError, WeightsError
 from drone_agent.cli import main as cli_main
 from drone_agent.perception.pipeline import Perception, read_checkpoint
 from drone_agent.perception.poinet import POINet, POINetConfig
-from drone_agent.training.losses import poinet_loss
-from drone_agent.training.targets import encode_targets
 from drone_agent.training.base import curve_png_path, lr_at
 from drone_agent.training.detector_stage import strip_training_state
+from drone_agent.training.losses import poinet_loss
+from drone_agent.training.targets import encode_targets
 
 torch.set_num_threads(1)
 

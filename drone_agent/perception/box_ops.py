@@ -1,4 +1,5 @@
-"""Greedy IoU non-maximum suppression, vectorised numpy (boxes xyxy in any pixel frame)."""
+"""The one box toolbox: IoU, intersection over the smaller box (IoS), intersection over a box's area (IoA)
+and greedy NMS, vectorised numpy (boxes xyxy in any pixel frame). Everything that compares boxes uses it."""
 
 from __future__ import annotations
 

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from common.errors import ConfigError
-from drone_agent.perception.nms import iou_matrix, ios_matrix, nms
+from drone_agent.perception.box_ops import ios_matrix, iou_matrix, nms
 
 A = (0, 0, 10, 10)
 A_SHIFT = (1, 0, 11, 10)      # IoU with A = 90 / 110 = 0.818
