@@ -17,6 +17,7 @@ weights that are missing or invalid exit 3 (``EXIT_WEIGHTS``). No traceback for 
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import sys
 from collections.abc import Callable, Sequence
@@ -33,7 +34,22 @@ EXIT_WEIGHTS = 3
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """Defaults after every option's help, descriptions and examples kept as written."""
+    """Defaults after every option's help (not where there is none to show: a required option, a flag,
+    an unset value), descriptions and examples kept as written."""
+
+    def _format_action(self, action: argparse.Action) -> str:
+        if action.help is None and action.option_strings and not action.required \
+                and action.default not in (None, False, argparse.SUPPRESS):
+            action = copy.copy(action)  # an option without help still shows its default
+            action.help = "default: %(default)s"
+        return super()._format_action(action)
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        if action.help and action.help.startswith("default: %(default)"):
+            return action.help
+        if action.required or action.default in (None, False, argparse.SUPPRESS) or "(default" in (action.help or ""):
+            return action.help or ""
+        return super()._get_help_string(action)
 
 
 class Parser(argparse.ArgumentParser):

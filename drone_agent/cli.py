@@ -26,7 +26,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("drone_agent.data.synth_cli", "write a synthetic aerial data set in the Okutama-Action layout"),
     "convert": ("drone_agent.data.convert", "convert a data set's labels (e.g. to COCO ground truth)"),
     "evaluate": ("drone_agent.training.evaluate_cli", "evaluate a model on a data set (the paper's tables)"),
-    "train": ("drone_agent.training.train", "train the detector or the joint model"),
+    "train": ("drone_agent.training.train", "train a model, stage by stage: detector, box refiner, ActivityNet, joint"),
     "detect": ("drone_agent.detect", "run perception on a video / folder / image / camera, write annotated frames"),
     "run": ("drone_agent.run", "the on-board agent: perception + reports over Zenoh"),
     "export": ("drone_agent.training.export", "export a checkpoint to ONNX"),

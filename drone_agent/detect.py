@@ -77,8 +77,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar (there is none when stderr is not a terminal)")
     p.add_argument("--threads", type=positive_int, default=2, metavar="N", help="CPU threads of the model")
     p.add_argument("--float", action="store_true", help="run the float network of weights that also hold an int8 one")
-    p.add_argument("--perception-factory", default=argparse.SUPPRESS, metavar="MODULE:NAME",
-                   help="test hook: call MODULE:NAME like Perception.load instead of the real model")
+    # a test hook (call MODULE:NAME like Perception.load instead of the real model), not for users
+    p.add_argument("--perception-factory", default=argparse.SUPPRESS, metavar="MODULE:NAME", help=argparse.SUPPRESS)
 
 
 # --------------------------------------------------------------------------- sources

@@ -16,10 +16,12 @@ import logging
 from pathlib import Path
 
 from common.actions import PRIMARY, SECONDARY_WITH_NONE
-from common.errors import DataSetError, LabelFormatError
+from common.cli import EXIT_RUNTIME, ensure_writable_file, fail, set_examples
+from common.errors import ConfigError, DataSetError, LabelFormatError
 from drone_agent.data.okutama import LABEL_SETS, DataSet, image_id
 
 log = logging.getLogger(__name__)
+PROG = "drone-agent convert"
 
 FORMATS = ("coco",)
 
@@ -76,22 +78,25 @@ def convert(data, out, split: str = "all", label_set: str = "MultiActionLabels",
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    set_examples(parser, ["drone-agent convert --data data/test --to coco runs/test_gt.json",
+                          "drone-agent convert --data data/synth --split train --to coco runs/train_gt.json"])
     parser.add_argument("--data", required=True, help="data set directory (Okutama-Action layout)")
     parser.add_argument("--to", nargs=2, metavar=("FORMAT", "OUT"), required=True, help="e.g. --to coco gt.json")
-    parser.add_argument("--split", default="all", choices=("all", "train", "test"))
-    parser.add_argument("--label-set", default="MultiActionLabels", choices=LABEL_SETS)
+    parser.add_argument("--split", default="all", choices=("all", "train", "test"), help="which videos")
+    parser.add_argument("--label-set", default="MultiActionLabels", choices=LABEL_SETS, help="Okutama-Action label set")
     parser.add_argument("--skip-corrupt", action="store_true", help="skip (and count) corrupt label lines")
 
 
 def main(args: argparse.Namespace) -> int:
     fmt, out = args.to
     if fmt not in FORMATS:
-        log.error("expected a format in %s, got %r", FORMATS, fmt)
-        return 2
+        return fail(PROG, f"expected a format in {FORMATS}, got {fmt!r}")
     try:
+        ensure_writable_file(out, "COCO file")
         coco = convert(args.data, out, args.split, args.label_set, args.skip_corrupt)
-    except (DataSetError, LabelFormatError) as exc:
-        log.error("%s", exc)
-        return 2
+    except (ConfigError, DataSetError, LabelFormatError) as exc:
+        return fail(PROG, exc)
+    except OSError as exc:
+        return fail(PROG, f"expected to write {out}, got {exc.strerror or exc}", EXIT_RUNTIME)
     print(f"wrote {len(coco['images'])} images, {len(coco['annotations'])} person boxes to {out}")
     return 0

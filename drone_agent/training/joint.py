@@ -331,20 +331,20 @@ def _add(parser: argparse.ArgumentParser, *flags: str, **kw) -> None:
 
 def add_joint_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``--stage joint`` (those train.py already defines are left alone)."""
-    _add(parser, "--clip-len", type=int, default=6, help="joint: frames per training clip (T)")
+    _add(parser, "--clip-len", type=int, default=6, help="frames per training clip (T)")
     _add(parser, "--clip-step", type=int, default=3, help="joint: frames between clip starts")
     _add(parser, "--window", default="384x288", help="joint: training window WxH cut from the resized frames (multiples of 32)")
-    _add(parser, "--no-attention", action="store_true", help="joint: ActivityNet without the attention channel (ablation)")
-    _add(parser, "--no-motion", action="store_true", help="joint: do not feed the box motion to the BNLSTM")
+    _add(parser, "--no-attention", action="store_true", help="ActivityNet without the attention channel (ablation)")
+    _add(parser, "--no-motion", action="store_true", help="do not feed the box motion to the BNLSTM")
     _add(parser, "--no-ego-motion", action="store_true",
-         help="joint: do not take the camera motion (global image shift) out of the box motion")
-    _add(parser, "--expand", type=float, default=1.5, help="joint: alpha_e, expansion of the square crop box")
-    _add(parser, "--crop-size", type=int, default=8, help="joint: M, crop grid size")
-    _add(parser, "--hidden", type=int, default=64, help="joint: BNLSTM hidden size")
-    _add(parser, "--enc-channels", type=int, default=32, help="joint: channels of the crop encoder")
-    _add(parser, "--lambda-w", type=float, default=0.5, help="joint: weight of the secondary-action CE")
+         help="do not take the camera motion (global image shift) out of the box motion")
+    _add(parser, "--expand", type=float, default=1.5, help="alpha_e, expansion of the square crop box")
+    _add(parser, "--crop-size", type=int, default=8, help="M, crop grid size")
+    _add(parser, "--hidden", type=int, default=64, help="BNLSTM hidden size")
+    _add(parser, "--enc-channels", type=int, default=32, help="channels of the crop encoder")
+    _add(parser, "--lambda-w", type=float, default=0.5, help="weight of the secondary-action CE")
     _add(parser, "--lr", type=float, default=1e-4, help="Adam learning rate (the paper's 1e-4)")
-    _add(parser, "--activity-lr", type=float, default=None, help="joint: learning rate of ActivityNet (default: --lr)")
+    _add(parser, "--activity-lr", type=float, default=None, help="learning rate of ActivityNet (default: --lr)")
     _add(parser, "--train-bn", action="store_true", help="joint: update POINet's BN statistics (default: frozen, weights trained)")
     _add(parser, "--frozen-frac", type=float, default=0.0,
          help="joint: first fraction of the run (of the time budget, else of the steps) with POINet frozen (action-head warm-up)")

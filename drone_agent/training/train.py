@@ -13,6 +13,7 @@ silently ignored. Every expected fault (missing data, bad weights, a bad value) 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -30,6 +31,7 @@ from common.cli import (
     set_examples,
 )
 from common.errors import ConfigError, FleetError, WeightsError
+from drone_agent.perception.postprocess import PostConfig, with_post
 from drone_agent.training.base import training_device
 
 PROG = "drone-agent train"
@@ -84,6 +86,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log-every", type=positive_int, default=25, help="steps between curve points / log lines")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--seg-loss", choices=("focal", "bce"), default="bce", help="detector and joint: loss of S (plus dice)")
+    p.add_argument("--post", default=None, metavar="JSON",
+                   help="post-processing settings written into --out, over those it would have (postprocess.PostConfig: "
+                        "parts box, refiner, runtime), as JSON or @FILE.json, e.g. '{\"box\": {\"decoder\": \"moments\"}}'")
 
     d = _stage_group(p, ("detector",), "detector stage")
     d.add_argument("--model", choices=MODELS, default="poinet", help="POINet or the dense-proposal baseline")
@@ -127,9 +132,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from drone_agent.training.joint import add_joint_arguments
 
     add_joint_arguments(_stage_group(p, ("joint", "activity"), "activity and joint stages"))
-    for dest in ("size", "workers"):  # the joint stage's crops and loader too
+    for dest in ("size", "workers", "seg_loss"):  # the joint stage's crops, loader and S loss too
         STAGE_OPTIONS[dest] = ("detector", "joint")
-    for dest in ("clip_step", "window", "activity_lr", "train_bn", "frozen_frac", "max_clips"):
+    STAGE_OPTIONS["resume"] = ("detector", "joint", "activity")  # the activity stage says why it does not resume
+    for dest in ("clip_step", "window", "train_bn", "frozen_frac", "max_clips"):
         STAGE_OPTIONS[dest] = ("joint",)
     for dest in ("chunk", "cache", "cache_seed", "val_every", "weight_decay"):
         STAGE_OPTIONS[dest] = ("activity",)
@@ -158,7 +164,11 @@ def main(args) -> int:
             raise ConfigError(f"expected a data set folder for --data, got {args.data} ({what})")
         if args.init is not None and not Path(args.init).is_file():
             raise WeightsError(f"expected a checkpoint file for --init, got missing path {args.init}")
-        return run_stage(args)
+        post = parse_post(args.post)
+        code = run_stage(args)
+        if code == 0 and post:
+            write_post(Path(args.out), post)
+        return code
     except WeightsError as exc:
         return fail(PROG, exc, EXIT_WEIGHTS)
     except FleetError as exc:
@@ -166,6 +176,55 @@ def main(args) -> int:
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted; the last saved checkpoint stays", file=sys.stderr)
         return 130
+
+
+def parse_post(text: str | None) -> dict:
+    """--post's JSON (or @FILE) as a dict of PostConfig parts, checked; ConfigError if it is not one."""
+    if not text:
+        return {}
+    try:
+        raw = Path(text[1:]).read_text() if text.startswith("@") else text
+        post = json.loads(raw)
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"expected --post as JSON or @FILE.json, got {text[:80]!r} ({exc})") from None
+    if not isinstance(post, dict) or not all(isinstance(v, dict) for v in post.values()):
+        raise ConfigError(f"expected --post as an object of parts (box, refiner, runtime), got {text[:80]!r}")
+    try:
+        merge_post(PostConfig(), post)
+    except FleetError as exc:
+        raise ConfigError(f"expected --post settings of PostConfig, got: {exc}") from None
+    return post
+
+
+def merge_post(base: PostConfig, override: dict) -> PostConfig:
+    """``base`` with the settings of ``override`` ({part: {key: value}}, the tracker nested in runtime)."""
+    d = base.to_dict()
+    unknown = set(override) - set(d)
+    if unknown:
+        raise ConfigError(f"expected post-processing parts {sorted(d)}, got unknown {sorted(unknown)}")
+    for part, values in override.items():
+        extra = set(values) - set(d[part])
+        if extra:
+            raise ConfigError(f"expected {part} settings among {sorted(d[part])}, got unknown {sorted(extra)}")
+        for key, value in values.items():
+            if isinstance(value, dict) and isinstance(d.get(part, {}).get(key), dict):
+                d[part][key] = {**d[part][key], **value}
+            else:
+                d.setdefault(part, {})[key] = value
+    try:
+        return PostConfig.from_dict(d)
+    except TypeError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def write_post(out: Path, override: dict) -> None:
+    """The checkpoint at ``out`` with ``override`` applied to its post-processing (written in place)."""
+    ckpt = torch.load(out, map_location="cpu", weights_only=True)
+    ckpt["config"] = with_post(ckpt["config"], merge_post(PostConfig.from_checkpoint_config(ckpt["config"]), override))
+    tmp = out.with_name(out.name + ".tmp")
+    torch.save(ckpt, tmp)
+    tmp.replace(out)
+    print(f"{out}: post-processing set from --post")
 
 
 def run_stage(args) -> int:

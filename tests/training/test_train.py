@@ -365,3 +365,23 @@ def test_box_refiner_stage_on_the_dense_baseline(tiny_data, tmp_path, monkeypatc
     assert det_out.xyxy.shape[1] == 4 and np.all((det_out.conf >= 0) & (det_out.conf <= 1))
     x, _ = per.prepare(frame)
     assert looks == [(x.shape[2] // 4, x.shape[3] // 4)]  # the refiner ran, on the stride-4 objectness map
+
+
+def test_post_settings_are_written_with_the_checkpoint_and_checked_before_work(tiny_data, tmp_path, capsys):
+    out = tmp_path / "w.pt"
+    post = '{"box": {"decoder": "moments", "moment_k": 3.6}, "runtime": {"tracker": {"iou_gate": 0.1}, "det_weight": 0.6}}'
+    assert _train(tiny_data, out, "--max-steps", "1", "--post", post) == 0
+    cfg = read_checkpoint(out)[0]["config"]["post"]
+    assert cfg["box"]["decoder"] == "moments" and cfg["box"]["moment_k"] == 3.6 and cfg["box"]["delta"] == 0.9
+    assert cfg["runtime"]["tracker"]["iou_gate"] == 0.1 and cfg["runtime"]["tracker"]["min_hits"] == 2
+    assert cfg["runtime"]["det_weight"] == 0.6
+    for bad, match in (('{"box": {"decoder": "magic"}}', "decoder"), ('{"boxes": {}}', "unknown"),
+                       ("not json", "expected --post as JSON"), ('{"box": {"nope": 1}}', "nope")):
+        _refused(capsys, 2, match, tiny_data, tmp_path / "bad.pt", "--max-steps", "1", "--post", bad)
+    assert not (tmp_path / "bad.pt").exists()
+
+
+def test_options_of_another_stage_are_refused(tiny_data, tmp_path, capsys):
+    _refused(capsys, 2, "--refiner-score", tiny_data, tmp_path / "x.pt", "--refiner-score")
+    _refused(capsys, 2, "--ema", tiny_data, tmp_path / "x.pt", "--stage", "box-refiner", "--init", "none.pt", "--ema", "0.9")
+    assert not (tmp_path / "x.pt").exists()
