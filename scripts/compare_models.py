@@ -6,7 +6,7 @@ resample: the 95 % interval of A - B for det AP50, primary mAP and secondary mAP
 resamples in which A is ahead. Use it on a validation set to decide; an interval that spans 0 is
 not a difference these videos can show.
 
-    .venv/bin/python scripts/compare_models.py --data data/val4 --a runs/a.pt --b drone_agent/weights/default.pt
+    .venv/bin/python scripts/compare_models.py --data data/val --a runs/a.pt --b drone_agent/weights/default.pt
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The dense-proposal detector (issue 3's baseline): FCOS-style per-cell objectness, centerness and
+"""The dense-proposal detector (the baseline POINet is measured against): FCOS-style per-cell objectness, centerness and
 ltrb distances on POINet's backbone and neck, decoded by score threshold + NMS.
 
 Same backbone, same F_t and the same stride as POINet, so ActivityNet crops from either, and the

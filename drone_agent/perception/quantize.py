@@ -8,11 +8,11 @@ data set and writes a copy of the checkpoint with an ``"int8"`` entry::
 
 Only the network (backbone, neck, heads: what ``forward`` runs) is int8, with per-channel
 symmetric weights and per-tensor activations (histogram observer, full 8-bit range).
-``"relu6": "fused"`` (every file since session 18): each convolution followed by ReLU6 runs as one
+``"relu6": "fused"`` (what ``drone-agent quantize`` writes): each convolution followed by ReLU6 runs as one
 int8 conv + ReLU whose output range [0, m] ends at m <= 6 (its observer sees the values clamped at
 6), so the 8-bit saturation is the clamp. That is ReLU6, with all 256 codes on [0, m] instead of
 about half of them spent on the negative values the activation removes. An entry without the key
-(session 17's files) keeps a separate int8 ReLU6 after each of those convolutions, as it was
+(the int8 entries of the shipped ``poinet.pt`` and ``default.pt``) keeps a separate int8 ReLU6 after each of those convolutions, as it was
 calibrated. The network's outputs come back as float, so the box generator, the box refiner and ActivityNet run as before on a
 dequantised F_t. The float weights stay in ``state_dict``: training from the file, ONNX export
 and ``Perception.load(..., int8=False)`` use them.
@@ -206,7 +206,7 @@ def load_int8(model: nn.Module, entry: dict, where: str) -> nn.Module | None:
         quantised.load_state_dict(entry["state_dict"], strict=True)
     except RuntimeError as exc:
         raise WeightsError(f"expected an int8 state that fits the network of {where}, got: {str(exc)[:400]}") from exc
-    for module in quantised.modules():  # a separate int8 ReLU6 (session 17's files): the same clamp without
+    for module in quantised.modules():  # a separate int8 ReLU6 (the older entries): the same clamp without
         if isinstance(module, nn.ReLU6):  # the in-place op's copy back into its input (3 ms a frame)
             module.inplace = False
     log.info("%s: the detector network runs in int8 (%s backend)", where, backend)

@@ -291,7 +291,7 @@ def test_shipped_dense_detector_loads_refines_and_finds_a_person():
     assert np.all(det.xyxy[:, 2] <= w + 1) and np.all(det.xyxy[:, 3] <= h + 1)
     x, _ = per.prepare(frame)
     assert per.int8 is not None and per._traced[tuple(x.shape)] is not None  # its int8 network runs, traced
-    assert ckpt["int8"]["relu6"] == "fused"  # quantised again in session 18
+    assert ckpt["int8"]["relu6"] == "fused"  # quantised with ReLU6 fused
     with torch.inference_mode():
         eager = per._eager(x)
     assert all(torch.allclose(v, eager[k], atol=1e-4, rtol=1e-4) for k, v in per.network(x).items())
@@ -303,7 +303,7 @@ def test_shipped_dense_detector_loads_refines_and_finds_a_person():
 
 
 def test_shipped_dense_joint_model_tracks_and_labels_people():
-    """drone_agent/weights/dense_joint.pt: ActivityNet on session 8's dense detector (model card, session 9)."""
+    """drone_agent/weights/dense_joint.pt: ActivityNet on a dense-baseline detector (model card)."""
     path = DEFAULT_WEIGHTS.parent / "dense_joint.pt"
     assert path.stat().st_size < 10 * 2**20
     ckpt, _ = read_checkpoint(path)
@@ -312,7 +312,7 @@ def test_shipped_dense_joint_model_tracks_and_labels_people():
     assert all(ckpt["state_dict"]["poinet." + k].shape == v.shape for k, v in dense.items())
     per = Perception.load(path, threads=1)
     assert per.model.KIND == "dense-baseline" and per.model_id.startswith("joint-w0.5-")
-    assert per.int8 is not None and ckpt["int8"]["relu6"] == "fused"  # an int8 network since session 18
+    assert per.int8 is not None and ckpt["int8"]["relu6"] == "fused"  # an int8 network, ReLU6 fused
     frame = cv2.imread(str(Path(__file__).resolve().parents[2] / "docs" / "synth_sample.jpg"), cv2.IMREAD_COLOR)
     for _ in range(3):  # a track is born after min_hits frames
         det = per(frame)

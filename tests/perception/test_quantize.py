@@ -142,7 +142,7 @@ def test_relu6_runs_as_a_fused_conv_relu_capped_at_6(quantised):
     assert len(capped) >= n_relu6
 
 
-def test_session17_int8_entries_keep_their_separate_relu6(quantised, tmp_path):
+def test_older_int8_entries_keep_their_separate_relu6(quantised, tmp_path):
     """An entry without "relu6" was calibrated with an int8 ReLU6 after each conv: it loads as such."""
     from torch.ao.quantization.quantize_fx import convert_fx
 
