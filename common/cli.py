@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import math
 import os
 import sys
 from collections.abc import Callable, Sequence
@@ -27,7 +28,6 @@ from typing import NoReturn
 from common import __version__
 from common.errors import ConfigError
 
-EXIT_OK = 0
 EXIT_RUNTIME = 1
 EXIT_USAGE = 2
 EXIT_WEIGHTS = 3
@@ -118,15 +118,16 @@ def unit_interval(text: str) -> float:
     return _number(float, text, lambda v: 0.0 <= v <= 1.0, "a number in [0, 1]")
 
 
-def frame_size(text: str) -> tuple[int, int]:
-    """``WxH`` (e.g. 960x544), both >= 1."""
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WxH such as 960x544, got {text!r}") from None
-    if w < 1 or h < 1:
-        raise argparse.ArgumentTypeError(f"expected WxH with both sides >= 1, got {text!r}")
-    return w, h
+def number_in(lo: float, hi: float, *, open_lo: bool = False, open_hi: bool = False) -> Callable[[str], float]:
+    """An argparse type: a number in [lo, hi] (an open end with ``open_lo`` / ``open_hi``)."""
+    expected = f"a number in {'(' if open_lo else '['}{lo:g}, {hi:g}{')' if open_hi else ']'}"
+    return lambda text: _number(float, text, lambda v: (lo < v if open_lo else lo <= v) and (v < hi if open_hi else v <= hi),
+                                expected)
+
+
+def finite_float(text: str) -> float:
+    """An argparse type: any finite number."""
+    return _number(float, text, math.isfinite, "a finite number")
 
 
 # --------------------------------------------------------------------------- paths, checked before work

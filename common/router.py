@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import re
 import selectors
 import signal
 import socket
@@ -23,9 +22,16 @@ import time
 from collections import deque
 from collections.abc import Callable, Sequence
 
-from common.cli import EXIT_RUNTIME, ensure_file, fail, make_parser
+from common.cli import EXIT_RUNTIME, fail, make_parser
 from common.errors import ConfigError
-from common.zenoh_config import add_zenoh_arguments, build_config, listen_endpoints, settings_from_args
+from common.zenoh_config import (
+    add_zenoh_arguments,
+    build_config,
+    check_zenoh_args,
+    listen_endpoints,
+    settings_from_args,
+    zenoh_message,
+)
 
 log = logging.getLogger("field-router")
 READY_PREFIX = "field-router listening on "
@@ -90,45 +96,6 @@ def main(argv: list[str] | None = None) -> int:
     except zenoh.ZError as exc:  # the port is taken, a certificate is bad, ...
         return fail(PROG, f"cannot open the router session on {' '.join(endpoints)}: {zenoh_message(exc)}", EXIT_RUNTIME)
     return 0
-
-
-# --------------------------------------------------------------------------- shared checks of the zenoh flags
-
-_SOURCE_AT = re.compile(r"\s+at \S+\.rs:\d+\.?")  # zenoh appends the Rust source location
-_PEST = re.compile(r"\s*-->\s*(\d+:\d+).*?^\s*=\s*([^\n]+)", re.S | re.M)  # a json5 parse error's block
-_SERDE = re.compile(r'(?:JSON error: )?Message \{ msg: "(.*)", location: Some\(Location \{ line: (\d+), column: (\d+) \}\) \}', re.S)
-_PORT = re.compile(r"(?:tcp|udp|tls|quic|ws)/(?:\[[^\]]*\]|[^\[\]/]*?):([^:/?#]*)(?:[?#].*)?")
-
-
-def zenoh_message(exc: object) -> str:
-    """A zenoh (or wrapped zenoh) error as one readable line: no Rust source locations, a json5
-    parse error as ``at LINE:COL: what was expected``."""
-    text = _SOURCE_AT.sub("", str(exc))
-    m = _PEST.search(text)
-    if m:
-        text = f"{text[:m.start()].rstrip()} at {m.group(1)}: {m.group(2)}"
-    text = _SERDE.sub(lambda m: f"{m.group(1)} (at {m.group(2)}:{m.group(3)})", text)
-    return " ".join(text.split()) or type(exc).__name__
-
-
-def check_endpoint_ports(endpoints: Sequence[str], flag: str, *, allow_zero: bool = False) -> None:
-    """ConfigError unless every tcp/udp/tls/quic/ws endpoint's port is a number in range (zenoh
-    itself would refuse it only when the session opens, or, for a client, retry it forever)."""
-    low = 0 if allow_zero else 1
-    for ep in endpoints:
-        m = _PORT.fullmatch(ep)
-        if m and not (m.group(1).isdigit() and low <= int(m.group(1)) <= 65535):
-            raise ConfigError(f"expected {flag} ENDPOINT with a port in {low}-65535 such as tcp/127.0.0.1:7447, got {ep!r}")
-
-
-def check_zenoh_args(args, *, router: bool = False) -> None:
-    """Checks of the flags of ``add_zenoh_arguments`` that zenoh_config leaves to the session:
-    endpoint ports and an existing ``--config`` file (ConfigError, "expected X, got Y")."""
-    if router:
-        check_endpoint_ports(args.listen, "--listen", allow_zero=True)
-    check_endpoint_ports(args.connect, "--connect")
-    if args.config is not None:
-        ensure_file(args.config, "zenoh json5 config file (--config)")
 
 
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:

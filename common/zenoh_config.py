@@ -21,10 +21,12 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from common.cli import ensure_file
 from common.errors import ConfigError
 
 MODES = ("client", "peer", "router")
@@ -143,6 +145,28 @@ def _tls_pairs(tls: TlsFiles, mode: str) -> list[tuple[str, Any]]:
     return out
 
 
+# How often an open client retries its router after a lost link (zenoh 1.x `connect/retry`).
+CONNECT_RETRY_JSON5 = "{period_init_ms: 100, period_max_ms: 1000, period_increase_factor: 1.5}"
+OPEN_RETRY_S = 0.1  # pause between two zenoh.open attempts while no router answers
+
+
+def open_until_router(config, stop, on_failed: Callable[[int, Exception], None]):
+    """``zenoh.open(config)`` tried again every ``OPEN_RETRY_S`` until it opens (the session) or
+    ``stop`` (a threading.Event) is set (None). ``on_failed(attempt, error)`` hears each failed
+    attempt (1, 2, ...), so the caller counts and says what it wants."""
+    import zenoh
+
+    attempt = 0
+    while not stop.is_set():
+        attempt += 1
+        try:
+            return zenoh.open(config)
+        except zenoh.ZError as exc:
+            on_failed(attempt, exc)
+            stop.wait(OPEN_RETRY_S)
+    return None
+
+
 def build_config(settings: ZenohSettings):
     """A ``zenoh.Config`` for ``settings`` (ConfigError on invalid settings)."""
     import zenoh  # only here: the pure part above is usable without a network stack
@@ -216,3 +240,42 @@ def listen_endpoints(conf) -> list[str]:
         mode = json.loads(conf.get_json("mode")) or "peer"
         value = value.get(mode, [])
     return list(value)
+
+
+# --------------------------------------------------------------------------- shared checks of the zenoh flags
+
+_SOURCE_AT = re.compile(r"\s+at \S+\.rs:\d+\.?")  # zenoh appends the Rust source location
+_PEST = re.compile(r"\s*-->\s*(\d+:\d+).*?^\s*=\s*([^\n]+)", re.S | re.M)  # a json5 parse error's block
+_SERDE = re.compile(r'(?:JSON error: )?Message \{ msg: "(.*)", location: Some\(Location \{ line: (\d+), column: (\d+) \}\) \}', re.S)
+_PORT = re.compile(r"(?:tcp|udp|tls|quic|ws)/(?:\[[^\]]*\]|[^\[\]/]*?):([^:/?#]*)(?:[?#].*)?")
+
+
+def zenoh_message(exc: object) -> str:
+    """A zenoh (or wrapped zenoh) error as one readable line: no Rust source locations, a json5
+    parse error as ``at LINE:COL: what was expected``."""
+    text = _SOURCE_AT.sub("", str(exc))
+    m = _PEST.search(text)
+    if m:
+        text = f"{text[:m.start()].rstrip()} at {m.group(1)}: {m.group(2)}"
+    text = _SERDE.sub(lambda m: f"{m.group(1)} (at {m.group(2)}:{m.group(3)})", text)
+    return " ".join(text.split()) or type(exc).__name__
+
+
+def check_endpoint_ports(endpoints: Sequence[str], flag: str, *, allow_zero: bool = False) -> None:
+    """ConfigError unless every tcp/udp/tls/quic/ws endpoint's port is a number in range (zenoh
+    itself would refuse it only when the session opens, or, for a client, retry it forever)."""
+    low = 0 if allow_zero else 1
+    for ep in endpoints:
+        m = _PORT.fullmatch(ep)
+        if m and not (m.group(1).isdigit() and low <= int(m.group(1)) <= 65535):
+            raise ConfigError(f"expected {flag} ENDPOINT with a port in {low}-65535 such as tcp/127.0.0.1:7447, got {ep!r}")
+
+
+def check_zenoh_args(args, *, router: bool = False) -> None:
+    """Checks of the flags of ``add_zenoh_arguments`` that zenoh_config leaves to the session:
+    endpoint ports and an existing ``--config`` file (ConfigError, "expected X, got Y")."""
+    if router:
+        check_endpoint_ports(args.listen, "--listen", allow_zero=True)
+    check_endpoint_ports(args.connect, "--connect")
+    if args.config is not None:
+        ensure_file(args.config, "zenoh json5 config file (--config)")

@@ -25,7 +25,6 @@ as in common/actions.py; ``secondary`` may be "none"). Faults are one line on st
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import logging
 import math
@@ -40,11 +39,12 @@ import cv2
 import numpy as np
 
 from common.actions import PRIMARY, SECONDARY_WITH_NONE
-from common.cli import EXIT_WEIGHTS, Parser, fail, positive_int, set_examples, unit_interval
+from common.cli import EXIT_WEIGHTS, fail, positive_int, set_examples, unit_interval
 from common.errors import ConfigError, SourceError, WeightsError
 from common.naming import natural_key
 from drone_agent.annotate import draw_people
 from drone_agent.perception.types import Detections
+from drone_agent.run import load_perception_factory
 
 log = logging.getLogger(__name__)
 
@@ -57,8 +57,6 @@ VIDEO_FOURCC = "mp4v"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    if not isinstance(p, Parser):  # one-line errors, `drone-agent detect: ...`, exit 2
-        p.__class__ = Parser
     set_examples(p, [
         "drone-agent detect --source clip.mp4 --out runs/clip          # runs/clip/clip.mp4 + detections.jsonl",
         "drone-agent detect --source frames/ --out runs/frames --min-conf 0.5 --max-frames 100",
@@ -318,22 +316,6 @@ def people_json(det: Detections) -> list[dict]:
 # --------------------------------------------------------------------------- main
 
 
-def load_factory(spec: str | None) -> Callable:
-    """``Perception.load``, or the ``module:name`` a test names instead."""
-    if spec is None:
-        from drone_agent.perception.pipeline import Perception
-
-        return Perception.load
-    module_name, _, name = spec.partition(":")
-    try:
-        factory = getattr(importlib.import_module(module_name), name)
-    except (ImportError, AttributeError, ValueError) as exc:
-        raise ConfigError(f"expected an importable perception factory module:name, got {spec!r} ({exc})") from None
-    if not callable(factory):
-        raise ConfigError(f"expected a callable perception factory, got {spec!r}")
-    return factory
-
-
 def _progress(source: Source, args):
     from tqdm import tqdm
 
@@ -348,7 +330,7 @@ def main(args) -> int:
             setattr(args, name, None)
     out = Path(args.out)
     try:
-        factory = load_factory(args.perception_factory)
+        factory = load_perception_factory(args.perception_factory)
         check_out_dir(out)
         source = open_source(args.source)
     except (SourceError, ConfigError) as exc:

@@ -24,13 +24,11 @@ import zenoh
 
 from common import keys
 from common.errors import ConfigError
-from common.zenoh_config import ZenohSettings, build_config
+from common.zenoh_config import CONNECT_RETRY_JSON5, ZenohSettings, build_config, open_until_router
 
 log = logging.getLogger(__name__)
 
 OPEN_ATTEMPT_MS = 1000  # one zenoh.open attempt; the agent retries until the router is up or it stops
-# How often a client retries its router after a failed connect or a lost link (zenoh 1.x).
-CONNECT_RETRY_JSON5 = "{period_init_ms: 100, period_max_ms: 1000, period_increase_factor: 1.5}"
 
 
 @dataclass(frozen=True, slots=True)
@@ -92,17 +90,16 @@ class AgentNode:
         return self._opened.wait(timeout_s)
 
     def _open_session(self):
-        while not self._stop.is_set():
+        def failed(attempt: int, exc: Exception) -> None:
             with self._lock:
-                self._open_attempts += 1
-                attempt = self._open_attempts
-            try:
-                return zenoh.open(self._config)
-            except zenoh.ZError as exc:
-                if attempt == 1 or attempt % 30 == 0:
-                    log.warning("no router at %s yet (attempt %d): %s", list(self._settings.connect), attempt, exc)
-                self._stop.wait(0.1)
-        return None
+                self._open_attempts = attempt
+            if attempt == 1 or attempt % 30 == 0:
+                log.warning("no router at %s yet (attempt %d): %s", list(self._settings.connect), attempt, exc)
+
+        session = open_until_router(self._config, self._stop, failed)
+        with self._lock:
+            self._open_attempts += session is not None  # the attempt that opened it
+        return session
 
     def _declare(self, s) -> None:
         self._report_pub = s.declare_publisher(keys.report_key(self.uav_id), congestion_control=zenoh.CongestionControl.DROP)

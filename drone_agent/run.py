@@ -33,7 +33,19 @@ from types import ModuleType
 
 import numpy as np
 
-from common.cli import EXIT_RUNTIME, EXIT_USAGE, EXIT_WEIGHTS, ensure_file, fail, positive_float, positive_int, set_examples, unit_interval
+from common.cli import (
+    EXIT_RUNTIME,
+    EXIT_USAGE,
+    EXIT_WEIGHTS,
+    ensure_file,
+    fail,
+    finite_float,
+    number_in,
+    positive_float,
+    positive_int,
+    set_examples,
+    unit_interval,
+)
 from common.errors import ConfigError, FleetError, GeoError, SourceError, TelemetryError, WeightsError
 from common.geo import CameraMount, CameraPose, camera_pose_from_vehicle, en_to_latlon, feet_pixels, geolocate_pixels
 from common.report import MAX_TRACK, PersonReport, Report, Status, clip_xyxy, encode_report, encode_status
@@ -171,7 +183,7 @@ def load_perception_factory(spec: str | None) -> Callable:
     module_name, _, name = spec.partition(":")
     try:
         factory = getattr(_import_here_too(module_name), name)
-    except (ImportError, AttributeError) as exc:
+    except (ImportError, AttributeError, ValueError) as exc:
         raise ConfigError(f"expected an importable perception factory module:name (also looked in {os.getcwd()}), "
                           f"got {spec!r} ({exc})") from None
     if not callable(factory):
@@ -327,33 +339,6 @@ def _status(config, node, source: FrameSource, telemetry, c: _Counters, fix: Pos
 
 
 # --------------------------------------------------------------------------- command line
-
-
-def number_in(lo: float, hi: float, *, open_lo: bool = False, open_hi: bool = False) -> Callable[[str], float]:
-    """An argparse type: a number in [lo, hi] (an open end with ``open_lo`` / ``open_hi``)."""
-    expected = f"a number in {'(' if open_lo else '['}{lo:g}, {hi:g}{')' if open_hi else ']'}"
-
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
-        if not ((lo < value if open_lo else lo <= value) and (value < hi if open_hi else value <= hi)):
-            raise argparse.ArgumentTypeError(f"expected {expected}, got {text}")
-        return value
-
-    return parse
-
-
-def finite_float(text: str) -> float:
-    """An argparse type: any finite number."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"expected a finite number, got {text}")
-    return value
 
 
 EXAMPLES = (

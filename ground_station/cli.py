@@ -28,8 +28,7 @@ from pathlib import Path
 
 from common.cli import EXIT_RUNTIME, EXIT_USAGE, fail, make_parser, non_negative_int, positive_float, positive_int
 from common.errors import ConfigError
-from common.router import check_zenoh_args, zenoh_message
-from common.zenoh_config import add_zenoh_arguments, build_config, settings_from_args
+from common.zenoh_config import add_zenoh_arguments, build_config, check_zenoh_args, settings_from_args, zenoh_message
 
 log = logging.getLogger("ground_station")
 PROG = "ground-station"
@@ -61,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="minimum fusion gate in metres, at most 25")
     parser.add_argument("--fusion-every-ms", type=non_negative_int, default=1000, metavar="MS",
                         help="run the fusion at most this often (0: every tick)")
-    parser.add_argument("--duration", type=positive_float, metavar="S", help="stop after S seconds; None: run until stopped")
+    parser.add_argument("--duration", type=positive_float, metavar="S", help="stop after S seconds; not given: run until stopped")
     parser.add_argument("--json-log", action="store_true", help="JSON lines (alerts, UAV changes, stats) instead of the view")
     parser.add_argument("--stats-json", type=Path, metavar="PATH", help="counters as JSON, rewritten every second")
     parser.add_argument("--tick-ms", type=positive_int, default=200, metavar="MS",
@@ -77,9 +76,13 @@ def say(prog: str):
     return _say
 
 
-def no_router_message(link) -> str:
+def link_failure(link, stopped: bool, duration_s: float | None) -> str | None:
+    """Why a run's link came to nothing: its error, or no router before --duration ran out; None
+    when it opened or the run was stopped."""
+    if link.error is not None or link.is_open or stopped:
+        return link.error
     return (f"cannot open the Zenoh session: no router answered at {' '.join(link.endpoints) or '(config)'} "
-            f"in {link.open_attempts} attempt(s)")
+            f"in {link.open_attempts} attempt(s) within --duration {duration_s:g} s")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -144,9 +147,7 @@ def main(argv: list[str] | None = None) -> int:
             gs.run(stop, duration_s=args.duration, on_tick=on_tick)
             show(gs, final=True)
             stats = gs.stats()
-            error = link.error
-            if error is None and not link.is_open and not stop.is_set():  # --duration ran out first
-                error = no_router_message(link) + f" within --duration {args.duration:g} s"
+            error = link_failure(link, stop.is_set(), args.duration)
     except ConfigError as exc:
         return fail(PROG, exc, EXIT_USAGE)
     except OSError as exc:  # the stats file or the database became unwritable while running

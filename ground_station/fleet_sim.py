@@ -387,15 +387,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--drones", type=drone_count, default=3, metavar="N", help=f"number of simulated drones, 1 to {MAX_DRONES}")
     p.add_argument("--duration", type=positive_float, default=60.0, metavar="S", help="seconds to run")
     p.add_argument("--seed", type=non_negative_int, default=0, metavar="N", help="scene seed of the first drone; drone i flies seed + i")
-    p.add_argument("--weights", metavar="FILE.pt", help="model weights for every agent; None: the shipped ones")
+    p.add_argument("--weights", metavar="FILE.pt", help="model weights for every agent; not given: the shipped ones")
     p.add_argument("--no-mavlink", action="store_true", help="no simulated flight controllers: agents use the scene pose")
     # a test hook passed to every agent (e.g. tests.doubles:FakePerception): no real model
     p.add_argument("--perception-factory", metavar="MODULE:NAME", type=factory_spec, help=argparse.SUPPRESS)
     p.add_argument("--threads", type=positive_int, metavar="N",
-                   help="perception threads per agent; None: cores / drones, at least 1")
+                   help="perception threads per agent; not given: cores / drones, at least 1")
     p.add_argument("--max-rate", type=positive_float, default=10.0, metavar="HZ", help="reports per second per agent at most")
     p.add_argument("--fps", type=positive_float, metavar="FPS",
-                   help="synthetic frames per second per drone at most; None: the agent's own, 10")
+                   help="synthetic frames per second per drone at most; not given: the agent's own, 10")
     p.add_argument("--out", type=Path, default=Path("runs"), metavar="DIR", help="folder for fleet-sim.db and logs")
     return p
 

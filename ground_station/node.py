@@ -32,6 +32,7 @@ from typing import Protocol
 from common import keys
 from common.errors import ConfigError, KeyExprError, ReportDecodeError
 from common.report import Alert, decode_report, decode_status, encode_alert
+from common.zenoh_config import CONNECT_RETRY_JSON5, open_until_router, zenoh_message
 from ground_station.alerts import AlertEngine
 from ground_station.fleet import FleetSnapshot, FleetState, PersonView
 from ground_station.store import Store
@@ -60,8 +61,6 @@ class Inbound:
 
 
 OPEN_ATTEMPT_MS = 1000  # one zenoh.open attempt; the link retries until a router answers or it is closed
-# How often an open client retries its router after a lost link (zenoh 1.x), as drone_agent/node.py.
-CONNECT_RETRY_JSON5 = "{period_init_ms: 100, period_max_ms: 1000, period_increase_factor: 1.5}"
 LINK_CHECK_S = 0.5  # how often the link thread looks at the router connection (to say it was lost / back)
 
 
@@ -119,19 +118,17 @@ class FleetLink:
     # -- the link thread ------------------------------------------------------------------
 
     def _open_session(self):
-        zenoh = self._zenoh
-        while not self._stop.is_set():
-            self.open_attempts += 1
-            try:
-                return zenoh.open(self._config)
-            except zenoh.ZError as exc:
-                if self.open_attempts == 1:
-                    self._on_event(f"waiting for the router at {' '.join(self.endpoints) or '(config)'} "
-                                   f"(no answer yet: {_zenoh_line(exc)}); retrying every {OPEN_ATTEMPT_MS / 1000:g} s")
-                else:
-                    log.debug("no router yet (attempt %d): %s", self.open_attempts, exc)
-                self._stop.wait(0.1)
-        return None
+        def failed(attempt: int, exc: Exception) -> None:
+            self.open_attempts = attempt
+            if attempt == 1:
+                self._on_event(f"waiting for the router at {' '.join(self.endpoints) or '(config)'} "
+                               f"(no answer yet: {zenoh_message(exc)}); retrying every {OPEN_ATTEMPT_MS / 1000:g} s")
+            else:
+                log.debug("no router yet (attempt %d): %s", attempt, exc)
+
+        session = open_until_router(self._config, self._stop, failed)
+        self.open_attempts += session is not None  # the attempt that opened it
+        return session
 
     def _declare(self, s) -> None:
         keys_wanted = self._wanted
@@ -156,7 +153,7 @@ class FleetLink:
             try:
                 self._declare(session)
             except self._zenoh.ZError as exc:
-                self.error = f"cannot subscribe: {_zenoh_line(exc)}"
+                self.error = f"cannot subscribe: {zenoh_message(exc)}"
                 self._on_event(self.error)
                 return
         self._opened.set()
@@ -253,10 +250,6 @@ class FleetLink:
         self.close()
 
 
-def _zenoh_line(exc: BaseException) -> str:
-    from common.router import zenoh_message
-
-    return zenoh_message(exc)
 
 
 class Link(Protocol):

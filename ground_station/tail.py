@@ -31,8 +31,7 @@ from common.actions import PRIMARY, SECONDARY_WITH_NONE
 from common.cli import EXIT_RUNTIME, EXIT_USAGE, fail, make_parser, positive_float
 from common.errors import ConfigError, ReportDecodeError
 from common.report import Report, Status, decode_alert, decode_report, decode_status
-from common.router import check_zenoh_args, zenoh_message
-from common.zenoh_config import add_zenoh_arguments, build_config, settings_from_args
+from common.zenoh_config import add_zenoh_arguments, build_config, check_zenoh_args, settings_from_args, zenoh_message
 from ground_station.view import action_name, alert_json, alert_line
 
 log = logging.getLogger("ground_station.tail")
@@ -115,7 +114,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(parser)
     parser.add_argument("--json", action="store_true", help="one JSON object per line")
     parser.add_argument("--status", action="store_true", help="also print UAV status messages")
-    parser.add_argument("--duration", type=positive_float, metavar="S", help="stop after S seconds; None: run until stopped")
+    parser.add_argument("--duration", type=positive_float, metavar="S", help="stop after S seconds; not given: run until stopped")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
 
 
@@ -129,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING, stream=sys.stderr,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    from ground_station.cli import no_router_message, say
+    from ground_station.cli import link_failure, say
     from ground_station.node import FleetLink  # the Zenoh side
 
     try:
@@ -149,9 +148,7 @@ def main(argv: list[str] | None = None) -> int:
                 if msg is not None:
                     tail.handle(msg)
             drops = link.drops
-            error = link.error
-            if error is None and not link.is_open and not stop.is_set():  # --duration ran out first
-                error = no_router_message(link) + f" within --duration {args.duration:g} s"
+            error = link_failure(link, stop.is_set(), args.duration)
     except ConfigError as exc:
         return fail(PROG, exc, EXIT_USAGE)
     except BrokenPipeError:  # `tail | head`: quiet exit

@@ -372,7 +372,7 @@ def detection_ap(gt: GroundTruth, pred: Predictions, **kw) -> dict[str, APResult
 
 def detection_recall_by_primary(gt: GroundTruth, pred: Predictions, **kw) -> dict[str, float | None]:
     """Per primary action, the fraction of its people that some detection finds (IoU 0.5, any
-    score, the AP matching rules; None: no such people). An action's AP is bounded by it, so it
+    score, the AP matching rules; not given: no such people). An action's AP is bounded by it, so it
     says whether the detector or the action head loses an action.
 
     One category per action: every box is ground truth, those of other actions ignored (matched

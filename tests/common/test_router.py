@@ -12,8 +12,8 @@ import zenoh
 
 from common import __version__
 from common.errors import ConfigError
-from common.router import RouterProcess, check_endpoint_ports, free_tcp_endpoint, main, zenoh_message
-from common.zenoh_config import client_config
+from common.router import RouterProcess, free_tcp_endpoint, main
+from common.zenoh_config import check_endpoint_ports, client_config, zenoh_message
 
 
 def test_pub_sub_through_router_and_clean_sigterm() -> None:
