@@ -25,9 +25,9 @@ import logging
 import math
 import re
 import shlex
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable
 
 import cv2
 import numpy as np
@@ -344,7 +344,7 @@ class DataSet:
         self.manifest = manifest
 
     @classmethod
-    def open(cls, root, split: str = "all", label_set: str = "MultiActionLabels", skip_corrupt: bool = False) -> "DataSet":
+    def open(cls, root, split: str = "all", label_set: str = "MultiActionLabels", skip_corrupt: bool = False) -> DataSet:
         root = Path(root)
         if split not in SPLITS:
             raise DataSetError(f"expected split in {SPLITS}, got {split!r}")

@@ -1,6 +1,6 @@
 """Synthetic aerial scenes: a live, endless, deterministic stream of drone frames with labels.
 
-``SceneStream(seed)`` simulates a rural area seen by a drone camera (10-45 m altitude, 45-90
+``SceneStream(seed)`` simulates a rural area seen by a drone camera (10-60 m altitude, 45-90
 degree pitch, any heading, drift and shake) with people who stand, walk, run, sit and lie and
 carry, push/pull, call, drink, read, shake hands and hug. Everything is projected with
 ``common.geo`` (``world_to_pixel``), so the camera pose stored with a frame and the pixels agree
@@ -10,9 +10,16 @@ Determinism: the camera path ``camera_pose(t)`` is a pure function of (seed, t).
 simulated in fixed steps of ``SIM_DT_S`` from their own seeded generator, so their state at t
 depends only on the seed and t; per-frame image noise is seeded from (seed, t in ms).
 
+Ground: procedural (fields, tracks, crops, gravel) or, with ``ground_photo``, a real aerial photo
+of terrain without people: a random square of it, turned and flipped at random, mirrored 2 x 2 into
+a seamless periodic texture at a random 4-10 cm per photo pixel (the stated range of the project's
+background photos). People, their shadows and the static objects are drawn onto it as onto the
+procedural ground, and the labels and camera poses stay exact.
+
 Simplifications (documented, not hidden): flat ground; the terrain texture and static objects
-repeat with a period of ``PERIOD_M`` metres; people do not collide with each other or objects;
-the occlusion flag counts tree/bush canopies only.
+repeat (``PERIOD_M`` metres for the procedural texture and the objects, twice the photo square for
+a photo); people do not collide with each other or objects; the occlusion flag counts tree/bush
+canopies only.
 """
 
 from __future__ import annotations
@@ -27,18 +34,20 @@ import numpy as np
 from common.geo import CameraPose, camera_axes, ground_to_pixel, pixel_to_ground, world_to_pixel
 from drone_agent.data.okutama import PersonLabel, make_label
 
-GENERATOR_VERSION = "1.0"
+GENERATOR_VERSION = "1.1"
 SIM_DT_S = 0.05
 TEX_PX = 1024
 TEX_RES_M = 0.1  # metres per texture pixel at mip level 0
 PERIOD_M = TEX_PX * TEX_RES_M  # the terrain and its objects repeat every 102.4 m
+PHOTO_TEX_PX = 2048  # a ground photo becomes a mirrored periodic texture of this many pixels
+PHOTO_RES_RANGE_M = (0.04, 0.10)  # ground metres per pixel of a background photo, drawn per stream
 DETAIL_PX = 512
 DETAIL_RES_M = 0.025  # fine detail texture for low flights (12.8 m period)
 HAZE_BAND_PX = 16
 WARP_BAND_PX = 68  # rows per warp call at most (keeps each band inside the tiled texture)
 DETAIL_LEVELS = 3  # detail mip levels drawn; its contrast fades to none at this level
 MIP_LEVELS = 5
-ALT_RANGE_M = (10.0, 45.0)
+ALT_RANGE_M = (10.0, 60.0)
 PITCH_RANGE_DEG = (45.0, 90.0)
 HFOV_RANGE_DEG = (60.0, 85.0)
 MAX_PEOPLE = 12
@@ -176,7 +185,7 @@ def _sample_look(rng: np.random.Generator) -> _Look:
     return _Look(
         sun_az_rad=_u(rng, 0, 2 * math.pi),
         shadow_len_per_m=1.0 / math.tan(el),
-        shadow_strength=_u(rng, 0.15, 0.3) if overcast else _u(rng, 0.4, 0.65),
+        shadow_strength=_u(rng, 0.15, 0.3) if overcast else _u(rng, 0.45, 0.75),
         gain=_u(rng, 0.75, 1.15),
         haze_bgr=tuple(float(v) for v in haze),
         haze_per_m=_u(rng, 0.001, 0.008),
@@ -223,10 +232,35 @@ class _Objects:
 LUMPS = 6
 
 
-class _Terrain:
-    """Procedural periodic ground texture (with mip levels), a fine detail texture, static objects."""
+def _photo_texture(rng: np.random.Generator, photo: np.ndarray) -> tuple[np.ndarray, float]:
+    """(periodic texture, metres per texture pixel) from a ground photo: a random square of it,
+    turned by a multiple of 90 degrees and maybe flipped, mirrored 2 x 2 so its edges meet seamlessly."""
+    h, w = photo.shape[:2]
+    s = min(h, w)
+    y0, x0 = int(rng.integers(0, h - s + 1)), int(rng.integers(0, w - s + 1))
+    square = np.rot90(photo[y0:y0 + s, x0:x0 + s], int(rng.integers(4)))
+    if rng.uniform() < 0.5:
+        square = square[:, ::-1]
+    half = PHOTO_TEX_PX // 2
+    res_m = _u(rng, *PHOTO_RES_RANGE_M) * s / half
+    square = cv2.resize(np.ascontiguousarray(square), (half, half), interpolation=cv2.INTER_AREA)
+    top = np.hstack([square, square[:, ::-1]])
+    return np.ascontiguousarray(np.vstack([top, top[::-1]])), res_m
 
-    def __init__(self, rng: np.random.Generator):
+
+class _Terrain:
+    """Periodic ground texture (procedural or from a photo, with mip levels), a fine detail texture, static objects."""
+
+    def __init__(self, rng: np.random.Generator, photo: np.ndarray | None = None):
+        if photo is not None:
+            tex, self.res_m = _photo_texture(rng, photo)
+            self.mips = _mips(tex)
+            cv2.setRNGSeed(int(rng.integers(1 << 30)))
+            self.detail_mips = _detail_mips(rng)
+            self.kind = np.zeros((TEX_PX, TEX_PX), np.uint8)  # unknown ground: objects may stand anywhere
+            self.objects = self._place_objects(rng, self.kind, sparse=True)
+            return
+        self.res_m = TEX_RES_M
         n = TEX_PX
         m = n // 2  # the colour layout is composed at half resolution, the grain at full
         base = cv2.resize(_fbm(rng, m // 4, (2, 4, 8, 16)), (m, m), interpolation=cv2.INTER_LINEAR)
@@ -272,19 +306,14 @@ class _Terrain:
         lum = 1 + 0.07 * grain + np.where(kind == 2, 0.1, 0.03).astype(np.float32) * fine
         full = cv2.resize(img, (n, n), interpolation=cv2.INTER_LINEAR) * lum[..., None]
         self.mips = _mips(np.clip(full, 0, 255).astype(np.uint8))
-        # fine detail (grass blades, grit) for low flights: grey, 128 = neutral
-        detail = _fbm(rng, DETAIL_PX, (64, 128, 256), gain=0.9)
-        dn = np.empty((DETAIL_PX, DETAIL_PX), np.float32)
-        cv2.randn(dn, 0.0, 1.0)
-        self.detail_mips = _mips(np.clip(128 * (1 + 0.15 * detail + 0.1 * dn), 0, 255).astype(np.uint8))
-        for lv, (m_, _) in enumerate(self.detail_mips):  # contrast fades out with the level: no seam where it stops
-            faded = (128 + (m_.astype(np.float32) - 128) * max(0.0, 1 - lv / DETAIL_LEVELS)).astype(np.uint8)
-            self.detail_mips[lv] = (faded, np.tile(faded, (3, 3)))
+        self.detail_mips = _detail_mips(rng)
         self.kind = kind
         self.objects = self._place_objects(rng, kind)
 
     @staticmethod
-    def _place_objects(rng: np.random.Generator, kind: np.ndarray) -> _Objects:
+    def _place_objects(rng: np.random.Generator, kind: np.ndarray, sparse: bool = False) -> _Objects:
+        """Trees, bushes, blobs and cars of one period. ``sparse``: a photo ground has its own trees and
+        vehicles, so fewer are added (and cars may stand anywhere, as the ground kind is unknown)."""
         def spots(count: int, allowed: tuple[int, ...]) -> np.ndarray:
             pts = rng.uniform(0, PERIOD_M, (count * 3, 2))
             px = (pts / TEX_RES_M).astype(int) % TEX_PX
@@ -292,14 +321,14 @@ class _Terrain:
             return pts[ok][:count]
 
         trees = []  # in clusters (woods, hedges); bushes scattered
-        for _ in range(int(rng.integers(0, 6))):
+        for _ in range(int(rng.integers(0, 2 if sparse else 6))):
             c = rng.uniform(0, PERIOD_M, 2)
             spread = _u(rng, 3, 10)
             for _ in range(int(rng.integers(2, 14))):
                 p = (c + rng.normal(0, spread, 2)) % PERIOD_M
                 r = _u(rng, 1.5, 4.0)
                 trees.append([p[0], p[1], r, _u(rng, 3.0, 8.0) + r * 0.5, _u(rng, 0.12, 0.3), 0])
-        for p in spots(int(rng.integers(0, 40)), (0, 1, 2)):
+        for p in spots(int(rng.integers(0, 10 if sparse else 40)), (0, 1, 2)):
             r = _u(rng, 0.4, 1.3)
             trees.append([p[0], p[1], r, r * _u(rng, 0.5, 0.9), 0.0, 1])
         trees_a = np.array(trees, np.float64).reshape(-1, 6)
@@ -330,13 +359,26 @@ class _Terrain:
 
         cars, car_bgr = [], []
         palette = [(200, 200, 205), (30, 30, 34), (150, 30, 30), (40, 60, 120), (120, 122, 125), (220, 220, 215)]
-        for p in spots(int(rng.integers(0, 5)), (1, 2, 3)):
+        for p in spots(int(rng.integers(0, 5)), (0,) if sparse else (1, 2, 3)):
             cars.append([p[0], p[1], _u(rng, 0, 2 * math.pi), _u(rng, 3.8, 5.0), _u(rng, 1.6, 1.9), _u(rng, 1.4, 1.8)])
             car_bgr.append(_bgr(palette[int(rng.integers(len(palette)))]) * _u(rng, 0.8, 1.05))
         return _Objects(
             trees_a, tree_bgr, lumps, blobs_a, np.array(blob_bgr, np.float32).reshape(-1, 3), blob_shape,
             np.array(cars, np.float64).reshape(-1, 6), np.array(car_bgr, np.float32).reshape(-1, 3),
         )
+
+
+def _detail_mips(rng: np.random.Generator) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Fine detail (grass blades, grit) for low flights: grey, 128 = neutral, its contrast fading out
+    with the mip level (no seam where it stops)."""
+    detail = _fbm(rng, DETAIL_PX, (64, 128, 256), gain=0.9)
+    dn = np.empty((DETAIL_PX, DETAIL_PX), np.float32)
+    cv2.randn(dn, 0.0, 1.0)  # OpenCV's generator: the caller seeds it
+    levels = _mips(np.clip(128 * (1 + 0.15 * detail + 0.1 * dn), 0, 255).astype(np.uint8))
+    for lv, (m_, _) in enumerate(levels):
+        faded = (128 + (m_.astype(np.float32) - 128) * max(0.0, 1 - lv / DETAIL_LEVELS)).astype(np.uint8)
+        levels[lv] = (faded, np.tile(faded, (3, 3)))
+    return levels
 
 
 def _mips(tex: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -542,8 +584,10 @@ class SceneStream:
         *,
         jpeg_roundtrip: bool = True,
         visible_contrast: float | None = None,
+        ground_photo: np.ndarray | None = None,
     ):
-        """``visible_contrast``: also measure each person's visible extent (``SynthFrame.visible``): the box
+        """``ground_photo``: a BGR aerial photo of terrain without people to use as the ground (None:
+        procedural ground). ``visible_contrast``: also measure each person's visible extent (``SynthFrame.visible``): the box
         of its pixels that differ from what lay beneath by more than this (0-255, largest channel
         difference, before haze, grading and noise) and that nothing drawn later covers. Off by default
         (it costs time); the labels are unchanged either way."""
@@ -556,7 +600,7 @@ class SceneStream:
         cam_ss, look_ss, terrain_ss, people_ss = np.random.SeedSequence([self.seed, 0x5EED]).spawn(4)
         self._path = _sample_camera_path(np.random.default_rng(cam_ss))
         self.look = _sample_look(np.random.default_rng(look_ss))
-        self._terrain = _Terrain(np.random.default_rng(terrain_ss))
+        self._terrain = _Terrain(np.random.default_rng(terrain_ss), ground_photo)
         self._rng = np.random.default_rng(people_ss)
         self._people: list[_Person] = []
         self._next_track = 0
@@ -696,7 +740,8 @@ class SceneStream:
             return np.zeros(0, bool)
         uv, depth = world_to_pixel(pose, np.concatenate([en, np.full((len(en), 1), 0.9)], axis=1))
         w, h = self.size
-        return (depth > 0) & (uv[:, 0] > -margin * w) & (uv[:, 0] < (1 + margin) * w) & (uv[:, 1] > -margin * h) & (uv[:, 1] < (1 + margin) * h)
+        inside_u = (uv[:, 0] > -margin * w) & (uv[:, 0] < (1 + margin) * w)
+        return (depth > 0) & inside_u & (uv[:, 1] > -margin * h) & (uv[:, 1] < (1 + margin) * h)
 
     def _sim_step(self, t_s: float) -> None:
         pose = self.camera_pose(t_s)
@@ -835,7 +880,7 @@ def _render_ground(terrain: _Terrain, pose: CameraPose) -> tuple[np.ndarray, np.
     """The ground image and, for low views, the detail factor (128 = 1) or None."""
     w, h = pose.width, pose.height
     out = np.empty((h, w, 3), np.uint8)
-    _warp_mips(terrain.mips, _tex_from_image(pose, TEX_RES_M, TEX_PX), w, h, out, MIP_LEVELS)
+    _warp_mips(terrain.mips, _tex_from_image(pose, terrain.res_m, terrain.mips[0][0].shape[0]), w, h, out, MIP_LEVELS)
     Md = _tex_from_image(pose, DETAIL_RES_M, DETAIL_PX)
     if _row_scale(Md, w, h).min() > 2.5:  # detail finer than the pixels everywhere
         return out, None
@@ -1274,7 +1319,9 @@ class _VisibleExtent:
             h, w = changed.shape
             mine = changed & np.all(self.img[y0:y0 + h, x0:x0 + w] == after, axis=2)
             ys, xs = np.nonzero(mine)
-            out[track] = (float(x0 + xs.min()), float(y0 + ys.min()), float(x0 + xs.max() + 1), float(y0 + ys.max() + 1)) if len(xs) else None
+            out[track] = None
+            if len(xs):
+                out[track] = (float(x0 + xs.min()), float(y0 + ys.min()), float(x0 + xs.max() + 1), float(y0 + ys.max() + 1))
         return out
 
 
@@ -1334,7 +1381,8 @@ def _post(stream: SceneStream, img: np.ndarray, pose: CameraPose, t_s: float, rn
             k = int(min(max(3, math.ceil(length) | 1), 9))
             ker = np.zeros((k, k), np.float32)
             d = mv / length * (k - 1) / 2
-            cv2.line(ker, (int(round(k // 2 - d[0])), int(round(k // 2 - d[1]))), (int(round(k // 2 + d[0])), int(round(k // 2 + d[1]))), 1.0, 1)
+            a, b = (int(round(k // 2 - d[0])), int(round(k // 2 - d[1]))), (int(round(k // 2 + d[0])), int(round(k // 2 + d[1])))
+            cv2.line(ker, a, b, 1.0, 1)
             img = cv2.filter2D(img, -1, ker / ker.sum())
     if look.softness_px > 0.4:
         img = cv2.GaussianBlur(img, (0, 0), look.softness_px)

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import json
-import math
 
+import cv2
 import numpy as np
 import pytest
 from pycocotools.coco import COCO
@@ -237,3 +237,56 @@ def test_visible_extent_lies_in_the_label_and_leaves_the_frame_unchanged():
 def test_nothing_is_seen_above_the_largest_contrast():
     frame = SceneStream(6, (480, 272), jpeg_roundtrip=False, visible_contrast=255).advance_to(0.0)
     assert any(not lb.lost for lb in frame.labels) and all(v is None for v in frame.visible.values())
+
+
+def _photo_folder(root, places=("field", "park"), per_place=2):
+    """Background photos made here: textured noise, one colour per place."""
+    rng = np.random.default_rng(5)
+    for k, place in enumerate(places):
+        (root / place).mkdir(parents=True)
+        for i in range(per_place):
+            img = np.clip(rng.normal(90 + 40 * k, 25, (120, 160, 3)), 0, 255).astype(np.uint8)
+            cv2.imwrite(str(root / place / f"{i}.jpg"), img)
+    return root
+
+
+def test_a_ground_photo_becomes_the_ground_and_keeps_labels_exact():
+    photo = np.zeros((300, 400, 3), np.uint8)
+    photo[:] = (40, 200, 40)  # a green field no procedural ground has
+    a = SceneStream(4, (320, 192), ground_photo=photo).advance_to(1.0)
+    b = SceneStream(4, (320, 192), ground_photo=photo).advance_to(1.0)
+    plain = SceneStream(4, (320, 192)).advance_to(1.0)
+    assert np.array_equal(a.image, b.image) and a.labels == b.labels  # deterministic
+    assert a.pose == plain.pose and [lb.track_id for lb in a.labels] == [lb.track_id for lb in plain.labels]
+    green = cv2.cvtColor(a.image, cv2.COLOR_BGR2HSV)[..., 0]
+    assert np.median(green) > 45 and np.median(cv2.cvtColor(plain.image, cv2.COLOR_BGR2HSV)[..., 0]) != np.median(green)
+
+
+def test_held_out_places_carry_only_the_test_videos(tmp_path):
+    photos = _photo_folder(tmp_path / "bg")
+    manifest = generate(tmp_path / "s", videos=10, frames=1, seed=2, size=(96, 64), show_progress=False,
+                        backgrounds=photos, hold_out=("park",))
+    for entry in manifest["videos"]:
+        place = entry["background"].split("/")[-2]
+        assert place == ("park" if manifest["split"][entry["name"]] == "test" else "field")
+    assert manifest["parameters"]["hold_out"] == ["park"]
+    mixed = generate(tmp_path / "m", videos=20, frames=1, seed=2, size=(96, 64), show_progress=False,
+                     backgrounds=photos, procedural=0.5)
+    kinds = [entry["background"] is None for entry in mixed["videos"]]
+    assert 0 < sum(kinds) < 20  # some videos on procedural ground, some on photos
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--hold-out", "nowhere"], "expected --hold-out places among ['field', 'park'], got nowhere"),
+    (["--hold-out", "field,park", "--split", "train"], "expected photos for the train videos, got none"),
+    (["--procedural", "1.5"], "argument --procedural: expected"),
+])
+def test_synth_backgrounds_refuse_nonsense_in_one_line(tmp_path, capsys, extra, message):
+    from drone_agent.cli import main as cli_main
+
+    photos = _photo_folder(tmp_path / "bg")
+    argv = ["synth", "--out", str(tmp_path / "s"), "--videos", "2", "--frames", "1", "--seed", "0", "--size", "64x64",
+            "--backgrounds", str(photos)] + extra
+    assert cli_main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err
