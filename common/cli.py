@@ -130,6 +130,24 @@ def finite_float(text: str) -> float:
     return _number(float, text, math.isfinite, "a finite number")
 
 
+def pair_of_ints(form: str, lo: int, hi: int, multiple: int = 1) -> Callable[[str], tuple[int, int]]:
+    """An argparse type: two integers written ``AxB`` (``form`` names them, e.g. "WxH"), each in
+    [lo, hi] and a multiple of ``multiple``; returns (a, b)."""
+    rule = f"integers in [{lo}, {hi}]" + (f" that are multiples of {multiple}" if multiple > 1 else "")
+    expected = f"{form} with {rule}"
+
+    def parse(text: str) -> tuple[int, int]:
+        parts = text.lower().split("x")
+        if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+        a, b = (int(p) for p in parts)
+        if not all(lo <= v <= hi and v % multiple == 0 for v in (a, b)):
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text}")
+        return a, b
+
+    return parse
+
+
 # --------------------------------------------------------------------------- paths, checked before work
 
 

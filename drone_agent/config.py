@@ -10,6 +10,7 @@ from common.errors import ConfigError, KeyExprError
 from common.geo import CameraMount, CameraPose
 from common.keys import validate_uav_id
 from common.zenoh_config import ZenohSettings, settings_json5
+from drone_agent.perception.tiling import Tiling, check_input_wh
 
 _FACTORY_RE = re.compile(r"[A-Za-z_][\w.]*:[A-Za-z_]\w*")
 
@@ -24,6 +25,9 @@ class AgentConfig:
     float_network: bool = False  # run the float network of weights that also hold an int8 one
     max_rate_hz: float = 10.0  # reports per second at most (the bandwidth budget)
     min_conf: float = 0.3  # people below this confidence stay off the report (same default as detect)
+    input_wh: tuple[int, int] | None = None  # network input size in place of the weights' own (multiples of 32)
+    tiles: tuple[int, int] | None = None  # (cols, rows): frames cut into overlapping tiles (perception/tiling.py)
+    tile_overlap: float = 0.2  # with tiles: fraction of a tile shared with its neighbour, at least
     # Fallback pose (and camera mount): used when no MAVLink pose with a GPS fix exists and the
     # source carries no pose of its own. Position all-or-none.
     lat_deg: float | None = None
@@ -57,6 +61,12 @@ class AgentConfig:
         _positive("status_period_s", self.status_period_s)
         if not 0.0 <= self.min_conf <= 1.0:
             raise ConfigError(f"expected min_conf in [0, 1], got {self.min_conf!r}")
+        if self.input_wh is not None:
+            check_input_wh(self.input_wh)
+        if self.tiles is not None:
+            if not isinstance(self.tiles, tuple) or len(self.tiles) != 2:
+                raise ConfigError(f"expected tiles as (cols, rows), got {self.tiles!r}")
+            Tiling(*self.tiles, overlap=self.tile_overlap)
         _positive("baud", self.baud, integer=True)
         for name in ("duration_s", "source_fps"):
             if getattr(self, name) is not None:

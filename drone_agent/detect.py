@@ -5,7 +5,9 @@ Annotated output keeps the source's names: an image or image folder gives annota
 the same file names (the same extension, JPEG where OpenCV cannot write it); a video gives one
 annotated video ``DIR/<video stem>.mp4`` at the source's frame rate; a camera, a stream or
 ``synthetic:SEED`` gives one video too (``camera0.mp4``, ``stream.mp4``, ``synthetic_7.mp4``).
-Boxes and labels are drawn by drone_agent/annotate.py.
+Boxes and labels are drawn by drone_agent/annotate.py. ``--input-size`` and ``--tiles`` set the
+network input size and tiled inference (drone_agent/inference.py) for frames much larger than the
+network input.
 
 One JSON line per frame::
 
@@ -42,6 +44,7 @@ from common.actions import PRIMARY, SECONDARY_WITH_NONE
 from common.cli import EXIT_WEIGHTS, fail, positive_int, set_examples, unit_interval
 from common.errors import ConfigError, SourceError, WeightsError
 from common.naming import natural_key
+from drone_agent import inference
 from drone_agent.annotate import draw_people
 from drone_agent.perception.types import Detections
 from drone_agent.run import load_perception_factory
@@ -60,6 +63,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     set_examples(p, [
         "drone-agent detect --source clip.mp4 --out runs/clip          # runs/clip/clip.mp4 + detections.jsonl",
         "drone-agent detect --source frames/ --out runs/frames --min-conf 0.5 --max-frames 100",
+        "drone-agent detect --source 4k_clip.mp4 --out runs/4k --tiles 2x2 --tile-overlap 0.2",
     ])
     p.add_argument("--source", required=True, default=argparse.SUPPRESS, metavar="SRC",
                    help="image file, image folder, video file, camera index (0), stream URL or synthetic:SEED")
@@ -75,6 +79,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar (there is none when stderr is not a terminal)")
     p.add_argument("--threads", type=positive_int, default=2, metavar="N", help="CPU threads of the model")
     p.add_argument("--float", action="store_true", help="run the float network of weights that also hold an int8 one")
+    inference.add_arguments(p)
     # a test hook (call MODULE:NAME like Perception.load instead of the real model), not for users
     p.add_argument("--perception-factory", default=argparse.SUPPRESS, metavar="MODULE:NAME", help=argparse.SUPPRESS)
 
@@ -330,18 +335,19 @@ def main(args) -> int:
             setattr(args, name, None)
     out = Path(args.out)
     try:
+        options = inference.load_options(args.input_wh, args.tiles, args.tile_overlap)
         factory = load_perception_factory(args.perception_factory)
         check_out_dir(out)
         source = open_source(args.source)
     except (SourceError, ConfigError) as exc:
         return fail(PROG, exc)
     try:
-        return _run(args, out, source, factory)
+        return _run(args, out, source, factory, options)
     finally:
         source.close()
 
 
-def _run(args, out: Path, source: Source, factory: Callable) -> int:
+def _run(args, out: Path, source: Source, factory: Callable, options: dict) -> int:
     try:
         if not args.no_images:
             check_no_overwrite(source, out)
@@ -352,7 +358,7 @@ def _run(args, out: Path, source: Source, factory: Callable) -> int:
     except (SourceError, ConfigError) as exc:
         return fail(PROG, exc)
     try:
-        perception = factory(args.weights, threads=args.threads, **({"int8": False} if args.float else {}))
+        perception = factory(args.weights, threads=args.threads, **({"int8": False} if args.float else {}), **options)
     except WeightsError as exc:
         return fail(PROG, exc, EXIT_WEIGHTS)
     try:

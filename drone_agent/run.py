@@ -1,6 +1,7 @@
 """`drone-agent run`: the on-board agent.
 
     drone-agent run --uav-id ID --source SRC --connect ENDPOINT [--weights W] [--max-rate HZ]
+                    [--input-size WxH] [--tiles COLSxROWS [--tile-overlap F]]
                     [--lat DEG --lon DEG --alt-agl M] [--heading DEG --pitch DEG --hfov DEG]
                     [--mavlink CONN --baud B] [--duration S]
 
@@ -50,6 +51,7 @@ from common.errors import ConfigError, FleetError, GeoError, SourceError, Teleme
 from common.geo import CameraMount, CameraPose, camera_pose_from_vehicle, en_to_latlon, feet_pixels, geolocate_pixels
 from common.report import MAX_TRACK, PersonReport, Report, Status, clip_xyxy, encode_report, encode_status
 from common.zenoh_config import add_zenoh_arguments, settings_from_args
+from drone_agent import inference
 from drone_agent.config import AgentConfig, field_defaults
 from drone_agent.perception.types import Detections
 from drone_agent.sources import CaptureReader, Frame, FrameSource, make_reader
@@ -252,7 +254,8 @@ def run_agent(config: AgentConfig, stop: threading.Event, *, node=None, clock: C
 
         telemetry = Telemetry(config.mavlink, baud=config.baud, clock=clock)
     factory = load_perception_factory(config.perception_factory)
-    perception = factory(config.weights, threads=config.threads, **({"int8": False} if config.float_network else {}))
+    perception = factory(config.weights, threads=config.threads, **({"int8": False} if config.float_network else {}),
+                         **inference.load_options(config.input_wh, config.tiles, config.tile_overlap))
     model_id = str(getattr(perception, "model_id", "unknown"))[:64]
     mount = config.camera_mount()
     if node is None:
@@ -365,6 +368,7 @@ def add_arguments(parser) -> None:
                         help="reports per second at most")
     parser.add_argument("--min-conf", dest="min_conf", type=unit_interval, default=d["min_conf"], metavar="P",
                         help="people below this confidence are left out")
+    inference.add_arguments(parser, overlap=d["tile_overlap"])
     pose = parser.add_argument_group("fallback pose and camera mount",
                                      "used when neither MAVLink nor the source give a pose")
     pose.add_argument("--lat", dest="lat_deg", type=number_in(-90, 90), default=d["lat_deg"], metavar="DEG",

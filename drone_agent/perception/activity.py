@@ -199,10 +199,15 @@ class ActivityRuntime:
         self.states.clear()
         self.last_xyxy.clear()
 
-    def __call__(self, features: Tensor, xyxy: np.ndarray, det_scores: np.ndarray, shift_xy: np.ndarray | None = None) -> FrameActions:
+    def __call__(self, features: Tensor, xyxy: np.ndarray, det_scores: np.ndarray, shift_xy: np.ndarray | None = None,
+                 tile: np.ndarray | None = None, tile_origin: np.ndarray | None = None) -> FrameActions:
         """features (1, C, h, w) of this frame; candidate boxes (N, 4) in input pixels with scores (N,);
         shift_xy: the global image shift since the previous frame (input pixels), taken out of the
         box motion when the model was trained with ``ego_motion``.
+
+        A tiled frame (perception/tiling.py) has one feature map per tile, features (T, C, h, w):
+        ``tile`` (N,) says which one each box is cropped from and ``tile_origin`` (T, 2) where that
+        tile starts in the pixels of the boxes (which are the whole frame's, for the tracker).
 
         Runs on one torch thread: its ops are tiny, and splitting them over a thread pool made
         them 20-40x slower on a busy 2-core CPU (measured: 64 boxes 272 ms on 2 threads, 7.6 ms on 1).
@@ -211,25 +216,32 @@ class ActivityRuntime:
         torch.set_num_threads(1)
         try:
             with torch.inference_mode():
-                return self._step(features, xyxy, det_scores, shift_xy)
+                return self._step(features, xyxy, det_scores, shift_xy, tile, tile_origin)
         finally:
             torch.set_num_threads(threads)
 
-    def _step(self, features: Tensor, xyxy: np.ndarray, det_scores: np.ndarray, shift_xy: np.ndarray | None) -> FrameActions:
+    def _step(self, features: Tensor, xyxy: np.ndarray, det_scores: np.ndarray, shift_xy: np.ndarray | None,
+              tile: np.ndarray | None, tile_origin: np.ndarray | None) -> FrameActions:
         boxes = np.asarray(xyxy, dtype=np.float32).reshape(-1, 4)
         scores = np.asarray(det_scores, dtype=np.float32).reshape(-1)
         if len(boxes) != len(scores):
             raise ConfigError(f"expected one score per box, got {len(scores)} for {len(boxes)}")
+        tile = np.zeros(len(boxes), np.int64) if tile is None else np.asarray(tile, np.int64).reshape(-1)
+        origin = np.zeros((len(features), 2), np.float32) if tile_origin is None else \
+            np.asarray(tile_origin, np.float32).reshape(-1, 2)
+        if len(tile) != len(boxes) or len(origin) != len(features) or (len(tile) and not 0 <= tile.min() <= tile.max() < len(features)):
+            raise ConfigError(f"expected a tile in [0, {len(features)}) per box and an origin per tile, "
+                              f"got {len(tile)} tiles for {len(boxes)} boxes and {len(origin)} origins")
         if len(boxes) > self.config.max_boxes:
             top = np.argsort(-scores, kind="stable")[: self.config.max_boxes]
-            boxes, scores = boxes[top], scores[top]
+            boxes, scores, tile = boxes[top], scores[top], tile[top]
         upd = self.tracker.update(boxes, shift_xy)
         self.states.drop(upd.died)
         for k in upd.died:
             self.last_xyxy.pop(k, None)
         if upd.dropped.any():  # second boxes on tracked people: not reported
             own = ~upd.dropped
-            boxes, scores = boxes[own], scores[own]
+            boxes, scores, tile = boxes[own], scores[own], tile[own]
             upd = TrackUpdate(upd.track[own], upd.key[own], upd.died, upd.dropped[own])
         if self.net.config.ego_motion and shift_xy is not None:
             move = np.tile(np.asarray(shift_xy, np.float64).reshape(2), 2)
@@ -241,8 +253,11 @@ class ActivityRuntime:
         keys = upd.key.tolist()
         prev = np.stack([self.last_xyxy.get(k, b) for k, b in zip(keys, boxes.astype(np.float64))])
         self.last_xyxy.update(zip(keys, boxes.astype(np.float64)))
-        box_t = torch.from_numpy(boxes)
-        zin = self.net.encode(features, box_t, torch.zeros(len(boxes), dtype=torch.long), torch.from_numpy(prev.astype(np.float32)))
+        # each box is cropped from its tile's features, in that tile's pixels (the motion, from the
+        # box and the previous one in the same pixels, does not depend on where they start)
+        shift = np.tile(origin[tile], 2)
+        box_t = torch.from_numpy(boxes - shift)
+        zin = self.net.encode(features, box_t, torch.from_numpy(tile), torch.from_numpy((prev - shift).astype(np.float32)))
         h, c, step = self.states.gather(keys, zin)
         h, c, out = self.net.step(zin, h, c, step)
         self.states.scatter(keys, h, c, step)

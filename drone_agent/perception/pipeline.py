@@ -21,6 +21,13 @@ For inference the network's conv + BN pairs are fused and it runs channels-last 
 ReLU6 (about a tenth less time for the network at 2 threads on this project's CPU, a sixth at 1). Where tracing fails the
 eager network runs, with a logged warning. A checkpoint written by ``drone-agent quantize`` carries an
 int8 network (quantize.py), which then runs in place of the float one, traced and frozen the same way.
+
+``Perception.load`` takes two inference settings: ``input_wh``, the network input size in place of
+the checkpoint's (multiples of 32; a frame is resized to fit it, keeping its aspect), and
+``tiling`` (tiling.py): the frame cut into overlapping tiles of one size, each one through
+the detector, their boxes merged into the whole frame's. A joint model's tracker and ActivityNet
+then see the merged boxes of the whole frame; each box's ActivityNet crop comes from the feature
+map of the tile that found it.
 """
 
 from __future__ import annotations
@@ -46,6 +53,7 @@ from drone_agent.perception.poinet import POINet, POINetConfig
 from drone_agent.perception.postprocess import PostConfig
 from drone_agent.perception.quantize import TupleOutputs, load_int8
 from drone_agent.perception.refine import second_look
+from drone_agent.perception.tiling import EDGE_CELLS, Tiling, check_input_wh, merge_tiles, tile_windows
 from drone_agent.perception.types import Detections
 
 log = logging.getLogger(__name__)
@@ -153,14 +161,21 @@ def _pad_to(n: int) -> int:
 
 @dataclass(frozen=True)
 class RawDetections:
-    """Output of the detector stage, before mapping to frame pixels."""
+    """Output of the detector stage, before mapping to frame pixels.
+
+    Tiled (``Tiling``): boxes are the merged ones of the whole frame, in map cells of the "canvas"
+    (the frame at the tiles' scale), ``features`` holds one F_t per tile, ``tile`` says which tile
+    found each box and ``tile_origin`` where each tile's input starts on the canvas (input pixels).
+    """
 
     boxes_map: np.ndarray  # (N, 4) in map cells
     scores: np.ndarray  # (N,)
-    features: Tensor  # F_t (1, C, h, w) (the dense baseline has one too: same backbone and neck)
+    features: Tensor  # F_t (T, C, h, w), T tiles (1 untiled; the dense baseline has one too: same backbone and neck)
     stride: int
     scale_xy: tuple[float, float]  # network pixels per frame pixel
     frame_wh: tuple[int, int]
+    tile: np.ndarray | None = None  # (N,) int64 index into features; None: all 0
+    tile_origin: np.ndarray | None = None  # (T, 2) canvas input pixels of each tile's (0, 0); None: (0, 0)
 
     def to_frame(self) -> np.ndarray:
         return map_boxes_to_frame(self.boxes_map, self.stride, self.scale_xy, self.frame_wh)
@@ -185,14 +200,30 @@ def detector_part(ckpt: dict, where: str) -> tuple[str, dict]:
     return kind, split_state_dict(ckpt["state_dict"], ("poinet", "activity"), where)["poinet"]
 
 
+def _check_frame(frame_bgr) -> None:
+    if not isinstance(frame_bgr, np.ndarray) or frame_bgr.ndim != 3 or frame_bgr.shape[2] != 3:
+        got = getattr(frame_bgr, "shape", type(frame_bgr).__name__)
+        raise ValueError(f"expected a BGR frame (H, W, 3), got {got}")
+    if frame_bgr.dtype != np.uint8:
+        raise ValueError(f"expected a uint8 BGR frame, got {frame_bgr.dtype}")
+
+
+def _input_size(config: dict, input_wh) -> tuple[int, int]:
+    """The checkpoint's input size, or ``input_wh`` in its place (checked: multiples of 32)."""
+    return tuple(config.get("input_wh", DEFAULT_INPUT_WH)) if input_wh is None else check_input_wh(input_wh)
+
+
 class Perception:
     def __init__(self, model: nn.Module, kind: str, model_id: str, post: PostConfig = PostConfig(),
                  input_wh: tuple[int, int] = DEFAULT_INPUT_WH, threads: int = 2, optimise: bool = True,
-                 int8: nn.Module | None = None):
+                 int8: nn.Module | None = None, tiling: Tiling | None = None):
+        if tiling is not None and not isinstance(tiling, Tiling):
+            raise TypeError(f"expected a Tiling or None, got {type(tiling).__name__}")
         self.kind = kind
         self.model_id = model_id
         self.post = post
         self.input_wh = tuple(input_wh)
+        self.tiling = tiling  # None or 1 x 1: the whole frame at once
         self.threads = threads
         torch.set_num_threads(threads)
         model.eval()
@@ -209,28 +240,38 @@ class Perception:
         self._traced: dict[tuple[int, ...], torch.jit.ScriptModule | None] = {}
 
     @classmethod
-    def load(cls, weights: str | Path | None = None, threads: int = 2, int8: bool = True) -> Perception:
-        """The pipeline of a checkpoint; ``int8=False`` runs the float network of a quantised one."""
+    def load(cls, weights: str | Path | None = None, threads: int = 2, int8: bool = True,
+             input_wh: tuple[int, int] | None = None, tiling: Tiling | None = None) -> Perception:
+        """The pipeline of a checkpoint; ``int8=False`` runs the float network of a quantised one;
+        ``input_wh`` replaces the checkpoint's input size, ``tiling`` cuts frames into tiles."""
         ckpt, path = read_checkpoint(weights)
         if ckpt["model"] == "joint":
-            return JointPerception.from_checkpoint(ckpt, path, threads, int8)
+            return JointPerception.from_checkpoint(ckpt, path, threads, int8, input_wh, tiling)
         kind, cfg = ckpt["model"], ckpt["config"]
         model = build_detector(kind, cfg)
         load_state(model, ckpt["state_dict"], str(path))
         model_id = f"{kind}-w{cfg.get('width', '?')}-{file_sha256(path)[:8]}"
-        return cls(model, kind, model_id, PostConfig.from_checkpoint_config(cfg),
-                   tuple(cfg.get("input_wh", DEFAULT_INPUT_WH)), threads, int8=int8_network(ckpt, model, path, int8))
+        return cls(model, kind, model_id, PostConfig.from_checkpoint_config(cfg), _input_size(cfg, input_wh), threads,
+                   int8=int8_network(ckpt, model, path, int8), tiling=tiling)
 
     def reset(self) -> None:
         """New video: the detector keeps no state between frames (joint pipelines do)."""
 
+    @property
+    def tiled(self) -> bool:
+        return self.tiling is not None and self.tiling.count > 1
+
+    def network_scale(self, frame_wh: tuple[int, int]) -> float:
+        """Network-input pixels per frame pixel at which a frame of ``frame_wh`` is seen (that of
+        its tiles when tiled): what a person's height in frame pixels is multiplied by."""
+        if self.tiled:
+            x0, y0, x1, y1 = tile_windows(frame_wh, self.tiling)[0]
+            frame_wh = (int(x1 - x0), int(y1 - y0))
+        return network_size(frame_wh, self.input_wh)[1]
+
     def prepare(self, frame_bgr: np.ndarray) -> tuple[Tensor, tuple[float, float]]:
         """Network input (1, 3, H, W) RGB [0, 1], H, W multiples of 32, and scale_xy."""
-        if not isinstance(frame_bgr, np.ndarray) or frame_bgr.ndim != 3 or frame_bgr.shape[2] != 3:
-            got = getattr(frame_bgr, "shape", type(frame_bgr).__name__)
-            raise ValueError(f"expected a BGR frame (H, W, 3), got {got}")
-        if frame_bgr.dtype != np.uint8:
-            raise ValueError(f"expected a uint8 BGR frame, got {frame_bgr.dtype}")
+        _check_frame(frame_bgr)
         h, w = frame_bgr.shape[:2]
         (rw, rh), scale = network_size((w, h), self.input_wh)
         img = frame_bgr if (rw, rh) == (w, h) else cv2.resize(
@@ -279,6 +320,27 @@ class Perception:
             return None
 
     def detect_raw(self, frame_bgr: np.ndarray) -> RawDetections:
+        """The detector stage on the whole frame, or on its tiles with their boxes merged."""
+        return self._detect_tiles(frame_bgr) if self.tiled else self._detect_whole(frame_bgr)
+
+    def _detect_tiles(self, frame_bgr: np.ndarray) -> RawDetections:
+        _check_frame(frame_bgr)
+        h, w = frame_bgr.shape[:2]
+        windows = tile_windows((w, h), self.tiling)
+        parts = [self._detect_whole(frame_bgr[y0:y1, x0:x1]) for x0, y0, x1, y1 in windows]
+        sx, sy = parts[0].scale_xy  # one tile size: one scale
+        boxes = np.concatenate([p.to_frame().astype(np.float64) + np.array([x0, y0, x0, y0], np.float64)
+                                for p, (x0, y0, _, _) in zip(parts, windows)])
+        scores = np.concatenate([np.asarray(p.scores, np.float32).reshape(-1) for p in parts])
+        tile = np.repeat(np.arange(len(parts), dtype=np.int64), [len(p.scores) for p in parts])
+        margin_px = EDGE_CELLS * self.stride / min(sx, sy)
+        keep = merge_tiles(boxes, scores, tile, windows, (w, h), margin_px, self.tiling.nms_iou)
+        boxes_map = (boxes[keep] * np.array([sx, sy, sx, sy]) / self.stride).astype(np.float32)
+        origin = windows[:, :2].astype(np.float64) * np.array([sx, sy])
+        return RawDetections(boxes_map, scores[keep], torch.cat([p.features for p in parts]), self.stride, (sx, sy),
+                             (w, h), tile[keep], origin)
+
+    def _detect_whole(self, frame_bgr: np.ndarray) -> RawDetections:
         x, scale_xy = self.prepare(frame_bgr)
         out = self.network(x)
         boxes_map, scores, seg = decode_detector(self.model, out, self.post.box)
@@ -310,8 +372,8 @@ class JointPerception(Perception):
 
     def __init__(self, model: nn.Module, activity: ActivityNet, model_id: str, post: PostConfig = PostConfig(),
                  input_wh: tuple[int, int] = DEFAULT_INPUT_WH, threads: int = 2, optimise: bool = True,
-                 int8: nn.Module | None = None):
-        super().__init__(model, "joint", model_id, post, input_wh, threads, optimise, int8)
+                 int8: nn.Module | None = None, tiling: Tiling | None = None):
+        super().__init__(model, "joint", model_id, post, input_wh, threads, optimise, int8, tiling)
         activity.eval()
         if optimise:
             fuse_conv_bn(activity)
@@ -320,7 +382,8 @@ class JointPerception(Perception):
         self.shift = GlobalShift()
 
     @classmethod
-    def from_checkpoint(cls, ckpt: dict, path: Path, threads: int = 2, int8: bool = True) -> JointPerception:
+    def from_checkpoint(cls, ckpt: dict, path: Path, threads: int = 2, int8: bool = True,
+                        input_wh: tuple[int, int] | None = None, tiling: Tiling | None = None) -> JointPerception:
         cfg = ckpt["config"]
         if not isinstance(cfg.get("activity"), dict):
             raise WeightsError(f"expected config['activity'] (ActivityConfig) in the joint checkpoint {path}, got none")
@@ -331,8 +394,8 @@ class JointPerception(Perception):
         load_state(activity, split_state_dict(ckpt["state_dict"], ("poinet", "activity"), str(path))["activity"],
                    f"{path} (activity)")
         model_id = f"joint-w{cfg.get('width', '?')}-{file_sha256(path)[:8]}"
-        return cls(detector, activity, model_id, PostConfig.from_checkpoint_config(cfg),
-                   tuple(cfg.get("input_wh", DEFAULT_INPUT_WH)), threads, int8=int8_network(ckpt, detector, path, int8))
+        return cls(detector, activity, model_id, PostConfig.from_checkpoint_config(cfg), _input_size(cfg, input_wh),
+                   threads, int8=int8_network(ckpt, detector, path, int8), tiling=tiling)
 
     def reset(self) -> None:
         """New video: drop the tracks and their recurrent state."""
@@ -345,6 +408,6 @@ class JointPerception(Perception):
         shift_xy = None
         if self.activity.config.ego_motion:  # frame pixels -> network-input pixels
             shift_xy = self.shift(frame_bgr) * np.asarray(raw.scale_xy)
-        act = self.runtime(raw.features, boxes_in, raw.scores, shift_xy)
+        act = self.runtime(raw.features, boxes_in, raw.scores, shift_xy, raw.tile, raw.tile_origin)
         xyxy = map_boxes_to_frame(act.xyxy / raw.stride, raw.stride, raw.scale_xy, raw.frame_wh)
         return Detections(xyxy, act.conf, act.track, act.primary_p, act.secondary_p)

@@ -36,7 +36,7 @@ import copy
 import io
 import math
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -416,18 +416,27 @@ def action_ap(gt: GroundTruth, pred: Predictions, **kw) -> tuple[dict[str, APRes
 
 
 HEADLINE = ("det_ap50", "primary_map", "secondary_map")
+# headline detection figures: key -> IoU threshold (a COCO folder adds det_ap30, see score_detections)
+DETECTION_HEADLINE: dict[str, float] = {"det_ap50": IOU_THRESHOLD}
+ACTION_HEADLINE = ("primary_map", "secondary_map")
 
 
 class _Headline:
-    """The headline figures of one model, evaluated once, for all images or any resample of them."""
+    """The headline figures of one model, evaluated once, for all images or any resample of them:
+    the detection APs of ``detection`` (key -> IoU threshold) and, with ``actions``, the two
+    action mAPs."""
 
-    def __init__(self, gt: GroundTruth, pred: Predictions):
-        self._det = _detection_run(gt, pred, [None])
-        self._actions = _action_run(gt, pred)
+    def __init__(self, gt: GroundTruth, pred: Predictions, detection: Mapping[str, float] = DETECTION_HEADLINE,
+                 actions: bool = True):
+        self._det = {k: _detection_run(gt, pred, [None], iou_threshold=iou) for k, iou in detection.items()}
+        self._with_actions = actions
+        self._actions = _action_run(gt, pred) if actions else None
 
     def values(self, images: np.ndarray | None = None) -> dict[str, float | None]:
         as_float = lambda v: None if np.isnan(v) else float(v)  # noqa: E731
-        out = {"det_ap50": as_float(self._det.aps(images)[0, 0]), "primary_map": None, "secondary_map": None}
+        out: dict[str, float | None] = {k: as_float(run.aps(images)[0, 0]) for k, run in self._det.items()}
+        if self._with_actions:
+            out.update({k: None for k in ACTION_HEADLINE})
         if self._actions is not None:
             aps = self._actions.aps(images)[:, 0]
             for key, part in (("primary_map", aps[:len(PRIMARY)]), ("secondary_map", aps[len(PRIMARY):])):
@@ -441,23 +450,25 @@ def headline(gt: GroundTruth, pred: Predictions) -> dict[str, float | None]:
     return _Headline(gt, pred).values()
 
 
-def _resampled(gt: GroundTruth, preds: Sequence[Predictions], n: int, seed: int) -> dict[str, list[list[float]]]:
+def _resampled(gt: GroundTruth, preds: Sequence[Predictions], n: int, seed: int,
+               detection: Mapping[str, float] = DETECTION_HEADLINE, actions: bool = True) -> dict[str, list[list[float]]]:
     """Per headline key, per resample of the videos with replacement, the value of each of
     ``preds`` on the same resampled videos (resamples where some value is undefined are left out).
     Images of one video are consecutive; a resample is the images of the drawn videos, in draw
-    order."""
+    order. (Images that are each their own "video" are resampled one by one.)"""
     if n < 2:
         raise ConfigError(f"expected at least 2 bootstrap resamples, got {n}")
     rng = np.random.default_rng(seed)
     _, first, count = np.unique(gt.image_video, return_index=True, return_counts=True)
     n_videos = len(first)
-    runs = [_Headline(gt, p) for p in preds]
-    draws: dict[str, list[list[float]]] = {k: [] for k in HEADLINE}
+    runs = [_Headline(gt, p, detection, actions) for p in preds]
+    keys = (*detection, *(ACTION_HEADLINE if actions else ()))
+    draws: dict[str, list[list[float]]] = {k: [] for k in keys}
     for _ in range(n):
         pick = rng.integers(0, n_videos, n_videos)
         images = np.concatenate([np.arange(first[v], first[v] + count[v]) for v in pick])
         values = [r.values(images) for r in runs]
-        for k in HEADLINE:
+        for k in keys:
             if all(v[k] is not None for v in values):
                 draws[k].append([v[k] for v in values])
     return draws
@@ -468,11 +479,14 @@ def _interval(values, level: float) -> list[float] | None:
     return [float(np.percentile(values, tail)), float(np.percentile(values, 100.0 - tail))] if len(values) >= 2 else None
 
 
-def bootstrap_intervals(gt: GroundTruth, pred: Predictions, n: int, seed: int = 0, level: float = 0.95) -> dict:
+def bootstrap_intervals(gt: GroundTruth, pred: Predictions, n: int, seed: int = 0, level: float = 0.95,
+                        detection: Mapping[str, float] = DETECTION_HEADLINE, actions: bool = True) -> dict:
     """Percentile intervals of det_ap50, primary_map and secondary_map over ``n`` resamples of the
     videos with replacement: how much the figures would move on another draw of as many videos
-    like these. {key: [low, high]} (None where undefined), plus "resamples" and "level"."""
-    draws = _resampled(gt, [pred], n, seed)
+    like these. {key: [low, high]} (None where undefined), plus "resamples" and "level".
+    ``detection`` (key -> IoU threshold) names the detection figures; ``actions=False`` leaves
+    the action mAPs out."""
+    draws = _resampled(gt, [pred], n, seed, detection, actions)
     return {**{k: _interval([d[0] for d in v], level) for k, v in draws.items()}, "resamples": n, "level": level}
 
 
@@ -617,8 +631,9 @@ class Collected:
     gt: GroundTruth
     pred: Predictions
     frames: tuple[tuple[int, int], ...]  # per image: (video index in the data set, frame)
-    video_names: tuple[str, ...]
+    video_names: tuple[str, ...]         # a COCO folder: the images' file names
     ms: tuple[float, ...]                # per-frame inference times after the warm-up
+    scale: tuple[float, ...] = ()        # a COCO folder: per image, network-input pixels per frame pixel
 
 
 def _visible_ground_truth(videos, frames_per_video: Sequence[int]) -> tuple[GroundTruth, tuple[tuple[int, int], ...]]:
@@ -724,16 +739,126 @@ def evaluate_model(
     return results_of(collected, str(perception.model_id), dataset.root, split, label_set)
 
 
-def coco_results(collected: Collected, image_ids: Iterable[int]) -> list[dict]:
-    """COCO results (category 1, bbox x, y, w, h, score) of the predictions; ``image_ids`` per image."""
+def coco_results(collected: Collected, image_ids: Iterable[int], category_id: int = 1) -> list[dict]:
+    """COCO results (``category_id``, bbox x, y, w, h, score) of the predictions; ``image_ids`` per image."""
     ids = np.asarray(list(image_ids), dtype=np.int64)
     if len(ids) != len(collected.frames):
         raise ConfigError(f"expected {len(collected.frames)} image ids, got {len(ids)}")
     p = collected.pred
     wh = p.xyxy[:, 2:] - p.xyxy[:, :2]
     return [
-        {"image_id": int(ids[i]), "category_id": 1,
+        {"image_id": int(ids[i]), "category_id": int(category_id),
          "bbox": [round(float(x), 2), round(float(y), 2), round(float(w), 2), round(float(h), 2)],
          "score": round(float(s), 5)}
         for i, (x, y), (w, h), s in zip(p.image, p.xyxy[:, :2], wh, p.conf)
     ]
+
+
+# --------------------------------------------------------------------------- COCO folders
+
+# a COCO folder's detection figures: key -> IoU threshold (IoU 0.3 first: real sets' boxes are loose)
+COCO_DETECTION: dict[str, float] = {"det_ap30": 0.3, "det_ap50": IOU_THRESHOLD}
+
+
+def collect_folder(
+    folder, perception, max_frames: int | None = None, progress: bool = True,
+    clock: Callable[[], float] = time.perf_counter, read: Callable | None = None,
+) -> Collected:
+    """Run perception over every image of a ``data.coco.CocoFolder`` (the first ``max_frames``),
+    each one on its own (``reset`` before it). Every image is timed; one whose size differs from
+    the previous image's is run once untimed first, so that the time leaves out what a new input
+    shape costs once (tracing the network for it). Each image's network scale (its tiles' when
+    tiled) is kept for the height bands."""
+    from tqdm import tqdm
+
+    from drone_agent.data.okutama import read_frame
+
+    read = read_frame if read is None else read
+    images = folder.images if max_frames is None else folder.images[:max_frames]
+    img, xyxy, crowd = [], [], []
+    for i, im in enumerate(images):
+        img += [i] * len(im.xyxy)
+        xyxy.append(im.xyxy)
+        crowd.append(im.crowd)
+    gt = GroundTruth.build(np.arange(len(images)), img, np.concatenate(xyxy) if xyxy else np.zeros((0, 4)),
+                           crowd=np.concatenate(crowd) if crowd else np.zeros(0, bool))
+    dets, ms, scale = [], [], []
+    shape = None
+    with tqdm(total=len(images), desc="evaluate", unit="frame", disable=not progress) as bar:
+        for im in images:
+            frame = read(im.path)
+            if frame.shape != shape:
+                perception.reset()
+                perception(frame)
+                shape = frame.shape
+            perception.reset()
+            t0 = clock()
+            d = perception(frame)
+            t1 = clock()
+            ms.append((t1 - t0) * 1000.0)
+            dets.append(d)
+            scale.append(float(perception.network_scale((frame.shape[1], frame.shape[0]))))
+            bar.update(1)
+    return Collected(gt, Predictions.from_detections(dets), tuple((i, 0) for i in range(len(images))),
+                     tuple(im.file_name for im in images), tuple(ms), tuple(scale))
+
+
+def at_network_scale(collected: Collected) -> tuple[GroundTruth, Predictions]:
+    """Ground truth and predictions with each image's boxes in network-input pixels (frame pixels
+    x the image's scale): the same matches and APs, heights as the network saw them."""
+    if len(collected.scale) != collected.gt.n_images:
+        raise ConfigError(f"expected one scale per image, got {len(collected.scale)} for {collected.gt.n_images} images")
+    s = np.asarray(collected.scale, np.float64)
+    gt, pred = collected.gt, collected.pred
+    return (GroundTruth(gt.image, gt.xyxy * s[gt.image, None], gt.track, gt.primary, gt.secondary, gt.crowd, gt.image_video),
+            Predictions(pred.image, pred.xyxy * s[pred.image, None], pred.conf, pred.track, None, None))
+
+
+def score_detections(gt: GroundTruth, pred: Predictions) -> dict:
+    """Person detection only: per COCO_DETECTION key its AP and AP by height band
+    (``<key>_small`` ...), ``<key>_recall`` (the share of people some detection finds at that IoU,
+    any score), n_gt, n_pred, PR curves (``det``: IoU 0.5, ``det30``: IoU 0.3)."""
+    out: dict = {}
+    curves: dict = {"recall": RECALL_THRESHOLDS.tolist()}
+    det = {}
+    for key, iou in COCO_DETECTION.items():
+        det = detection_ap(gt, pred, iou_threshold=iou)
+        out[key] = det["all"].ap
+        out.update({f"{key}_{band}": det[band].ap for band in HEIGHT_BANDS_PX})
+        out[f"{key}_recall"] = det["all"].tp / det["all"].n_gt if det["all"].n_gt else None
+        curves["det" if iou == IOU_THRESHOLD else f"det{round(100 * iou)}"] = {k: r.precision_101.tolist() for k, r in det.items()}
+    out["n_gt"] = {"all": det["all"].n_gt, **{band: det[band].n_gt for band in HEIGHT_BANDS_PX}}
+    out["n_pred"] = int(len(pred.conf))
+    out["pr_curves"] = curves
+    return out
+
+
+def folder_results_of(collected: Collected, model_id: str, data_path, people: int) -> dict:
+    """The results dict of a COCO folder's run: detection figures with heights in network-input
+    pixels, timing over every image (see collect_folder). No action or tracking figures: a COCO
+    folder has no action labels and no videos."""
+    gt, pred = at_network_scale(collected)
+    metrics = score_detections(gt, pred)
+    ms = np.asarray(collected.ms, np.float64)
+    heads = [k for key in COCO_DETECTION for k in (key, *(f"{key}_{b}" for b in HEIGHT_BANDS_PX), f"{key}_recall")]
+    return {
+        "model": model_id,
+        "data": {"path": str(data_path), "format": "coco"},
+        "frames": len(collected.frames),
+        "people": int(people),
+        **{k: metrics.pop(k) for k in heads},
+        "heights": "network-input pixels",
+        "ms_mean": float(ms.mean()) if len(ms) else None,
+        "ms_2sigma": float(2.0 * ms.std(ddof=1)) if len(ms) >= 2 else None,
+        "ms_median": float(np.median(ms)) if len(ms) else None,
+        "timed_frames": len(ms),
+        "image_names": list(collected.video_names),
+        "network_scale": [round(v, 6) for v in collected.scale],
+        **metrics,
+    }
+
+
+def folder_bootstrap(collected: Collected, n: int, seed: int = 0, level: float = 0.95) -> dict:
+    """95 % intervals of det_ap30 and det_ap50 over ``n`` resamples of the images."""
+    gt, pred = at_network_scale(collected)
+    return bootstrap_intervals(gt, pred, n, seed, level, detection=COCO_DETECTION, actions=False)

@@ -1,15 +1,23 @@
-"""`drone-agent evaluate`: the paper's tables for a model on a data set split.
+"""`drone-agent evaluate`: the paper's tables for a model on a data set split, or person
+detection on a COCO folder.
 
     drone-agent evaluate --data DIR [--weights W] [--split test] --json OUT
                          [--predictions-out P.json] [--max-frames N] [--plots DIR] [--float]
+                         [--input-size WxH] [--tiles COLSxROWS] [--pictures DIR]
 
-Prints the detection row and the action table, writes the results JSON, the PR curves (PNG,
-next to the JSON unless --plots says where) and, with --predictions-out, COCO results whose
-image ids match `drone-agent convert` (``okutama.image_id``).
+DIR is an Okutama-layout data set, or a COCO folder: ``DIR/coco.json`` (COCO ground truth, one
+category ``person``, file names relative to DIR; drone_agent/data/coco.py), e.g. real footage.
+For an Okutama set it prints the detection row and the action table; for a COCO folder person AP
+at IoU 0.3 and 0.5 with AP by person height in network-input pixels, 95 % intervals over
+resamples of the images (1000 unless --bootstrap says otherwise) and no action figures (a COCO
+folder has no action labels). Both write the results JSON, the PR curves (PNG, next to the JSON
+unless --plots says where) and, with --predictions-out, COCO results (image ids of
+`drone-agent convert`, ``okutama.image_id``, or of the folder's coco.json); --pictures writes
+every frame drawn with its truth and detections and a contact sheet (training/pictures.py).
 
 Expected faults are one line, ``drone-agent evaluate: ...``, found before the model runs: exit 2
-for a bad flag, an output that cannot be written, a missing or unreadable data set, a split
-without videos or with too few frames to time; exit 3 for weights that are missing or invalid.
+for a bad flag, an output that cannot be written, a missing or unreadable data set or coco.json, a
+split without videos or with too few frames to time; exit 3 for weights that are missing or invalid.
 """
 
 from __future__ import annotations
@@ -19,15 +27,31 @@ import json
 from pathlib import Path
 
 from common.actions import PRIMARY, SECONDARY
-from common.cli import EXIT_USAGE, EXIT_WEIGHTS, ensure_writable_dir, ensure_writable_file, fail, positive_int, set_examples
-from common.errors import DataSetError, FleetError, WeightsError
+from common.cli import (
+    EXIT_USAGE,
+    EXIT_WEIGHTS,
+    ensure_writable_dir,
+    ensure_writable_file,
+    fail,
+    positive_int,
+    set_examples,
+    unit_interval,
+)
+from common.errors import ConfigError, DataSetError, FleetError, WeightsError
+from drone_agent import inference
+from drone_agent.data.coco import COCO_FILE, CocoFolder
 from drone_agent.data.okutama import LABEL_SETS, DataSet, image_id
 from drone_agent.training.evaluate import (
+    COCO_DETECTION,
     HEADLINE,
+    HEIGHT_BANDS_PX,
     Collected,
     bootstrap_intervals,
     coco_results,
     collect,
+    collect_folder,
+    folder_bootstrap,
+    folder_results_of,
     frames_to_evaluate,
     results_of,
 )
@@ -35,6 +59,9 @@ from drone_agent.training.plots import save_pr_curves
 
 PROG = "drone-agent evaluate"
 NO_WEIGHTS_MESSAGE = "no shipped weights yet: pass --weights"
+DEFAULT_SPLIT = "test"
+FOLDER_BOOTSTRAP = 1000  # resamples of a COCO folder's images unless --bootstrap says otherwise
+PICTURES_IOU = 0.3
 
 
 class _CannotLoad(Exception):
@@ -57,30 +84,42 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "drone-agent evaluate --data data/okutama --weights runs/a/best.pt --json results/a.json",
         "drone-agent evaluate --data data/synth --weights w.pt --split all --max-frames 60 --json r.json "
         "--predictions-out r_coco.json --bootstrap 200",
+        "drone-agent evaluate --data data/real/sdd_val --json results/real.json --tiles 2x2 --pictures results/real_pictures",
     ])
     parser.add_argument("--data", required=True, type=Path, default=argparse.SUPPRESS, metavar="DIR",
-                        help="data set directory (Okutama-Action layout)")
+                        help=f"data set directory: Okutama-Action layout, or a COCO folder (DIR/{COCO_FILE})")
     parser.add_argument("--weights", type=Path, default=None, help="checkpoint (None: the shipped weights)")
-    parser.add_argument("--split", default="test", choices=("train", "test", "all"), help="videos to evaluate")
+    parser.add_argument("--split", default=None, choices=("train", "test", "all"),
+                        help=f"videos to evaluate (default: {DEFAULT_SPLIT}), Okutama layout only")
     parser.add_argument("--json", required=True, type=Path, default=argparse.SUPPRESS, metavar="FILE", help="results JSON to write")
     parser.add_argument("--predictions-out", type=Path, default=None, metavar="FILE",
                         help="also write the detections as COCO results")
     parser.add_argument("--max-frames", type=positive_int, default=None, metavar="N",
-                        help="only the first N frames of each video (None: all)")
+                        help="only the first N frames of each video, or images of a COCO folder (None: all)")
     parser.add_argument("--plots", type=Path, default=None, metavar="DIR",
                         help="folder for the PR-curve PNGs (None: next to --json)")
-    parser.add_argument("--label-set", default=LABEL_SETS[0], choices=LABEL_SETS, help="ground-truth label set")
+    parser.add_argument("--label-set", default=None, choices=LABEL_SETS,
+                        help=f"ground-truth label set (default: {LABEL_SETS[0]}), Okutama layout only")
     parser.add_argument("--threads", type=positive_int, default=2, metavar="N", help="inference threads")
     parser.add_argument("--float", action="store_true",
                         help="run the float network of a checkpoint that has an int8 one (`drone-agent quantize`)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("--bootstrap", type=resamples, default=0, metavar="N",
-                        help="also give 95 %% intervals of det_ap50 / primary_map / secondary_map over N resamples "
-                             "of the videos (key \"bootstrap\"; e.g. 200; 0: none)")
+    parser.add_argument("--bootstrap", type=resamples, default=None, metavar="N",
+                        help="also give 95 %% intervals over N resamples (key \"bootstrap\"; 0: none): of det_ap50 / "
+                             "primary_map / secondary_map over the videos of an Okutama set, of det_ap30 / det_ap50 "
+                             f"over the images of a COCO folder (default: 0 for an Okutama set, {FOLDER_BOOTSTRAP} for a "
+                             "COCO folder)")
+    parser.add_argument("--pictures", type=Path, default=None, metavar="DIR",
+                        help="also draw every evaluated frame with its truth and detections, and a contact sheet, "
+                             "into DIR")
+    parser.add_argument("--pictures-min-score", type=unit_interval, default=0.3, metavar="S",
+                        help="with --pictures: detections scoring below S are not drawn")
+    inference.add_arguments(parser)
 
 
-def load_perception(weights: Path | None, threads: int, int8: bool = True):
-    """Perception.load(weights); _CannotLoad with a one-line reason when it cannot."""
+def load_perception(weights: Path | None, threads: int, int8: bool = True, **options):
+    """Perception.load(weights, ...) (``options``: inference.load_options); _CannotLoad with a
+    one-line reason when it cannot."""
     try:
         from drone_agent.perception.pipeline import Perception
     except ImportError as exc:
@@ -88,7 +127,7 @@ def load_perception(weights: Path | None, threads: int, int8: bool = True):
             raise _CannotLoad(f"{NO_WEIGHTS_MESSAGE} (perception pipeline not importable: {exc})") from None
         raise _CannotLoad(f"perception pipeline not importable: {exc}") from None
     try:
-        return Perception.load(weights, threads=threads, int8=int8)
+        return Perception.load(weights, threads=threads, int8=int8, **options)
     except WeightsError as exc:
         if weights is None:
             raise _CannotLoad(f"{NO_WEIGHTS_MESSAGE} ({exc})") from None
@@ -133,6 +172,40 @@ def format_tables(results: dict) -> str:
     return "\n".join(lines)
 
 
+def format_folder_tables(results: dict) -> str:
+    """A COCO folder: person AP at IoU 0.3 and 0.5 by height (network-input pixels), time, intervals."""
+    model = results["model"]
+    w = max(len(model), 12)
+    bands = f"{'<16px':>6} {'16-32':>6} {'>=32':>6}"
+    cells = []
+    for key in COCO_DETECTION:
+        cells.append(" ".join(_pct(results[k], 6) for k in (key, *(f"{key}_{b}" for b in HEIGHT_BANDS_PX))))
+    ms = "-" if results.get("ms_mean") is None else (
+        f"{results['ms_mean']:.1f} ± {0.0 if results['ms_2sigma'] is None else results['ms_2sigma']:.1f}, "
+        f"{results['ms_median']:.1f}")
+    lines = [
+        f"Person detection, AP (%) - {results['frames']} frames, {results['people']} people, COCO folder "
+        f"{results['data']['path']}; person height in network-input pixels",
+        f"{'model':<{w}}  {'AP30':>6} {bands}  {'AP50':>6} {bands}   ms/frame (mean ± 2σ, median)",
+        f"{model:<{w}}  {cells[0]}  {cells[1]}   {ms}",
+        f"people found at any score: {_pct(results['det_ap30_recall'], 0)} % at IoU 0.3, "
+        f"{_pct(results['det_ap50_recall'], 0)} % at IoU 0.5",
+    ]
+    if results.get("bootstrap"):
+        b = results["bootstrap"]
+        spans = [f"{k} {100 * v[0]:.1f}-{100 * v[1]:.1f}" for k in COCO_DETECTION if (v := b.get(k)) is not None]
+        lines += [f"{100 * b['level']:.0f} % intervals over {b['resamples']} resamples of the images (%): " + ", ".join(spans)]
+    lines += ["", "Actions and tracking: not scored (a COCO folder has no action labels and no videos)"]
+    return "\n".join(lines)
+
+
+def _inference_line(info: dict) -> str:
+    size = "the weights'" if info["input_wh"] is None else "x".join(str(v) for v in info["input_wh"])
+    cols, rows = info["tiles"]
+    tiles = "whole frames" if cols * rows == 1 else f"tiles {cols}x{rows}, overlap {info['tile_overlap']:g}"
+    return f"Inference: network input {size}, {tiles}"
+
+
 def _image_ids(collected: Collected, root: Path, split: str, label_set: str, dataset: DataSet) -> list[int]:
     """COCO image ids, by each video's index in the whole data set (split "all"), as convert numbers them."""
     listing = dataset if split == "all" else DataSet.open(root, split="all", label_set=label_set)
@@ -147,13 +220,25 @@ def _write_json(path: Path, obj) -> None:
     tmp.replace(path)
 
 
-def _check_before_work(args: argparse.Namespace) -> DataSet:
+def _check_before_work(args: argparse.Namespace) -> DataSet | CocoFolder:
     """Everything that can be refused without running the model: outputs writable, the data set
-    readable, with enough frames in the split. ConfigError / DataSetError, one line."""
+    (or COCO folder) readable, with enough frames in the split. ConfigError / DataSetError, one line."""
     ensure_writable_file(args.json, "results file (--json)")
     ensure_writable_file(args.predictions_out, "COCO results file (--predictions-out)")
     ensure_writable_dir(args.plots if args.plots is not None else args.json.parent, "plots folder (--plots)")
-    dataset = DataSet.open(args.data, split=args.split, label_set=args.label_set)
+    if args.pictures is not None:
+        ensure_writable_dir(args.pictures, "pictures folder (--pictures)")
+    if CocoFolder.is_one(args.data):
+        for flag, value in (("--split", args.split), ("--label-set", args.label_set)):
+            if value is not None:
+                raise ConfigError(f"expected no {flag} for a COCO folder ({args.data / COCO_FILE}), got {value}")
+        return CocoFolder.open(args.data)
+    try:
+        dataset = DataSet.open(args.data, split=args.split, label_set=args.label_set)
+    except DataSetError as exc:
+        if args.data.is_dir() and not any((args.data / d).is_dir() for d in ("Labels", "Frames")):
+            raise DataSetError(f"{exc} (nor is it a COCO folder: no {args.data / COCO_FILE})") from None
+        raise
     if not dataset.videos:
         raise DataSetError(f"expected videos of split {args.split!r} in {args.data}, got none (see --split)")
     frames_to_evaluate(dataset.videos, args.max_frames)
@@ -161,33 +246,65 @@ def _check_before_work(args: argparse.Namespace) -> DataSet:
 
 
 def main(args: argparse.Namespace) -> int:
+    coco_folder = CocoFolder.is_one(args.data)
+    if not coco_folder:
+        args.split = DEFAULT_SPLIT if args.split is None else args.split
+        args.label_set = LABEL_SETS[0] if args.label_set is None else args.label_set
     try:
-        dataset = _check_before_work(args)
+        options = inference.load_options(args.input_wh, args.tiles, args.tile_overlap)
+        data = _check_before_work(args)
     except FleetError as exc:
         return fail(PROG, exc, EXIT_USAGE)
     try:
-        perception = load_perception(args.weights, args.threads, int8=not args.float)
+        perception = load_perception(args.weights, args.threads, int8=not args.float, **options)
     except _CannotLoad as exc:
         return fail(PROG, exc, EXIT_WEIGHTS)
     try:
-        collected = collect(dataset, perception, max_frames=args.max_frames, progress=not args.no_progress)
-        results = results_of(collected, str(perception.model_id), args.data, args.split, args.label_set)
+        if coco_folder:
+            collected = collect_folder(data, perception, max_frames=args.max_frames, progress=not args.no_progress)
+            results = folder_results_of(collected, str(perception.model_id), args.data, data.people)
+            boot = FOLDER_BOOTSTRAP if args.bootstrap is None else args.bootstrap
+            if boot:
+                results["bootstrap"] = folder_bootstrap(collected, boot)
+            image_ids = [im.id for im in data.images[:len(collected.frames)]]
+            pictures = [(name, data.root / name) for name in collected.video_names]
+        else:
+            collected = collect(data, perception, max_frames=args.max_frames, progress=not args.no_progress)
+            results = results_of(collected, str(perception.model_id), args.data, args.split, args.label_set)
+            if args.bootstrap:
+                results["bootstrap"] = bootstrap_intervals(collected.gt, collected.pred, args.bootstrap)
+            image_ids = _image_ids(collected, args.data, args.split, args.label_set, data) if args.predictions_out else None
+            pictures = [(f"{collected.video_names[v]}/{f}", data.videos[v].frame_paths[f]) for v, f in collected.frames]
         results["weights"] = None if args.weights is None else str(args.weights)
         results["network"] = "float" if getattr(perception, "int8", None) is None else "int8"
-        if args.bootstrap:
-            results["bootstrap"] = bootstrap_intervals(collected.gt, collected.pred, args.bootstrap)
-        image_ids = _image_ids(collected, args.data, args.split, args.label_set, dataset) if args.predictions_out else None
+        results["inference"] = inference.describe(perception, options)
     except FleetError as exc:
         return fail(PROG, exc, EXIT_USAGE)
-    print(format_tables(results))
+    print(format_folder_tables(results) if coco_folder else format_tables(results))
+    if coco_folder or options:
+        print(_inference_line(results["inference"]))
     try:
         _write_json(args.json, results)
         print(f"\nresults: {args.json}")
         if args.predictions_out is not None:
-            _write_json(args.predictions_out, coco_results(collected, image_ids))
+            category = data.category_id if coco_folder else 1
+            _write_json(args.predictions_out, coco_results(collected, image_ids, category))
             print(f"COCO predictions: {args.predictions_out}")
         plots = save_pr_curves(results, args.plots if args.plots is not None else args.json.parent, args.json.stem)
     except OSError as exc:
         return fail(PROG, f"expected to write {exc.filename or 'the outputs'}, got {exc.strerror or exc}", EXIT_USAGE)
     print("PR curves: " + (", ".join(str(p) for p in plots) if plots else "none (no curve has ground truth)"))
+    if args.pictures is not None:
+        try:
+            from drone_agent.training.pictures import write_pictures
+
+            shown = write_pictures(args.pictures, pictures, collected.gt, collected.pred, args.pictures_min_score, PICTURES_IOU)
+        except OSError as exc:
+            return fail(PROG, f"expected to write the pictures into {args.pictures}, got {exc.strerror or exc}", EXIT_USAGE)
+        except FleetError as exc:
+            return fail(PROG, exc, EXIT_USAGE)
+        sheet = "no contact sheet (no person, no false positive)" if shown.sheet is None else (
+            f"contact sheet {shown.sheet} ({shown.people_tiles} of {shown.people} people, "
+            f"{shown.fp_tiles} of {shown.false_positives} false positives)")
+        print(f"pictures: {shown.frames} frames in {shown.folder}, detections >= {args.pictures_min_score:g}; {sheet}")
     return 0

@@ -9,6 +9,7 @@ from matplotlib.figure import Figure
 
 # results["pr_curves"] group (= file suffix) and the figure's title
 _GROUPS: tuple[tuple[str, str], ...] = (
+    ("det30", "Person detection, IoU 0.3"),
     ("det", "Person detection, IoU 0.5"),
     ("primary", "Primary actions, IoU 0.5"),
     ("secondary", "Secondary actions, IoU 0.5"),
@@ -24,12 +25,14 @@ def save_pr_curves(results: dict, out_dir, stem: str) -> list[Path]:
 
     Curves are COCO's 101-point interpolated precision; the legend gives each curve's AP.
     Returns the paths written (groups without any curve, e.g. actions of a detector-only model,
-    are skipped).
+    or IoU 0.3, which only a COCO folder's evaluation has, are skipped).
     """
     curves = results["pr_curves"]
     recall = curves["recall"]
+    bands = ("small", "medium", "large")
     ap_of = {
-        "det": {"all": results["det_ap50"], **{b: results[f"det_ap50_{b}"] for b in ("small", "medium", "large")}},
+        "det": {"all": results["det_ap50"], **{b: results[f"det_ap50_{b}"] for b in bands}},
+        "det30": {"all": results.get("det_ap30"), **{b: results.get(f"det_ap30_{b}") for b in bands}},
         "primary": results.get("primary_ap") or {},
         "secondary": results.get("secondary_ap") or {},
     }

@@ -14,6 +14,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 ON_BOARD = ["drone_agent/run.py", "drone_agent/detect.py", "drone_agent/annotate.py", "drone_agent/node.py",
             "drone_agent/sources.py", "drone_agent/telemetry.py", "drone_agent/config.py", "drone_agent/cli.py",
+            "drone_agent/inference.py",
             *sorted(str(p.relative_to(ROOT)) for p in (ROOT / "drone_agent" / "perception").glob("*.py"))]
 TRAINING_LIBRARIES = ("matplotlib", "pycocotools", "onnx")
 

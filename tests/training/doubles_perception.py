@@ -96,3 +96,42 @@ class OraclePerception:
             np.asarray(pri, np.float32).reshape(n, len(PRIMARY)) if cfg.actions else None,
             np.asarray(sec, np.float32).reshape(n, len(SECONDARY_WITH_NONE)) if cfg.actions else None,
         )
+
+
+class FolderOracle:
+    """Test double of ``Perception`` for a COCO folder: it recognises each image by the hash of its
+    pixels and returns the boxes it was given for it (frame pixels), optionally without the first
+    one and with one false positive scored above the rest. ``network_scale`` is a fixed number,
+    like a pipeline that sees every image at that scale."""
+
+    def __init__(self, boxes_by_frame: dict[str, np.ndarray], scale: float = 0.5, miss_first: bool = False,
+                 false_positive: bool = False, model_id: str = "folder-oracle"):
+        self._boxes = boxes_by_frame
+        self.scale = scale
+        self.miss_first = miss_first
+        self.false_positive = false_positive
+        self.model_id = model_id
+        self.calls = 0
+        self.resets = 0
+
+    @classmethod
+    def from_files(cls, boxes_by_path: dict, **kw) -> FolderOracle:
+        return cls({_key(read_frame(p)): np.asarray(b, np.float32).reshape(-1, 4) for p, b in boxes_by_path.items()}, **kw)
+
+    def reset(self) -> None:
+        self.resets += 1
+
+    def network_scale(self, frame_wh) -> float:
+        return self.scale
+
+    def __call__(self, frame_bgr: np.ndarray) -> Detections:
+        self.calls += 1
+        boxes = self._boxes[_key(frame_bgr)]
+        if self.miss_first:
+            boxes = boxes[1:]
+        conf = np.linspace(0.9, 0.6, len(boxes)).astype(np.float32)
+        if self.false_positive:  # in the bottom-right corner
+            h, w = frame_bgr.shape[:2]
+            boxes = np.concatenate([np.array([[w - 14, h - 34, w - 4, h - 4]], np.float32), boxes])
+            conf = np.concatenate([np.array([0.95], np.float32), conf])
+        return Detections(boxes.astype(np.float32), conf)
