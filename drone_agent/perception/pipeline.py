@@ -146,12 +146,17 @@ def fuse_conv_bn(module: nn.Module) -> nn.Module:
 
 
 def network_size(frame_wh: tuple[int, int], input_wh: tuple[int, int] = DEFAULT_INPUT_WH) -> tuple[tuple[int, int], float]:
-    """((resized w, h), scale): the frame scaled to fit ``input_wh`` keeping its aspect. The
-    network input is the resized frame padded right/bottom to multiples of 32."""
+    """((resized w, h), scale): the frame scaled to fit ``input_wh`` keeping its aspect, the input
+    turned to the frame's orientation (a portrait frame fits 544 x 960 rather than 960 x 544: the
+    same pixels, twice the scale). The network input is the resized frame padded right/bottom to
+    multiples of 32."""
     w, h = frame_wh
     if w < 1 or h < 1:
         raise ValueError(f"expected a frame of positive size, got {frame_wh}")
-    scale = min(input_wh[0] / w, input_wh[1] / h)
+    iw, ih = input_wh
+    if (h > w) != (ih > iw):
+        iw, ih = ih, iw
+    scale = min(iw / w, ih / h)
     return (max(1, round(w * scale)), max(1, round(h * scale))), scale
 
 
