@@ -222,3 +222,21 @@ def test_inference_flags_reach_the_loader_and_the_results(folder, tmp_path, monk
     (kw,) = LOADED
     assert kw["input_wh"] == (640, 384) and (kw["tiling"].cols, kw["tiling"].rows, kw["tiling"].overlap) == (2, 3, 0.25)
     assert json.loads(out.read_text())["inference"]["tiles"] == [2, 3]
+
+
+def test_pictures_of_an_okutama_set_are_named_by_video_and_frame(tmp_path, monkeypatch, capsys):
+    from drone_agent.data.okutama import DataSet
+    from tests.training.doubles_perception import OracleConfig, OraclePerception
+    from tests.training.test_evaluate_model import make_dataset
+
+    root = make_dataset(tmp_path / "okutama", {"1.1.1": "test", "1.1.2": "test"}, 17)
+    oracle = OraclePerception.from_dataset(DataSet.open(root, split="test"), OracleConfig(miss_rate=0.2, seed=1))
+    fake_pipeline(monkeypatch, lambda weights=None, threads=2, int8=True: oracle)
+    pics = tmp_path / "pics"
+    assert cli.main(["evaluate", "--data", str(root), "--json", str(tmp_path / "r.json"), "--no-progress",
+                     "--pictures", str(pics), "--pictures-min-score", "0"]) == 0
+    assert sorted(p.name for p in (pics / "1.1.2").iterdir()) == sorted(f"{f}.jpg" for f in range(17))
+    assert (pics / "1.1.1" / "0.jpg").is_file() and (pics / pictures.SHEET).is_file()
+    res = json.loads((tmp_path / "r.json").read_text())
+    assert "det_ap30" not in res and res["videos"] == 2  # the Okutama results, as before
+    assert f"pictures: 34 frames in {pics}" in capsys.readouterr().out
