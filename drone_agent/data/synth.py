@@ -180,7 +180,7 @@ class _Look:
 
 def _sample_look(rng: np.random.Generator) -> _Look:
     overcast = rng.uniform() < 0.35
-    el = math.radians(_u(rng, 25, 70))
+    el = math.radians(_u(rng, 20, 65))
     haze = _jitter(rng, _bgr((205.0, 205.0, 200.0)), 0.05, 0.1)
     return _Look(
         sun_az_rad=_u(rng, 0, 2 * math.pi),
@@ -190,8 +190,8 @@ def _sample_look(rng: np.random.Generator) -> _Look:
         haze_bgr=tuple(float(v) for v in haze),
         haze_per_m=_u(rng, 0.001, 0.008),
         haze_floor=_u(rng, 0.03, 0.25),
-        softness_px=_u(rng, 0.3, 1.1),
-        blur_prob=_u(rng, 0.0, 0.5),
+        softness_px=_u(rng, 0.0, 0.8),
+        blur_prob=_u(rng, 0.0, 0.3),
         exposure_s=_u(rng, 0.005, 0.03),
         noise_sigma=_u(rng, 1.5, 6.0),
         vignette=_u(rng, 0.0, 0.25),
