@@ -8,7 +8,8 @@ In each frame (written as JPEG under the source's relative name):
   IoU >= ``iou`` ("found"), red where they match none ("false positive"); a detection is matched
   greedily by decreasing score to the unmatched truth of highest IoU, each truth at most once
   (COCO's rule); detections inside an ignore region that match no truth are grey;
-- truths that no drawn detection matches: orange, labelled "missed";
+- truths that no drawn detection matches: orange, without a caption (it would hide small people;
+  the legend names the colour);
 - a legend in the top-left corner.
 
 ``contact_sheet.jpg``: one tile per person (a scaled crop around the truth, the matching detection
@@ -97,8 +98,7 @@ def draw_frame(frame: np.ndarray, gt_xyxy: np.ndarray, gt_crowd: np.ndarray, det
         colour = FOUND_BGR if m.det_truth[k] >= 0 else IGNORED_BGR if m.det_ignored[k] else FALSE_BGR
         draw_box(img, det_xyxy[d], f"{float(det_conf[d]):.2f}", colour, lw)
     for g in np.flatnonzero((m.truth_det < 0) & ~np.asarray(gt_crowd, bool)):
-        below = m.truth_best_below[g]
-        draw_box(img, gt_xyxy[g], "missed" if np.isnan(below) else f"missed ({below:.2f})", MISSED_BGR, lw)
+        draw_box(img, gt_xyxy[g], "", MISSED_BGR, lw)  # no caption: on small people it would hide them (legend)
     _legend(img, lw, min_score, iou)
     return img
 
