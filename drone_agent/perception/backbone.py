@@ -4,9 +4,12 @@ Module and parameter names match ``torchvision.models.mobilenet_v2`` (``features
 ``features.1.conv.0.0.weight``, ...) so an ImageNet state dict saved from torchvision loads from a
 local file (:func:`load_imagenet_state_dict`). torchvision itself is not used. The final 1x1
 conv (``features.18``) and the classifier are not part of this extractor: their keys in a
-torchvision state dict are dropped on load, every other key must match exactly.
+torchvision state dict are dropped on load, and so are those of the blocks past ``max_stride``;
+every other key must match exactly.
 
-``forward`` returns the features at strides 4, 8, 16 and 32.
+``forward`` returns the features at strides 4, 8, 16 and 32 (up to ``max_stride``). The weights'
+input is torchvision's: RGB normalised by :data:`INPUT_MEAN` and :data:`INPUT_STD` (ImageNet's
+statistics), which the detector trunk applies to its RGB [0, 1] input.
 """
 
 from __future__ import annotations
@@ -33,6 +36,10 @@ STAGE_ENDS: dict[int, int] = {4: 3, 8: 6, 16: 13, 32: 17}
 STRIDES: tuple[int, ...] = (4, 8, 16, 32)
 # Keys of a torchvision mobilenet_v2 state dict that this extractor does not have.
 DROPPED_PREFIXES: tuple[str, ...] = ("features.18.", "classifier.")
+NAME = "mobilenetv2"
+# torchvision's input normalisation (ImageNet's mean and std), for RGB in [0, 1]
+INPUT_MEAN = (0.485, 0.456, 0.406)
+INPUT_STD = (0.229, 0.224, 0.225)
 
 
 def make_divisible(v: float, divisor: int = 8) -> int:
@@ -77,13 +84,21 @@ class InvertedResidual(nn.Module):
 
 
 class MobileNetV2Backbone(nn.Module):
-    """``features.0`` .. ``features.17`` of MobileNetV2; returns {stride: feature map}."""
+    """``features.0`` .. ``features.17`` of MobileNetV2 (up to the last block at ``max_stride``);
+    returns {stride: feature map}."""
 
-    def __init__(self, width: float = 1.0):
+    INPUT_MEAN = INPUT_MEAN
+    INPUT_STD = INPUT_STD
+
+    def __init__(self, width: float = 1.0, max_stride: int = 32):
         super().__init__()
         if width <= 0:
             raise ValueError(f"expected a positive width multiplier, got {width}")
+        if max_stride not in STRIDES:
+            raise ValueError(f"expected max_stride in {STRIDES}, got {max_stride}")
         self.width = width
+        self.max_stride = max_stride
+        self.stage_ends = {s: i for s, i in STAGE_ENDS.items() if s <= max_stride}
         c_in = make_divisible(32 * width)
         layers: list[nn.Module] = [ConvBNReLU(3, c_in, stride=2)]
         for t, c, n, s in INVERTED_RESIDUAL_SETTING:
@@ -91,11 +106,11 @@ class MobileNetV2Backbone(nn.Module):
             for i in range(n):
                 layers.append(InvertedResidual(c_in, c_out, s if i == 0 else 1, t))
                 c_in = c_out
-        self.features = nn.Sequential(*layers)
+        self.features = nn.Sequential(*layers[: self.stage_ends[max_stride] + 1])
         self.channels: dict[int, int] = {
-            stride: self._out_channels(self.features[idx]) for stride, idx in STAGE_ENDS.items()
+            stride: self._out_channels(self.features[idx]) for stride, idx in self.stage_ends.items()
         }
-        _init_weights(self)
+        init_weights(self)
 
     @staticmethod
     def _out_channels(block: nn.Module) -> int:
@@ -103,16 +118,20 @@ class MobileNetV2Backbone(nn.Module):
 
     def forward(self, x: Tensor) -> dict[int, Tensor]:
         out: dict[int, Tensor] = {}
-        ends = {idx: stride for stride, idx in STAGE_ENDS.items()}
+        ends = {idx: stride for stride, idx in self.stage_ends.items()}
         for idx, layer in enumerate(self.features):
             x = layer(x)
             if idx in ends:
                 out[ends[idx]] = x
         return out
 
+    def load_imagenet(self, state: dict[str, Tensor] | str | Path) -> None:
+        load_imagenet_state_dict(self, state)
 
-def _init_weights(module: nn.Module) -> None:
-    """torchvision's MobileNetV2 initialisation."""
+
+def init_weights(module: nn.Module) -> None:
+    """torchvision's MobileNetV2 initialisation (He fan-out convs, zero biases, unit BN); the
+    EfficientNet-Lite0 backbone uses it too."""
     for m in module.modules():
         if isinstance(m, nn.Conv2d):
             nn.init.kaiming_normal_(m.weight, mode="fan_out")
@@ -123,12 +142,9 @@ def _init_weights(module: nn.Module) -> None:
             nn.init.zeros_(m.bias)
 
 
-def load_imagenet_state_dict(backbone: MobileNetV2Backbone, state: dict[str, Tensor] | str | Path) -> None:
-    """Load a torchvision mobilenet_v2 state dict (or a file holding one) into ``backbone``.
-
-    Keys under ``features.18.`` and ``classifier.`` are dropped; all others must match the
-    backbone's names and shapes exactly (strict), else WeightsError says what differs.
-    """
+def read_state_dict(state: dict[str, Tensor] | str | Path) -> dict[str, Tensor]:
+    """``state``, or the state dict in the file it names (also one under a "state_dict" key);
+    WeightsError for a missing or unreadable file, or anything but a dict."""
     if isinstance(state, (str, Path)):
         path = Path(state)
         if not path.is_file():
@@ -141,7 +157,19 @@ def load_imagenet_state_dict(backbone: MobileNetV2Backbone, state: dict[str, Ten
             state = state["state_dict"]
     if not isinstance(state, dict):
         raise WeightsError(f"expected a state dict, got {type(state).__name__}")
-    kept = {k: v for k, v in state.items() if not k.startswith(DROPPED_PREFIXES)}
+    return state
+
+
+def load_imagenet_state_dict(backbone: MobileNetV2Backbone, state: dict[str, Tensor] | str | Path) -> None:
+    """Load a torchvision mobilenet_v2 state dict (or a file holding one) into ``backbone``.
+
+    Keys under ``features.18.`` and ``classifier.`` are dropped, and so are those of the blocks past
+    the backbone's ``max_stride``; all others must match the backbone's names and shapes exactly
+    (strict), else WeightsError says what differs.
+    """
+    state = read_state_dict(state)
+    cut = tuple(f"features.{i}." for i in range(len(backbone.features), STAGE_ENDS[32] + 1))
+    kept = {k: v for k, v in state.items() if not k.startswith(DROPPED_PREFIXES + cut)}
     own = backbone.state_dict()
     missing = sorted(set(own) - set(kept))
     unexpected = sorted(set(kept) - set(own))
