@@ -169,19 +169,23 @@ def load_imagenet_state_dict(backbone: MobileNetV2Backbone, state: dict[str, Ten
     """
     state = read_state_dict(state)
     cut = tuple(f"features.{i}." for i in range(len(backbone.features), STAGE_ENDS[32] + 1))
-    kept = {k: v for k, v in state.items() if not k.startswith(DROPPED_PREFIXES + cut)}
-    own = backbone.state_dict()
+    load_by_name(backbone, state, DROPPED_PREFIXES + cut, f"torchvision mobilenet_v2 keys for width {backbone.width}")
+
+
+def load_by_name(module: nn.Module, state: dict[str, Tensor], dropped: tuple[str, ...], layout: str) -> None:
+    """Load ``state`` into ``module`` strictly by name, leaving out keys that start with ``dropped``;
+    WeightsError says which keys or shapes differ from ``layout`` (the expected naming)."""
+    kept = {k: v for k, v in state.items() if not k.startswith(dropped)}
+    own = module.state_dict()
     missing = sorted(set(own) - set(kept))
     unexpected = sorted(set(kept) - set(own))
     if missing or unexpected:
         raise WeightsError(
-            f"expected torchvision mobilenet_v2 keys for width {backbone.width}, got "
+            f"expected {layout}, got "
             f"{len(missing)} missing (e.g. {missing[:3]}) and {len(unexpected)} unexpected (e.g. {unexpected[:3]})"
         )
     bad = [(k, tuple(v.shape), tuple(own[k].shape)) for k, v in kept.items() if tuple(v.shape) != tuple(own[k].shape)]
     if bad:
         k, got, want = bad[0]
-        raise WeightsError(
-            f"expected shapes of a width-{backbone.width} mobilenet_v2, got {len(bad)} mismatches, e.g. {k}: {got} vs {want}"
-        )
-    backbone.load_state_dict(kept, strict=True)
+        raise WeightsError(f"expected the shapes of {layout}, got {len(bad)} mismatches, e.g. {k}: {got} vs {want}")
+    module.load_state_dict(kept, strict=True)

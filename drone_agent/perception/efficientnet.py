@@ -37,8 +37,7 @@ from pathlib import Path
 
 from torch import Tensor, nn
 
-from common.errors import WeightsError
-from drone_agent.perception.backbone import STRIDES, init_weights, read_state_dict
+from drone_agent.perception.backbone import STRIDES, init_weights, load_by_name, read_state_dict
 
 NAME = "efficientnet-lite0"
 # EfficientNet-Lite0's MBConv stages: kernel k, first stride s, expand ratio e, channels c, repeats n.
@@ -144,17 +143,4 @@ def load_imagenet_state_dict(backbone: EfficientNetLite0Backbone, state: dict[st
     state = read_state_dict(state)
     n_blocks = len(backbone._blocks)
     cut = tuple(f"_blocks.{i}." for i in range(n_blocks, STAGE_ENDS[32] + 1))
-    kept = {k: v for k, v in state.items() if not k.startswith(DROPPED_PREFIXES + cut)}
-    own = backbone.state_dict()
-    missing = sorted(set(own) - set(kept))
-    unexpected = sorted(set(kept) - set(own))
-    if missing or unexpected:
-        raise WeightsError(
-            f"expected {NAME} keys (lukemelas layout, e.g. _blocks.1._expand_conv.weight), got "
-            f"{len(missing)} missing (e.g. {missing[:3]}) and {len(unexpected)} unexpected (e.g. {unexpected[:3]})"
-        )
-    bad = [(k, tuple(v.shape), tuple(own[k].shape)) for k, v in kept.items() if tuple(v.shape) != tuple(own[k].shape)]
-    if bad:
-        k, got, want = bad[0]
-        raise WeightsError(f"expected the shapes of {NAME}, got {len(bad)} mismatches, e.g. {k}: {got} vs {want}")
-    backbone.load_state_dict(kept, strict=True)
+    load_by_name(backbone, state, DROPPED_PREFIXES + cut, f"{NAME} keys (lukemelas layout, e.g. _blocks.1._expand_conv.weight)")

@@ -1,7 +1,6 @@
 """EfficientNet-Lite0 backbone: the lukemelas layout, strides and channels, ImageNet weights by name
 (and that they are genuine), and POINet built, exported and traced with it."""
 
-import ast
 import importlib.util
 import math
 import subprocess
@@ -24,7 +23,7 @@ from drone_agent.perception.efficientnet import (
 )
 from drone_agent.perception.pipeline import build_detector, detector_part, load_state, read_checkpoint
 from drone_agent.perception.poinet import POINet, POINetConfig
-from tests.drone_agent.test_boundary import ON_BOARD, ROOT
+from tests.drone_agent.test_boundary import ON_BOARD, ROOT, _imports
 from tests.perception.test_backbone import torchvision_mobilenet_v2_shapes
 
 torch.set_num_threads(1)
@@ -334,16 +333,6 @@ def test_int8_network_fuses_the_relu6_convolutions(tmp_path):
 
 
 # --------------------------------------------------------------------------- the drone never needs the package
-
-
-def _imports(path: Path) -> set[str]:
-    names = set()
-    for node in ast.walk(ast.parse(path.read_text(), str(path))):
-        if isinstance(node, ast.Import):
-            names.update(a.name for a in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            names.add(node.module)
-    return names
 
 
 def test_on_board_code_never_imports_the_weights_package():
