@@ -34,7 +34,7 @@ import numpy as np
 from common.geo import CameraPose, camera_axes, ground_to_pixel, pixel_to_ground, world_to_pixel
 from drone_agent.data.okutama import PersonLabel, make_label
 
-GENERATOR_VERSION = "1.1"
+GENERATOR_VERSION = "1.2"
 SIM_DT_S = 0.05
 TEX_PX = 1024
 TEX_RES_M = 0.1  # metres per texture pixel at mip level 0
@@ -443,6 +443,8 @@ class _Person:
     prop_bgr: tuple = (90, 120, 150)
     out_since_s: float | None = None
     turn_rate: float = 0.0
+    albedo: float = 1.0  # overall brightness of the clothes under the scene's light
+    tex_seed: int = 0  # the person's fixed cloth texture
 
 
 def _local_joints(p: _Person, t_s: float) -> tuple[np.ndarray, list]:
@@ -652,10 +654,12 @@ class SceneStream:
     def _new_person(self, east: float, north: float, t_s: float, heading: float | None = None) -> _Person:
         rng = self._rng
         rgb = lambda pal: _bgr(pal[int(rng.integers(len(pal)))]) * rng.uniform(0.8, 1.1)  # noqa: E731
-        shirt = rgb(_CLOTHES_RGB)
+        # clothes seen from the air are mostly muted: each garment pulled part of the way to its own grey
+        muted = lambda c: c + (c.mean() - c) * rng.uniform(0.25, 0.85)  # noqa: E731
+        shirt = muted(rgb(_CLOTHES_RGB))
         colours = {
             "shirt": shirt,
-            "legs": rgb(_CLOTHES_RGB),
+            "legs": muted(rgb(_CLOTHES_RGB)),
             "skin": rgb(_SKIN_RGB),
             "hair": rgb(_HAIR_RGB) if rng.uniform() < 0.8 else rgb(_CLOTHES_RGB),  # hair or a hat
         }
@@ -671,6 +675,8 @@ class SceneStream:
             phase=float(rng.uniform(0, 2 * math.pi)),
             style=int(rng.integers(0, 4)),
             prop_bgr=tuple(float(v) for v in rng.uniform(30, 230, 3)),
+            albedo=float(rng.uniform(0.8, 1.15)),
+            tex_seed=int(rng.integers(1 << 31)),
         )
         self._next_track += 1
         self._choose_action(person, t_s)
@@ -1056,6 +1062,45 @@ def _draw_person_shadow(sc: _Scene, g: _PersonGeom) -> None:
 
 
 def _draw_person(sc: _Scene, g: _PersonGeom) -> None:
+    """The person's flat-coloured parts, then the light on them (see ``_light_person``)."""
+    h, w = sc.img.shape[:2]
+    pad = max(g.limb_t) + 2
+    lo = np.floor(np.min(g.uv, axis=0)).astype(int) - pad
+    hi = np.ceil(np.max(g.uv, axis=0)).astype(int) + pad
+    x0, y0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
+    x1, y1 = min(int(hi[0]), w), min(int(hi[1]), h)
+    before = sc.img[y0:y1, x0:x1].copy() if x1 > x0 and y1 > y0 else None
+    _draw_person_parts(sc, g)
+    if before is not None:
+        _light_person(sc, g, before, x0, y0)
+
+
+def _light_person(sc: _Scene, g: _PersonGeom, before: np.ndarray, x0: int, y0: int) -> None:
+    """Sunlight on a drawn person: brighter on the side facing the sun, darker on the far side (by the
+    scene's shadow strength), the clothes' overall albedo, and a fixed fine cloth texture, applied to the
+    pixels the person changed."""
+    patch = sc.img[y0:y0 + before.shape[0], x0:x0 + before.shape[1]]
+    changed = cv2.absdiff(patch, before).max(axis=2) > 0
+    if not changed.any():
+        return
+    p = g.person
+    ph, pw = changed.shape
+    yy, xx = np.mgrid[0:ph, 0:pw].astype(np.float32)
+    cx, cy = (g.box[0] + g.box[2]) / 2 - x0, (g.box[1] + g.box[3]) / 2 - y0
+    r = max((g.box[2] - g.box[0]) / 2, (g.box[3] - g.box[1]) / 2, 1.0)
+    to_sun = g.uv[PELVIS] - g.shadow_uv[HEAD]  # image direction from the head's shadow back to the body
+    n = float(np.hypot(*to_sun))
+    fac = np.full((ph, pw), p.albedo, np.float32)
+    if n > 1e-3:
+        t = np.clip(((xx - cx) * to_sun[0] + (yy - cy) * to_sun[1]) / (n * r), -1.0, 1.0)
+        fac *= 1.0 + 0.6 * sc.look.shadow_strength * t
+    tex = np.random.default_rng(p.tex_seed).normal(0.0, 0.12, (ph, pw)).astype(np.float32)
+    fac *= np.exp(cv2.GaussianBlur(tex, (0, 0), 0.7))
+    lit = np.clip(patch.astype(np.float32) * fac[..., None], 0, 255).astype(np.uint8)
+    patch[changed] = lit[changed]
+
+
+def _draw_person_parts(sc: _Scene, g: _PersonGeom) -> None:
     img = sc.img
     p, uv, d = g.person, g.uv, g.d
     ui = _fix(uv).tolist()

@@ -290,3 +290,27 @@ def test_synth_backgrounds_refuse_nonsense_in_one_line(tmp_path, capsys, extra, 
     assert cli_main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and message in err
+
+
+def test_people_are_lit_from_the_sun_and_only_their_pixels_change():
+    from types import SimpleNamespace
+
+    from drone_agent.data.synth import HEAD, PELVIS, _light_person
+
+    img = np.full((40, 40, 3), 90, np.uint8)
+    before = img.copy()
+    cv2.circle(img, (20, 20), 10, (150, 150, 150), -1)  # a flat-coloured person seen from above
+    disc = img[..., 0] == 150
+    uv = np.zeros((24, 2))
+    uv[PELVIS] = (20, 20)
+    shadow_uv = np.zeros((24, 2))
+    shadow_uv[HEAD] = (35, 20)  # the shadow falls to the right: the sun is to the left
+    person = SimpleNamespace(albedo=1.0, tex_seed=3)
+    g = SimpleNamespace(person=person, box=(10.0, 10.0, 30.0, 30.0), uv=uv, shadow_uv=shadow_uv)
+    sc = SimpleNamespace(img=img, look=SimpleNamespace(shadow_strength=0.7))
+    _light_person(sc, g, before, 0, 0)
+    gray = img[..., 0].astype(float)
+    assert np.array_equal(img[~disc], before[~disc])  # the ground around the person is untouched
+    left, right = gray[:, :20][disc[:, :20]].mean(), gray[:, 20:][disc[:, 20:]].mean()
+    assert left > 1.25 * right  # the side facing the sun is brighter
+    assert abs(gray[disc].mean() - 150) < 15  # light moves brightness around; it does not repaint the person
