@@ -6,7 +6,9 @@
 | ``fleet/<uav>/status``  | Status                                    |
 | ``fleet/<uav>/alive``   | liveliness token                          |
 | ``fleet/<uav>/latest``  | queryable: the UAV's latest encoded report |
+| ``fleet/<uav>/crop``    | queryable: a JPEG crop of one tracked person (``track=<n>``) |
 | ``fleet/alerts/<id>``   | Alert                                     |
+| ``fleet/alerts/<id>/ack`` | AlertAck: an operator acknowledged the alert |
 
 A ``<uav>`` id (and an alert ``<id>``) is one key chunk: 1 to 32 lowercase letters, digits,
 ``-`` or ``_``. Never ``*``, ``$``, ``/`` or empty, so an id can never widen a subscription.
@@ -23,13 +25,14 @@ ROOT = "fleet"
 ALERTS = "alerts"
 MAX_ID_LEN = 32
 _ID_RE = re.compile(r"[a-z0-9_-]{1,%d}" % MAX_ID_LEN)
-_UAV_SUFFIXES = ("report", "status", "alive", "latest")
+_UAV_SUFFIXES = ("report", "status", "alive", "latest", "crop")
 
 # Wildcards the ground station subscribes to.
 ALL_REPORTS = f"{ROOT}/*/report"
 ALL_STATUS = f"{ROOT}/*/status"
 ALL_ALIVE = f"{ROOT}/*/alive"
 ALL_ALERTS = f"{ROOT}/{ALERTS}/*"
+ALL_ACKS = f"{ROOT}/{ALERTS}/*/ack"
 
 
 def _check_id(value: object, what: str) -> str:
@@ -71,6 +74,10 @@ def latest_key(uav: str) -> str:
     return f"{ROOT}/{validate_uav_id(uav)}/latest"
 
 
+def crop_key(uav: str) -> str:
+    return f"{ROOT}/{validate_uav_id(uav)}/crop"
+
+
 def uav_prefix(uav: str) -> str:
     """``fleet/<uav>/**``: everything one UAV declares (queryables included)."""
     return f"{ROOT}/{validate_uav_id(uav)}/**"
@@ -83,7 +90,7 @@ def alert_key(alert_id: str) -> str:
 def parse_uav_key(key: object) -> tuple[str, str]:
     """``(uav, suffix)`` of a received ``fleet/<uav>/<suffix>`` key, else KeyExprError.
 
-    ``suffix`` is one of report, status, alive, latest.
+    ``suffix`` is one of report, status, alive, latest, crop.
     """
     text = str(key)  # zenoh.KeyExpr converts with str()
     parts = text.split("/")
@@ -105,4 +112,18 @@ def parse_alert_id(key: object) -> str:
     parts = text.split("/")
     if len(parts) != 3 or parts[0] != ROOT or parts[1] != ALERTS:
         raise KeyExprError(f"expected a key {ROOT}/{ALERTS}/<id>, got {text!r}")
+    return validate_alert_id(parts[2])
+
+
+def alert_ack_key(alert_id: str) -> str:
+    """``fleet/alerts/<id>/ack``: where an acknowledgement of alert ``<id>`` is published."""
+    return f"{ROOT}/{ALERTS}/{validate_alert_id(alert_id)}/ack"
+
+
+def parse_ack_alert_id(key: object) -> str:
+    """The alert id of a received ``fleet/alerts/<id>/ack`` key, else KeyExprError."""
+    text = str(key)
+    parts = text.split("/")
+    if len(parts) != 4 or parts[0] != ROOT or parts[1] != ALERTS or parts[3] != "ack":
+        raise KeyExprError(f"expected a key {ROOT}/{ALERTS}/<id>/ack, got {text!r}")
     return validate_alert_id(parts[2])

@@ -56,6 +56,8 @@ from common.keys import validate_alert_id, validate_uav_id
 REPORT_VERSION = 1
 STATUS_VERSION = 1
 ALERT_VERSION = 1
+ACK_VERSION = 1
+MAX_ACK_BY_LEN = 32
 
 PERSON_RECORD = struct.Struct("<I4HBBBiiH")  # 25 bytes, layout in the module docstring
 UNKNOWN_ACTION = 255
@@ -132,6 +134,15 @@ class Alert:
     lon_deg: float | None = None
     track: int | None = None
     extra: Mapping[str, Any] = field(default_factory=dict)  # small: <= 16 scalar items
+
+
+@dataclass(frozen=True, slots=True)
+class AlertAck:
+    """An operator acknowledged alert ``alert_id`` (published on ``fleet/alerts/<id>/ack``)."""
+
+    alert_id: str
+    stamp_ms: int  # when it was acknowledged, ms since the epoch
+    by: str  # who acknowledged it (the ground station's name), 1-32 characters
 
 
 # ---------------------------------------------------------------------------------------------
@@ -522,3 +533,22 @@ def decode_alert(data: bytes) -> Alert:
         track=_wire_opt_int(m[8], "track", 0, MAX_TRACK),
         extra=_check_extra(extra, ReportDecodeError),
     )
+
+
+def encode_ack(ack: AlertAck) -> bytes:
+    if not isinstance(ack, AlertAck):
+        raise ReportEncodeError(f"expected AlertAck, got {type(ack).__name__}")
+    by = _str(ack.by, "by", MAX_ACK_BY_LEN)
+    if not by:
+        raise ReportEncodeError("expected a non-empty 'by', got ''")
+    return msgpack.packb([ACK_VERSION, _id(validate_alert_id, ack.alert_id), _int(ack.stamp_ms, "stamp_ms", 0, MAX_UINT), by],
+                         use_bin_type=True)
+
+
+def decode_ack(data: bytes) -> AlertAck:
+    """A fully valid AlertAck from wire bytes, else ReportDecodeError."""
+    m = _unpack(data, "alert ack", ACK_VERSION, 4)
+    by = _wire_str(m[3], "by", MAX_ACK_BY_LEN)
+    if not by:
+        raise ReportDecodeError("expected a non-empty 'by', got ''")
+    return AlertAck(alert_id=_wire_id(validate_alert_id, m[1]), stamp_ms=_wire_int(m[2], "stamp_ms", 0, MAX_UINT), by=by)

@@ -42,6 +42,7 @@ paths or files (checked before anything starts). Subcommand: ground-station tail
 EXAMPLES = [
     "ground-station --connect tcp/127.0.0.1:7447 --db runs/gs.db",
     "ground-station --connect tcp/10.0.0.1:7447 --db gs.db --zone river.json --lying-s 20 --json-log --stats-json gs-stats.json",
+    "ground-station --connect tcp/127.0.0.1:7447 --db gs.db --http 127.0.0.1:8080 --basemap area.png",
     "ground-station tail --connect tcp/127.0.0.1:7447 --json",
 ]
 
@@ -65,6 +66,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--stats-json", type=Path, metavar="PATH", help="counters as JSON, rewritten every second")
     parser.add_argument("--tick-ms", type=positive_int, default=200, metavar="MS",
                         help=f"rules / view period, {TICK_MS_RANGE[0]} to {TICK_MS_RANGE[1]}")
+    parser.add_argument("--http", metavar="HOST:PORT",
+                        help="serve the operator's page (map, alerts, crops) at http://HOST:PORT/ (port 0: any free one); off by default")
+    parser.add_argument("--basemap", type=Path, metavar="FILE",
+                        help="the page's base map: FILE.mbtiles, or an image with a world file beside it (or --basemap-bounds); "
+                             "default: a metric grid")
+    parser.add_argument("--basemap-bounds", metavar="S,W,N,E", help="where an image --basemap lies, in degrees")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return parser
 
@@ -102,6 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     from ground_station.view import JsonLogView, PlainView, TtyView
 
     # every check before the session and the loop start
+    web = None
     try:
         check_zenoh_args(args)
         config = build_config(settings_from_args(args))
@@ -121,9 +129,17 @@ def main(argv: list[str] | None = None) -> int:
                 raise ConfigError(f"expected --fusion-gate-m in (0, 25] m, got {args.fusion_gate_m:g}") from None
         ensure_writable_file(args.stats_json, "stats file (--stats-json)")
         ensure_writable_file(args.db, "SQLite database (--db)")
+        if args.http is not None or args.basemap is not None or args.basemap_bounds is not None:
+            from ground_station.web import start_web
+
+            web = start_web(args.http, args.basemap, args.basemap_bounds)
         store = Store(args.db)
     except ConfigError as exc:
+        if web is not None:
+            web.close()
         return fail(PROG, zenoh_message(exc), EXIT_USAGE)
+    if web is not None:
+        say(PROG)(f"operator page at {web.url}")
     fusion = None
     if fusion_step is not None:
         fusion = FusionHook(fusion_step, every_ms=args.fusion_every_ms, background=True)
@@ -133,14 +149,18 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(sig, lambda *_: stop.set())
 
     try:
-        with store, FleetLink(config, on_event=say(PROG)) as link:
+        with store, FleetLink(config, acks=True, on_event=say(PROG)) as link:
             gs = GroundStation(link, store, FleetState(person_timeout_ms=round(args.person_timeout_s * 1000)),
                                AlertEngine(rules), fusion=fusion,
                                config=NodeConfig(tick_ms=args.tick_ms, stats_path=args.stats_json))
+            if web is not None:
+                web.attach(gs, link)
             show = lambda g, final=False: view.update(g.snapshot, g.stats(with_latency=final), list(g.recent_alerts), final)  # noqa: E731
 
             def on_tick(g: GroundStation) -> None:
                 show(g)
+                if web is not None:
+                    web.publish_from(g)
                 if link.error is not None:  # the session opened but could not subscribe: nothing to wait for
                     stop.set()
 
@@ -155,6 +175,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if fusion is not None:
             fusion.close()
+        if web is not None:
+            web.close()
     print("ground-station: stats " + json.dumps(stats, sort_keys=True), file=sys.stderr)
     if error is not None:
         return fail(PROG, error, EXIT_RUNTIME)

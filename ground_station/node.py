@@ -31,7 +31,7 @@ from typing import Protocol
 
 from common import keys
 from common.errors import ConfigError, KeyExprError, ReportDecodeError
-from common.report import Alert, decode_report, decode_status, encode_alert
+from common.report import Alert, AlertAck, decode_ack, decode_report, decode_status, encode_ack, encode_alert
 from common.zenoh_config import CONNECT_RETRY_JSON5, open_until_router, zenoh_message
 from ground_station.alerts import AlertEngine
 from ground_station.fleet import FleetSnapshot, FleetState, PersonView
@@ -53,7 +53,7 @@ def precise_wall_ms() -> float:
 
 @dataclass(frozen=True, slots=True)
 class Inbound:
-    kind: str  # "report", "status", "alive", "alert"
+    kind: str  # "report", "status", "alive", "alert", "ack"
     key: str
     payload: bytes
     rx_ms: int
@@ -84,7 +84,7 @@ class FleetLink:
     """
 
     def __init__(self, config, *, reports: bool = True, statuses: bool = True, alive: bool = True,
-                 alerts: bool = False, inbox_size: int = 8192, clock_ms: Callable[[], int] = wall_ms,
+                 alerts: bool = False, acks: bool = False, inbox_size: int = 8192, clock_ms: Callable[[], int] = wall_ms,
                  on_event: Callable[[str], None] | None = None, open_attempt_ms: int = OPEN_ATTEMPT_MS):
         import zenoh
 
@@ -94,7 +94,7 @@ class FleetLink:
         self._lock = threading.Lock()  # the session and its subscribers
         self._drops_lock = threading.Lock()
         self.drops = 0
-        self._wanted = dict(reports=reports, statuses=statuses, alerts=alerts, alive=alive)
+        self._wanted = dict(reports=reports, statuses=statuses, alerts=alerts, acks=acks, alive=alive)
         self._on_event = on_event or (lambda line: log.warning("%s", line))
         try:
             config.insert_json5("connect/timeout_ms", str(int(open_attempt_ms)))
@@ -138,6 +138,8 @@ class FleetLink:
             self._subs.append(s.declare_subscriber(keys.ALL_STATUS, self._callback("status")))
         if keys_wanted["alerts"]:
             self._subs.append(s.declare_subscriber(keys.ALL_ALERTS, self._callback("alert")))
+        if keys_wanted["acks"]:
+            self._subs.append(s.declare_subscriber(keys.ALL_ACKS, self._callback("ack")))
         if keys_wanted["alive"]:
             self._subs.append(s.liveliness().declare_subscriber(keys.ALL_ALIVE, self._alive_callback, history=True))
 
@@ -232,6 +234,36 @@ class FleetLink:
             return False
         return True
 
+    def publish_ack(self, ack: AlertAck) -> bool:
+        """Put ``ack`` on ``fleet/alerts/<id>/ack``; False (logged) without a session or if it was refused."""
+        session = self.session
+        if session is None or not self._opened.is_set():
+            log.warning("cannot publish the acknowledgement of %s: no router yet", ack.alert_id)
+            return False
+        try:
+            session.put(keys.alert_ack_key(ack.alert_id), encode_ack(ack))
+        except self._zenoh.ZError as exc:
+            log.warning("cannot publish the acknowledgement of %s: %s", ack.alert_id, exc)
+            return False
+        return True
+
+    def query(self, key: str, parameters: str = "", timeout_s: float = 2.0) -> tuple[bytes | None, str | None]:
+        """One Zenoh get on ``key`` (e.g. a UAV's crop queryable): ``(payload, None)`` from the first
+        good reply, else ``(None, why)`` (no session, an error reply, no reply within ``timeout_s``).
+        Blocking: call it off the ground station's loop."""
+        session = self.session
+        if session is None or not self._opened.is_set():
+            return None, "no router yet"
+        try:
+            replies = session.get(key, parameters=parameters, timeout=timeout_s)
+            for reply in replies:
+                if reply.ok is not None:
+                    return reply.ok.payload.to_bytes(), None
+                return None, reply.err.payload.to_string()
+        except self._zenoh.ZError as exc:
+            return None, zenoh_message(exc)
+        return None, f"no reply within {timeout_s:g} s"
+
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=OPEN_ATTEMPT_MS / 1000 + 5)
@@ -298,6 +330,8 @@ class GroundStation:
         self.counters = Counters()
         self.latencies_ms: deque[float] = deque(maxlen=config.latency_samples)
         self.recent_alerts: deque[Alert] = deque(store.alerts(limit=50)[::-1], maxlen=50)
+        self.acks: dict[str, AlertAck] = store.acks()  # alert id -> its acknowledgement
+        self.calls: queue.Queue[Callable[[GroundStation], None]] = queue.Queue()  # run by the loop (see submit)
         self.snapshot: FleetSnapshot = fleet.snapshot(int(clock_ms()))
         self._last_malformed_log: dict[str, int] = {}
         seeded = engine.seed(store.active_alerts(), int(clock_ms()))
@@ -321,8 +355,15 @@ class GroundStation:
                 self.counters.alive_events += 1
                 if self.fleet.set_alive(uav, bool(msg.alive), msg.rx_ms):
                     log.info("uav %s %s", uav, "alive" if msg.alive else "lost")
+            elif msg.kind == "ack":  # this station's own or another's
+                ack = decode_ack(msg.payload)
+                if keys.parse_ack_alert_id(msg.key) != ack.alert_id:
+                    raise ReportDecodeError(f"expected alert id {keys.parse_ack_alert_id(msg.key)!r} as in key {msg.key!r}, "
+                                            f"got {ack.alert_id!r} in the payload")
+                if self.store.add_ack(ack):
+                    self.acks[ack.alert_id] = ack
             else:
-                raise ReportDecodeError(f"expected a report, status or alive message, got {msg.kind!r}")
+                raise ReportDecodeError(f"expected a report, status, alive or ack message, got {msg.kind!r}")
         except (ReportDecodeError, KeyExprError) as exc:
             self._malformed(msg, exc)
 
@@ -349,11 +390,41 @@ class GroundStation:
             self._last_malformed_log[key] = msg.rx_ms
             log.warning("dropped malformed %s on %s (%d so far): %s", msg.kind, key, counts[key], exc)
 
+    # -- operator actions (from another thread, e.g. the web page) --------------------------
+
+    def submit(self, call: Callable[[GroundStation], None]) -> None:
+        """Run ``call(self)`` in the loop's thread at its next tick (the store is the loop's alone)."""
+        self.calls.put(call)
+
+    def acknowledge(self, alert_id: str, by: str, now_ms: int | None = None) -> AlertAck | None:
+        """Acknowledge a stored alert: stored, then published on ``fleet/alerts/<id>/ack``; the
+        first acknowledgement stays. None if no alert ``alert_id`` is stored. Loop thread only."""
+        if alert_id in self.acks:
+            return self.acks[alert_id]
+        if not self.store.has_alert(alert_id):
+            return None
+        ack = AlertAck(alert_id, int(self.clock_ms()) if now_ms is None else now_ms, by)
+        self.store.add_ack(ack)
+        self.acks[alert_id] = ack
+        publish = getattr(self.link, "publish_ack", None)
+        if publish is not None and not publish(ack):
+            self.counters.publish_errors += 1
+        return ack
+
+    def _run_calls(self) -> None:
+        for _ in range(1000):
+            try:
+                call = self.calls.get_nowait()
+            except queue.Empty:
+                return
+            call(self)
+
     # -- periodic -------------------------------------------------------------------------
 
     def tick(self, now_ms: int | None = None) -> list[Alert]:
         """Rules over the current state; stores, publishes and returns the new alerts."""
         now_ms = int(self.clock_ms()) if now_ms is None else now_ms
+        self._run_calls()
         snap = self.fleet.snapshot(now_ms)
         if self.fusion is not None:
             snap = snap.with_people(self.fusion(snap.people, now_ms))

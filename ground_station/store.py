@@ -14,7 +14,7 @@ import sqlite3
 from pathlib import Path
 
 from common.errors import ConfigError
-from common.report import Alert, Report, Status, decode_alert, encode_alert
+from common.report import Alert, AlertAck, Report, Status, decode_alert, encode_alert
 
 SCHEMA_VERSION = 1
 
@@ -42,6 +42,8 @@ CREATE TABLE IF NOT EXISTS alerts (
 );
 CREATE INDEX IF NOT EXISTS alerts_active ON alerts (ended_ms);
 """
+# added to version 1 (an older file gets it on open): acknowledgements, from this station or another
+_ACKS = "CREATE TABLE IF NOT EXISTS alert_acks (alert_id TEXT PRIMARY KEY, stamp_ms INTEGER NOT NULL, by TEXT NOT NULL)"
 
 
 class Store:
@@ -58,6 +60,8 @@ class Store:
                 self.db.commit()
             elif version != SCHEMA_VERSION:
                 raise ConfigError(f"expected store schema version {SCHEMA_VERSION}, got {version} in {str(self.path)!r}")
+            self.db.execute(_ACKS)
+            self.db.commit()
         except sqlite3.DatabaseError as exc:
             raise ConfigError(f"expected a ground-station SQLite database at {str(self.path)!r}, got {exc}") from None
 
@@ -117,6 +121,21 @@ class Store:
 
     def active_alerts(self) -> list[Alert]:
         return self.alerts(active_only=True)
+
+    def add_ack(self, ack: AlertAck) -> bool:
+        """Store and commit an acknowledgement; False if alert ``ack.alert_id`` was already acknowledged
+        (the first one stays)."""
+        cur = self.db.execute("INSERT OR IGNORE INTO alert_acks (alert_id, stamp_ms, by) VALUES (?,?,?)",
+                              (ack.alert_id, ack.stamp_ms, ack.by))
+        self.db.commit()
+        return cur.rowcount == 1
+
+    def acks(self) -> dict[str, AlertAck]:
+        """Every stored acknowledgement by alert id."""
+        return {row[0]: AlertAck(row[0], row[1], row[2]) for row in self.db.execute("SELECT alert_id, stamp_ms, by FROM alert_acks")}
+
+    def has_alert(self, alert_id: str) -> bool:
+        return self.db.execute("SELECT 1 FROM alerts WHERE id = ?", (alert_id,)).fetchone() is not None
 
     def count(self, table: str) -> int:
         if table not in ("reports", "statuses", "alerts"):
