@@ -4,7 +4,10 @@ A client session (or a peer where no router exists; multicast scouting off, via 
 - puts encoded reports on ``fleet/<uav>/report`` and statuses on ``fleet/<uav>/status``,
 - holds the liveliness token ``fleet/<uav>/alive`` (the ground station learns of a lost drone
   from its DELETE),
-- answers queries on ``fleet/<uav>/latest`` with the latest encoded report.
+- answers queries on ``fleet/<uav>/latest`` with the latest encoded report,
+- answers queries on ``fleet/<uav>/crop?track=<n>`` with a JPEG crop of that tracked person from
+  the agent's recent frames (``set_crop_source``; the only image that leaves the drone, and only
+  when asked), in a thread of its own so a crop never holds up a latest-report query.
 
 A Zenoh client cannot open a session without a router, so the session opens in the node's
 thread, retrying until a router answers; the agent's loop never waits for it. While no router is
@@ -60,6 +63,10 @@ class AgentNode:
         self._status_pub = None
         self._token = None
         self._queryable = None
+        self._crop_queryable = None
+        self._crop_source = None
+        self._crop_thread: threading.Thread | None = None
+        self._crops_answered = 0
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._opened = threading.Event()
@@ -106,6 +113,8 @@ class AgentNode:
         self._status_pub = s.declare_publisher(keys.status_key(self.uav_id), congestion_control=zenoh.CongestionControl.DROP)
         self._token = s.liveliness().declare_token(keys.alive_key(self.uav_id))
         self._queryable = s.declare_queryable(keys.latest_key(self.uav_id))  # default handler: a FIFO channel
+        if self._crop_source is not None:
+            self._crop_queryable = s.declare_queryable(keys.crop_key(self.uav_id))
 
     def _run(self) -> None:
         session = self._open_session()
@@ -120,6 +129,9 @@ class AgentNode:
         self._opened.set()
         self.link_ok()
         log.info("zenoh client %s open, connect %s", session.zid(), list(self._settings.connect))
+        if self._crop_queryable is not None:
+            self._crop_thread = threading.Thread(target=self._serve_crops, name=f"crops {self.uav_id}", daemon=True)
+            self._crop_thread.start()
         self._serve_queries()
 
     def link_ok(self) -> bool:
@@ -176,6 +188,40 @@ class AgentNode:
         with self._lock:
             self._latest = payload
 
+    def set_crop_source(self, answer) -> None:
+        """Answer ``fleet/<uav>/crop`` queries with ``answer(parameters) -> (jpeg, None) | (None, why)``
+        (drone_agent/crops.py's ``FrameRing.answer``); call it before ``open()``."""
+        if self._thread is not None:
+            raise RuntimeError("AgentNode.set_crop_source called after open")
+        self._crop_source = answer
+
+    @property
+    def crops_answered(self) -> int:
+        with self._lock:
+            return self._crops_answered
+
+    def _serve_crops(self) -> None:
+        key = keys.crop_key(self.uav_id)
+        try:
+            for query in self._crop_queryable:  # ends when the queryable is undeclared
+                try:
+                    try:
+                        data, why = self._crop_source(str(query.parameters))
+                    except Exception as exc:  # noqa: BLE001 - the query gets the reason, the node goes on
+                        data, why = None, f"cannot cut the crop: {exc}"
+                    if data is None:
+                        query.reply_err(why or "no crop")
+                    else:
+                        query.reply(key, data)
+                        with self._lock:
+                            self._crops_answered += 1
+                except zenoh.ZError as exc:
+                    log.warning("cannot answer a crop query: %s", exc)
+                finally:
+                    query.drop()
+        except zenoh.ZError as exc:
+            log.debug("crop queryable closed: %s", exc)
+
     def counters(self) -> LinkCounters:
         with self._lock:
             return LinkCounters(self._link_ok, self._reports_sent, self._statuses_sent, self._dropped_offline,
@@ -206,8 +252,8 @@ class AgentNode:
         self._stop.set()
         with self._lock:
             session, self._session = self._session, None
-            handles = [self._token, self._queryable, self._report_pub, self._status_pub]
-            self._token = self._queryable = self._report_pub = self._status_pub = None
+            handles = [self._token, self._queryable, self._crop_queryable, self._report_pub, self._status_pub]
+            self._token = self._queryable = self._crop_queryable = self._report_pub = self._status_pub = None
             self._link_ok = False
         for obj in handles:
             if obj is not None:
@@ -220,6 +266,9 @@ class AgentNode:
             if self._thread.is_alive():
                 log.warning("zenoh thread of %s did not stop", self.uav_id)
             self._thread = None
+        if self._crop_thread is not None:
+            self._crop_thread.join(2.0)
+            self._crop_thread = None
         if session is not None:
             session.close()
 

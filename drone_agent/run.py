@@ -53,6 +53,7 @@ from common.report import MAX_TRACK, PersonReport, Report, Status, clip_xyxy, en
 from common.zenoh_config import add_zenoh_arguments, settings_from_args
 from drone_agent import inference
 from drone_agent.config import AgentConfig, field_defaults
+from drone_agent.crops import FrameRing
 from drone_agent.perception.types import Detections
 from drone_agent.sources import CaptureReader, Frame, FrameSource, make_reader
 
@@ -263,6 +264,9 @@ def run_agent(config: AgentConfig, stop: threading.Event, *, node=None, clock: C
 
         node = AgentNode(config.uav_id, config.zenoh)
     limiter = RateLimiter(config.max_rate_hz)
+    ring = FrameRing()  # recent frames for fleet/<uav>/crop (a person's picture, only when asked)
+    if hasattr(node, "set_crop_source"):
+        node.set_crop_source(ring.answer)
     c = _Counters()
     seq = 0
     status_seq = 0
@@ -288,6 +292,7 @@ def run_agent(config: AgentConfig, stop: threading.Event, *, node=None, clock: C
                 c.frames += 1
                 c.frames_since_status += 1
                 c.people = len(dets)
+                ring.add(frame.image, dets.xyxy, dets.track, round(frame.stamp_s * 1000))
                 if limiter.allow(time.monotonic()):
                     last_fix = resolve_pose(frame, config, mount, telemetry)
                     payload = encode_report(build_report(config.uav_id, seq, frame.stamp_s, frame.frame_wh, dets, last_fix))

@@ -255,7 +255,7 @@ class FleetLink:
         if session is None or not self._opened.is_set():
             return None, "no router yet"
         try:
-            replies = session.get(key, parameters=parameters, timeout=timeout_s)
+            replies = session.get(f"{key}?{parameters}" if parameters else key, timeout=timeout_s)
             for reply in replies:
                 if reply.ok is not None:
                     return reply.ok.payload.to_bytes(), None

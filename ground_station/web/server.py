@@ -278,7 +278,11 @@ class WebServer:
         if self.query is None:
             return web.json_response({"error": "this server cannot ask the UAVs"}, status=503)
         loop = asyncio.get_running_loop()
-        payload, why = await loop.run_in_executor(self._pool, self.query, key, f"track={int(track)}", CROP_TIMEOUT_S)
+        try:
+            payload, why = await loop.run_in_executor(self._pool, self.query, key, f"track={int(track)}", CROP_TIMEOUT_S)
+        except Exception as exc:  # noqa: BLE001 - one line to the page and the log, the server goes on
+            log.warning("crop query %s failed: %s", key, exc)
+            return web.json_response({"error": f"cannot ask {uav} for a crop: {exc}"}, status=502)
         if payload is None:
             status = 504 if why and why.startswith("no reply") else 404
             return web.json_response({"error": f"no crop of {uav}/{track}: {why}"}, status=status)

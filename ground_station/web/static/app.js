@@ -27,6 +27,9 @@ new North().addTo(map);
 // ---------------------------------------------------------------- base map: a file, or a metric grid
 
 const grid = L.layerGroup();
+const gridLabel = L.DomUtil.create("div", "grid-label");
+const GridLabel = L.Control.extend({ options: { position: "bottomleft" }, onAdd: () => gridLabel });
+new GridLabel().addTo(map);
 let gridOrigin = null; // [lat, lon] the grid lines are counted from (the fleet's first position)
 let gridOn = false;
 
@@ -59,11 +62,7 @@ function drawGrid() {
     const lon = origin[1] + j * dLon;
     L.polyline([[b.getSouth(), lon], [b.getNorth(), lon]], j === 0 ? axis : style).addTo(grid);
   }
-  const label = step >= 1000 ? `${step / 1000} km` : `${step} m`;
-  L.marker([b.getNorth(), b.getWest()], {
-    interactive: false,
-    icon: L.divIcon({ className: "grid-label", html: `grid ${label}`, iconSize: [80, 14], iconAnchor: [-6, -40] }),
-  }).addTo(grid);
+  gridLabel.textContent = `grid ${step >= 1000 ? `${step / 1000} km` : `${step} m`}`;
 }
 map.on("moveend zoomend", drawGrid);
 
@@ -291,9 +290,9 @@ function renderAlerts(alerts) {
         b.addEventListener("click", () => acknowledge(a.id, b));
         li.prepend(b);
       }
-      if (!seenAlerts.has(a.id) && !firstState && !a.acked && a.type === "possible_casualty") {
-        li.classList.add("new");
-        beep();
+      if (!seenAlerts.has(a.id) && !a.acked && a.type === "possible_casualty") {
+        li.classList.add("new"); // highlighted until acknowledged
+        if (!firstState) beep(); // a sound for one that arrives while the page is open
       }
       seenAlerts.add(a.id);
     }
