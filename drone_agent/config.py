@@ -28,6 +28,9 @@ class AgentConfig:
     input_wh: tuple[int, int] | None = None  # network input size in place of the weights' own (multiples of 32)
     tiles: tuple[int, int] | None = None  # (cols, rows): frames cut into overlapping tiles (perception/tiling.py)
     tile_overlap: float = 0.2  # with tiles: fraction of a tile shared with its neighbour, at least
+    provider: str | None = None  # onnxruntime execution provider (cpu, cuda, tensorrt); None: cpu
+    yolo: str | None = None  # an Ultralytics-format YOLO ONNX graph in place of the project's model
+    person_class: int | None = None  # with yolo: the class index of a person (None: 0)
     # Fallback pose (and camera mount): used when no MAVLink pose with a GPS fix exists and the
     # source carries no pose of its own. Position all-or-none.
     lat_deg: float | None = None

@@ -68,7 +68,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--source", required=True, default=argparse.SUPPRESS, metavar="SRC",
                    help="image file, image folder, video file, camera index (0), stream URL or synthetic:SEED")
     p.add_argument("--weights", default=argparse.SUPPRESS, metavar="W",
-                   help="checkpoint (default: the shipped drone_agent/weights/default.pt)")
+                   help="on-board model file (drone-agent export) or torch checkpoint (.pt, training install); "
+                        "default: the shipped drone_agent/weights/default.onnx.zip")
     p.add_argument("--out", required=True, default=argparse.SUPPRESS, metavar="DIR",
                    help="output folder: annotated images or video + detections.jsonl (made if missing)")
     p.add_argument("--max-frames", type=positive_int, default=argparse.SUPPRESS, metavar="N",
@@ -322,7 +323,10 @@ def people_json(det: Detections) -> list[dict]:
 
 
 def _progress(source: Source, args):
-    from tqdm import tqdm
+    try:
+        from tqdm import tqdm
+    except ModuleNotFoundError:  # the on-board install has no tqdm: no bar
+        return _NoBar()
 
     total = source.total if args.max_frames is None else min(source.total or args.max_frames, args.max_frames)
     enabled = not args.no_progress and sys.stderr.isatty()
@@ -335,7 +339,8 @@ def main(args) -> int:
             setattr(args, name, None)
     out = Path(args.out)
     try:
-        options = inference.load_options(args.input_wh, args.tiles, args.tile_overlap)
+        options = inference.load_options(args.input_wh, args.tiles, args.tile_overlap, args.provider, args.yolo,
+                                         args.person_class)
         factory = load_perception_factory(args.perception_factory)
         check_out_dir(out)
         source = open_source(args.source)
@@ -405,6 +410,16 @@ def _run(args, out: Path, source: Source, factory: Callable, options: dict) -> i
     print(f"wrote {n} frames, {people_total} people to {out / 'detections.jsonl'}{written} "
           f"(model {getattr(perception, 'model_id', 'unknown')})")
     return 0
+
+
+class _NoBar:
+    disable = True
+
+    def update(self, n: int = 1) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
 
 
 def _chain(first, rest):

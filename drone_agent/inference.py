@@ -6,8 +6,11 @@ size and tiled inference (drone_agent/perception/tiling.py).
     --tiles COLSxROWS    each frame cut into COLS x ROWS overlapping tiles, each one resized to fit
                          the input, their boxes merged (1x1: the whole frame)
     --tile-overlap F     with --tiles: at least this fraction of a tile is shared with its neighbour
+    --provider NAME      onnxruntime execution provider: cpu (default), cuda or tensorrt (onboard/sessions.py)
+    --yolo FILE.onnx     an Ultralytics-format YOLO ONNX graph in place of the project's model (onboard/yolo.py)
+    --person-class K     with --yolo: the class index of a person (0 in COCO)
 
-``load_options`` turns them into keyword arguments of ``Perception.load``, only those set, so a
+``load_options`` turns them into keyword arguments of ``onboard.loader.load``, only those set, so a
 perception factory that knows neither still loads when neither is asked for.
 """
 
@@ -15,10 +18,12 @@ from __future__ import annotations
 
 import argparse
 
-from common.cli import number_in, pair_of_ints
+from common.cli import non_negative_int, number_in, pair_of_ints
+from common.errors import ConfigError
 from drone_agent.perception.tiling import INPUT_MULTIPLE, INPUT_SIDE_RANGE, MAX_OVERLAP, MAX_TILES_PER_SIDE, Tiling, check_input_wh
 
 DEFAULT_OVERLAP = 0.2
+PROVIDER_NAMES = ("cpu", "cuda", "tensorrt")  # onboard/sessions.py's (not imported here: no onnxruntime for a --help)
 
 input_size = pair_of_ints("WxH (e.g. 1280x736)", *INPUT_SIDE_RANGE, multiple=INPUT_MULTIPLE)
 tile_grid = pair_of_ints("COLSxROWS (e.g. 2x2)", 1, MAX_TILES_PER_SIDE)
@@ -37,10 +42,20 @@ def add_arguments(parser: argparse.ArgumentParser, overlap: float = DEFAULT_OVER
     group.add_argument("--tile-overlap", dest="tile_overlap", type=number_in(0, MAX_OVERLAP), default=overlap,
                        metavar="F", help="with --tiles: fraction of a tile shared with its neighbour, at least; "
                                          "wider than the tallest person for best merging")
+    runtime = parser.add_argument_group("on-board runtime (onnxruntime)")
+    runtime.add_argument("--provider", dest="provider", choices=PROVIDER_NAMES, default=None,
+                         help="onnxruntime execution provider: cuda or tensorrt on a Jetson / GPU board with the GPU build "
+                              "of onnxruntime; none given: cpu")
+    runtime.add_argument("--yolo", dest="yolo", default=None, metavar="FILE.onnx",
+                         help="run an Ultralytics-format YOLO ONNX export (output0 1 x (4 + classes) x N) in place of the "
+                              "project's model; its people are tracked and reported, their actions unknown")
+    runtime.add_argument("--person-class", dest="person_class", type=non_negative_int, default=None, metavar="K",
+                         help="with --yolo: the class index of a person in that model; none given: 0 (COCO)")
 
 
 def load_options(input_wh: tuple[int, int] | None, tiles: tuple[int, int] | None,
-                 tile_overlap: float = DEFAULT_OVERLAP) -> dict:
+                 tile_overlap: float = DEFAULT_OVERLAP, provider: str | None = None, yolo: str | None = None,
+                 person_class: int | None = None) -> dict:
     """Keyword arguments of ``Perception.load`` for the settings given (none: {}); ConfigError
     for values out of range."""
     options: dict = {}
@@ -48,6 +63,11 @@ def load_options(input_wh: tuple[int, int] | None, tiles: tuple[int, int] | None
         options["input_wh"] = check_input_wh(input_wh)
     if tiles is not None:
         options["tiling"] = Tiling(int(tiles[0]), int(tiles[1]), float(tile_overlap))
+    if person_class is not None and yolo is None:
+        raise ConfigError("expected --person-class only with --yolo")
+    for key, value in (("provider", provider), ("yolo", yolo), ("person_class", person_class)):
+        if value is not None:
+            options[key] = value
     return options
 
 

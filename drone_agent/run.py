@@ -172,7 +172,8 @@ class RateLimiter:
 
 
 def load_perception_factory(spec: str | None) -> Callable:
-    """The callable that makes the perception: ``Perception.load``, or ``module:name``.
+    """The callable that makes the perception: ``onboard.loader.load`` (the on-board model file on
+    onnxruntime by default; a torch checkpoint where --weights names one), or ``module:name``.
 
     ``module:name`` is a test hook (``--perception-factory``, hidden from the help): NAME from
     MODULE, e.g. ``tests.doubles:FakePerception``, called like ``Perception.load(weights,
@@ -180,9 +181,9 @@ def load_perception_factory(spec: str | None) -> Callable:
     too, so the hook works from the repository root under the ``drone-agent`` console script.
     """
     if spec is None:
-        from drone_agent.perception.pipeline import Perception
+        from drone_agent.onboard.loader import load
 
-        return Perception.load
+        return load
     module_name, _, name = spec.partition(":")
     try:
         factory = getattr(_import_here_too(module_name), name)
@@ -256,7 +257,8 @@ def run_agent(config: AgentConfig, stop: threading.Event, *, node=None, clock: C
         telemetry = Telemetry(config.mavlink, baud=config.baud, clock=clock)
     factory = load_perception_factory(config.perception_factory)
     perception = factory(config.weights, threads=config.threads, **({"int8": False} if config.float_network else {}),
-                         **inference.load_options(config.input_wh, config.tiles, config.tile_overlap))
+                         **inference.load_options(config.input_wh, config.tiles, config.tile_overlap, config.provider,
+                                                  config.yolo, config.person_class))
     model_id = str(getattr(perception, "model_id", "unknown"))[:64]
     mount = config.camera_mount()
     if node is None:
@@ -365,7 +367,8 @@ def add_arguments(parser) -> None:
                         help="camera index (0), stream URL, video file, image folder or synthetic:SEED")
     add_zenoh_arguments(parser)
     parser.add_argument("--weights", default=d["weights"],
-                        help="model weights; none given: the shipped drone_agent/weights/default.pt")
+                        help="model: an on-board model file (drone-agent export) or a torch checkpoint (.pt, needs the "
+                             "training install); none given: the shipped drone_agent/weights/default.onnx.zip")
     parser.add_argument("--threads", type=positive_int, default=d["threads"], help="perception threads")
     parser.add_argument("--float", dest="float_network", action="store_true", default=d["float_network"],
                         help="run the float detector network of weights that also hold an int8 one (the shipped ones do)")

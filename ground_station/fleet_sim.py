@@ -230,9 +230,9 @@ def check_weights(weights: str | None) -> str | None:
     """None if the real model loads, else why not (run in a child: torch stays out of fleet-sim)."""
     code = ("import sys\n"
             "from common.errors import WeightsError\n"
-            "from drone_agent.perception.pipeline import Perception\n"
+            "from drone_agent.onboard.loader import load\n"
             "try:\n"
-            "    Perception.load(sys.argv[1] or None, threads=1)\n"
+            "    load(sys.argv[1] or None, threads=1)\n"
             "except WeightsError as exc:\n"
             "    print(exc); sys.exit(3)\n")
     try:

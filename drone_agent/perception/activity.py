@@ -16,7 +16,6 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
 
-import cv2
 import numpy as np
 import torch
 from torch import Tensor, nn
@@ -27,9 +26,11 @@ from drone_agent.perception.attention import attention_map
 from drone_agent.perception.bnlstm import BNLSTMCell, TrackStates
 from drone_agent.perception.box_ops import nms
 from drone_agent.perception.crops import crop_features, expand_square
+from drone_agent.perception.egomotion import GlobalShift  # noqa: F401 - its home before egomotion.py
 from drone_agent.perception.postprocess import RuntimeConfig
 from drone_agent.perception.settings import retired_settings
 from drone_agent.perception.tracking import Tracker, TrackUpdate
+from drone_agent.perception.types import FrameActions
 
 MOTION_DIMS = 4  # dx / s, dy / s, log(w / h), log(s / s_prev) with s = max(w, h) of the previous box
 # Per-frame displacements are ~0.1 s; scaled to order 1 like the other inputs (Adam's steps are
@@ -89,40 +90,6 @@ def motion_features(xyxy: Tensor, prev_xyxy: Tensor) -> Tensor:
     return feats * feats.new_tensor(MOTION_SCALE)
 
 
-class GlobalShift:
-    """Global translation (dx, dy) of an image sequence between consecutive frames, in the
-    pixels of the images given, by phase correlation (cv2.phaseCorrelate, Hann window) on a
-    copy downscaled by an integer factor to at most ``max_width`` pixels: a static ground
-    point at p moves to p + (dx, dy). Zeros for the first frame and whenever the image size
-    changes. About 1 ms at 240 x 136."""
-
-    def __init__(self, max_width: int = 240):
-        if max_width < 16:
-            raise ConfigError(f"expected max_width >= 16, got {max_width}")
-        self.max_width = max_width
-        self._prev: np.ndarray | None = None
-        self._window: np.ndarray | None = None
-
-    def reset(self) -> None:
-        self._prev = None
-
-    def __call__(self, image: np.ndarray) -> np.ndarray:
-        """image: (H, W) or (H, W, 3) BGR/RGB, uint8 or float; returns (2,) float64."""
-        img = np.asarray(image)
-        h, w = img.shape[:2]
-        factor = -(-w // self.max_width)
-        size = (max(w // factor, 8), max(h // factor, 8))
-        small = cv2.resize(img, size, interpolation=cv2.INTER_AREA).astype(np.float32)
-        if small.ndim == 3:
-            small = small.mean(axis=2)
-        prev, self._prev = self._prev, small
-        if prev is None or prev.shape != small.shape:
-            self._window = cv2.createHanningWindow(size, cv2.CV_32F)
-            return np.zeros(2)
-        (dx, dy), _ = cv2.phaseCorrelate(prev, small, self._window)
-        return np.array([dx * w / size[0], dy * h / size[1]])
-
-
 def _conv_bn(c_in: int, c_out: int, stride: int) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False), nn.BatchNorm2d(c_out), nn.ReLU(inplace=True))
 
@@ -171,17 +138,6 @@ class ActivityNet(nn.Module):
         h, c = self.lstm(z, h, c, step)
         out = {"primary": self.primary_head(h), "secondary": self.secondary_head(h), "conf": self.conf_head(h)[:, 0]}
         return h, c, out
-
-
-@dataclass(frozen=True)
-class FrameActions:
-    """ActivityRuntime output for one frame, rows = kept boxes (input pixels)."""
-
-    xyxy: np.ndarray          # (K, 4) float32
-    conf: np.ndarray          # (K,) float32 sigmoid of the confidence head (blended with the detector score: det_weight)
-    track: np.ndarray         # (K,) int64, -1 while tentative
-    primary_p: np.ndarray     # (K, n_primary) float32
-    secondary_p: np.ndarray   # (K, n_secondary) float32
 
 
 class ActivityRuntime:

@@ -32,7 +32,6 @@ map of the tile that found it.
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import warnings
 from dataclasses import dataclass
@@ -49,6 +48,7 @@ from common.errors import WeightsError
 from drone_agent.perception.activity import ActivityConfig, ActivityNet, ActivityRuntime, GlobalShift
 from drone_agent.perception.boxes import BoxConfig, generate_boxes, map_boxes_to_frame
 from drone_agent.perception.dense import DenseBaseline, DenseBaselineConfig, decode_dense
+from drone_agent.perception.frames import DEFAULT_INPUT_WH, check_frame, file_sha256, network_size, pad_to
 from drone_agent.perception.poinet import POINet, POINetConfig
 from drone_agent.perception.postprocess import PostConfig
 from drone_agent.perception.quantize import TupleOutputs, load_int8
@@ -61,17 +61,7 @@ log = logging.getLogger(__name__)
 CKPT_FORMAT = "drone-fleet-ckpt/1"
 MODEL_KINDS = ("poinet", "joint", "dense-baseline")
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "default.pt"
-DEFAULT_INPUT_WH = (960, 544)  # native network input; frames are resized to fit, keeping aspect
-NET_MULTIPLE = 32
 MAX_TRACED_SHAPES = 4  # traced networks kept (one per input shape)
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def read_checkpoint(weights: str | Path | None) -> tuple[dict, Path]:
@@ -145,25 +135,6 @@ def fuse_conv_bn(module: nn.Module) -> nn.Module:
     return module
 
 
-def network_size(frame_wh: tuple[int, int], input_wh: tuple[int, int] = DEFAULT_INPUT_WH) -> tuple[tuple[int, int], float]:
-    """((resized w, h), scale): the frame scaled to fit ``input_wh`` keeping its aspect, the input
-    turned to the frame's orientation (a portrait frame fits 544 x 960 rather than 960 x 544: the
-    same pixels, twice the scale). The network input is the resized frame padded right/bottom to
-    multiples of 32."""
-    w, h = frame_wh
-    if w < 1 or h < 1:
-        raise ValueError(f"expected a frame of positive size, got {frame_wh}")
-    iw, ih = input_wh
-    if (h > w) != (ih > iw):
-        iw, ih = ih, iw
-    scale = min(iw / w, ih / h)
-    return (max(1, round(w * scale)), max(1, round(h * scale))), scale
-
-
-def _pad_to(n: int) -> int:
-    return -(-n // NET_MULTIPLE) * NET_MULTIPLE
-
-
 @dataclass(frozen=True)
 class RawDetections:
     """Output of the detector stage, before mapping to frame pixels.
@@ -203,14 +174,6 @@ def detector_part(ckpt: dict, where: str) -> tuple[str, dict]:
         return ckpt["model"], ckpt["state_dict"]
     kind = ckpt["config"].get("detector", POINet.KIND)
     return kind, split_state_dict(ckpt["state_dict"], ("poinet", "activity"), where)["poinet"]
-
-
-def _check_frame(frame_bgr) -> None:
-    if not isinstance(frame_bgr, np.ndarray) or frame_bgr.ndim != 3 or frame_bgr.shape[2] != 3:
-        got = getattr(frame_bgr, "shape", type(frame_bgr).__name__)
-        raise ValueError(f"expected a BGR frame (H, W, 3), got {got}")
-    if frame_bgr.dtype != np.uint8:
-        raise ValueError(f"expected a uint8 BGR frame, got {frame_bgr.dtype}")
 
 
 def _input_size(config: dict, input_wh) -> tuple[int, int]:
@@ -276,14 +239,14 @@ class Perception:
 
     def prepare(self, frame_bgr: np.ndarray) -> tuple[Tensor, tuple[float, float]]:
         """Network input (1, 3, H, W) RGB [0, 1], H, W multiples of 32, and scale_xy."""
-        _check_frame(frame_bgr)
+        check_frame(frame_bgr)
         h, w = frame_bgr.shape[:2]
         (rw, rh), scale = network_size((w, h), self.input_wh)
         img = frame_bgr if (rw, rh) == (w, h) else cv2.resize(
             frame_bgr, (rw, rh), interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
         rgb = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-        if (_pad_to(rh), _pad_to(rw)) != (rh, rw):  # zeros below and right
-            rgb = cv2.copyMakeBorder(rgb, 0, _pad_to(rh) - rh, 0, _pad_to(rw) - rw, cv2.BORDER_CONSTANT, value=0)
+        if (pad_to(rh), pad_to(rw)) != (rh, rw):  # zeros below and right
+            rgb = cv2.copyMakeBorder(rgb, 0, pad_to(rh) - rh, 0, pad_to(rw) - rw, cv2.BORDER_CONSTANT, value=0)
         x = torch.from_numpy(rgb).permute(2, 0, 1).unsqueeze(0).float().div_(255.0)  # NHWC in memory
         x = x.contiguous(memory_format=torch.channels_last if self.channels_last else torch.contiguous_format)
         return x, (rw / w, rh / h)
@@ -329,7 +292,7 @@ class Perception:
         return self._detect_tiles(frame_bgr) if self.tiled else self._detect_whole(frame_bgr)
 
     def _detect_tiles(self, frame_bgr: np.ndarray) -> RawDetections:
-        _check_frame(frame_bgr)
+        check_frame(frame_bgr)
         h, w = frame_bgr.shape[:2]
         windows = tile_windows((w, h), self.tiling)
         parts = [self._detect_whole(frame_bgr[y0:y1, x0:x1]) for x0, y0, x1, y1 in windows]

@@ -46,3 +46,14 @@ class Detections:
         """The subset at indices (or boolean mask) keep."""
         pick = lambda a: None if a is None else a[keep]  # noqa: E731
         return Detections(self.xyxy[keep], self.conf[keep], pick(self.track), pick(self.primary_p), pick(self.secondary_p))
+
+
+@dataclass(frozen=True)
+class FrameActions:
+    """ActivityRuntime output for one frame, rows = kept boxes (input pixels)."""
+
+    xyxy: np.ndarray          # (K, 4) float32
+    conf: np.ndarray          # (K,) float32 sigmoid of the confidence head (blended with the detector score: det_weight)
+    track: np.ndarray         # (K,) int64, -1 while tentative
+    primary_p: np.ndarray     # (K, n_primary) float32
+    secondary_p: np.ndarray   # (K, n_secondary) float32

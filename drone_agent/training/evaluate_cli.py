@@ -121,13 +121,13 @@ def load_perception(weights: Path | None, threads: int, int8: bool = True, **opt
     """Perception.load(weights, ...) (``options``: inference.load_options); _CannotLoad with a
     one-line reason when it cannot."""
     try:
-        from drone_agent.perception.pipeline import Perception
+        from drone_agent.onboard.loader import load
     except ImportError as exc:
         if weights is None:
             raise _CannotLoad(f"{NO_WEIGHTS_MESSAGE} (perception pipeline not importable: {exc})") from None
         raise _CannotLoad(f"perception pipeline not importable: {exc}") from None
     try:
-        return Perception.load(weights, threads=threads, int8=int8, **options)
+        return load(weights, threads=threads, int8=int8, **options)
     except WeightsError as exc:
         if weights is None:
             raise _CannotLoad(f"{NO_WEIGHTS_MESSAGE} ({exc})") from None
@@ -251,7 +251,8 @@ def main(args: argparse.Namespace) -> int:
         args.split = DEFAULT_SPLIT if args.split is None else args.split
         args.label_set = LABEL_SETS[0] if args.label_set is None else args.label_set
     try:
-        options = inference.load_options(args.input_wh, args.tiles, args.tile_overlap)
+        options = inference.load_options(args.input_wh, args.tiles, args.tile_overlap, args.provider, args.yolo,
+                                         args.person_class)
         data = _check_before_work(args)
     except FleetError as exc:
         return fail(PROG, exc, EXIT_USAGE)

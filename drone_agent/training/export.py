@@ -1,7 +1,15 @@
-"""`drone-agent export`: a detector checkpoint -> ONNX (conv+BN fused), checked with onnxruntime.
-For a joint checkpoint (the shipped default) its detector part is exported.
+"""`drone-agent export`: a checkpoint -> the on-board model file, or its detector network alone as ONNX.
 
+    drone-agent export --weights W.pt --out model.onnx.zip [--no-int8]
     drone-agent export --weights W.pt --out model.onnx [--size 960x544] [--no-check]
+
+``--out *.onnx.zip`` writes the on-board model file (training/onboard_export.py,
+drone_agent/onboard/model_file.py): every network of the pipeline as an ONNX graph with the settings
+between them and an int8 copy of the detector network, each graph checked against torch; `run`,
+`detect`, `evaluate` and `fleet-sim` load it with ``--weights`` (the shipped one by default).
+
+Any other ``--out`` writes the detector network alone (conv+BN fused), checked with onnxruntime,
+for other tools; for a joint checkpoint (the shipped default) its detector part is exported.
 
 Input "image" (1, 3, H, W) RGB in [0, 1] (H, W: --size rounded up to multiples of 32); outputs
 "features" (F_t), "seg_logits", "reg", as POINet.forward (the dense baseline's: "features",
@@ -34,6 +42,7 @@ from torch import Tensor
 
 from common.cli import EXIT_RUNTIME, EXIT_USAGE, EXIT_WEIGHTS, ensure_writable_file, fail, positive_int, set_examples
 from common.errors import ConfigError, WeightsError
+from drone_agent.onboard.model_file import SUFFIX as MODEL_SUFFIX
 from drone_agent.perception.pipeline import (
     DEFAULT_INPUT_WH,
     build_detector,
@@ -44,29 +53,9 @@ from drone_agent.perception.pipeline import (
     read_checkpoint,
 )
 from drone_agent.perception.postprocess import PostConfig, RefinerPost
-from drone_agent.perception.refine import apply_hypotheses
+from drone_agent.training.onboard_export import CHECK_ATOL, ExportCheckError, RefinerGraph, export_model
 
 REFINER_INPUTS = ("features", "seg_prob", "image", "boxes")
-CHECK_ATOL = 1e-3
-
-
-class ExportCheckError(WeightsError):
-    """The exported ONNX model does not reproduce the torch outputs."""
-
-
-class RefinerGraph(torch.nn.Module):
-    """One pass of a detector's box refiner over one image's boxes, as a graph of tensors only."""
-
-    def __init__(self, refiner: torch.nn.Module, stride: int):
-        super().__init__()
-        self.refiner, self.stride = refiner, stride
-
-    def forward(self, features, seg_prob, image, boxes):
-        idx = torch.zeros_like(boxes[:, 0], dtype=torch.int64)
-        maps, img, log_wh, squares = self.refiner.inputs(features, seg_prob, image, boxes, idx, self.stride)
-        deltas, logits = self.refiner(maps, img, log_wh)
-        refined = apply_hypotheses(boxes, squares, deltas)  # box i's K hypotheses at rows i * K ...
-        return (refined,) if logits is None else (refined, torch.sigmoid(logits).reshape(-1))
 
 
 def _check(path: Path, inputs: dict, ref) -> float:
@@ -158,6 +147,7 @@ def export_onnx(weights: str | Path | None, out: Path, size_wh: tuple[int, int] 
 
 PROG = "drone-agent export"
 EXAMPLES = (
+    "drone-agent export --out model.onnx.zip                  # the whole pipeline, for run / detect",
     "drone-agent export --out model.onnx",
     "drone-agent export --weights runs/det.pt --out det.onnx --size 1280x720",
 )
@@ -182,12 +172,14 @@ def opset_arg(text: str) -> int:
 def add_arguments(p) -> None:
     set_examples(p, EXAMPLES)
     p.add_argument("--weights", default=None, help="checkpoint; none given: the shipped weights")
-    p.add_argument("--out", required=True, metavar="FILE.onnx",
-                   help="ONNX file to write, with its sidecar FILE.onnx.json (and FILE.refiner.onnx for a box refiner)")
+    p.add_argument("--out", required=True, metavar="FILE",
+                   help="FILE.onnx.zip: the on-board model file (every graph + settings); FILE.onnx: the detector network "
+                        "alone, with its sidecar FILE.onnx.json (and FILE.refiner.onnx for a box refiner)")
     p.add_argument("--size", type=size_arg, default=None, metavar="WxH",
                    help="network input size, rounded up to multiples of 32; none given: the checkpoint's (e.g. 960x544)")
     p.add_argument("--opset", type=opset_arg, default=17, help="ONNX opset")
-    p.add_argument("--no-check", action="store_true", help="skip the onnxruntime comparison")
+    p.add_argument("--no-check", action="store_true", help="skip the onnxruntime comparison (.onnx only)")
+    p.add_argument("--no-int8", action="store_true", help="model file without the int8 detector network")
 
 
 def main(args) -> int:
@@ -199,6 +191,8 @@ def main(args) -> int:
     except ConfigError as exc:
         return fail(PROG, exc, EXIT_USAGE)
     size = parse_size(args.size) if isinstance(args.size, str) else args.size
+    if out.name.endswith(MODEL_SUFFIX):
+        return _main_model(args, out)
     try:
         info = export_onnx(args.weights, out, size, args.opset, check=not args.no_check)
     except ExportCheckError as exc:
@@ -212,4 +206,22 @@ def main(args) -> int:
     diff = info.get("max_abs_diff")
     print(f"wrote {args.out} ({info['model_id']}, input {info['input_wh'][0]}x{info['input_wh'][1]}"
           + (f", max |onnx - torch| = {diff:.1e})" if diff is not None else ")"))
+    return 0
+
+
+def _main_model(args, out: Path) -> int:
+    if args.size is not None:
+        return fail(PROG, f"expected no --size for a model file (its graphs take any input size; run / detect take "
+                          f"--input-size), got {args.size}", EXIT_USAGE)
+    try:
+        info = export_model(args.weights, out, int8=not args.no_int8)
+    except ExportCheckError as exc:
+        return fail(PROG, exc, EXIT_RUNTIME)
+    except WeightsError as exc:
+        return fail(PROG, exc, EXIT_WEIGHTS)
+    except OSError as exc:
+        return fail(PROG, f"expected to write {out}, got {exc}", EXIT_RUNTIME)
+    diff = max(info["export"]["max_abs_diff"].values())
+    print(f"wrote {out} ({info['model_id']}, graphs {', '.join(sorted(info['export']['max_abs_diff']))}"
+          f"{' + int8 detector' if info['export']['int8_calibration'] else ''}, max |onnx - torch| = {diff:.1e})")
     return 0

@@ -101,7 +101,7 @@ CASES = [
     (RUN + ["--perception-factory", "no_such_module_x:F"], 2, "expected an importable perception factory"),
     (RUN + ["--perception-factory", "no-colon"], 2, "expected a perception factory as module:name"),
     (RUN + ["--perception-factory", "tests.doubles:NoWeightsPerception"], 3, "no usable model weights"),
-    (RUN + ["--weights", "{tmp}/none.pt"], 3, "no usable model weights: expected a checkpoint file"),
+    (RUN + ["--weights", "{tmp}/none.pt"], 3, "no usable model weights: expected a model file (.onnx.zip) or a torch checkpoint (.pt), got missing path"),
     (RUN + ["--bogus", "1"], 2, "unrecognized arguments: --bogus 1"),
 ]
 

@@ -290,7 +290,7 @@ ERRORS = [
     ("out is a file", "good.png", [], "a_file", 2, "expected --out to be a folder"),
     ("out under a file", "good.png", [], "a_file/o", 2, "which is a file"),
     ("out is the source folder", "good.png", [], ".", 2, "would overwrite"),
-    ("missing weights", "good.png", ["--weights", "none.pt"], "o", 3, "expected a checkpoint file, got missing path"),
+    ("missing weights", "good.png", ["--weights", "none.pt"], "o", 3, "or a torch checkpoint (.pt), got missing path"),
     ("invalid weights", "good.png", ["--weights", "junk.pt"], "o", 3, "unreadable file"),
     ("bad factory", "good.png", ["--perception-factory", "no_such_module:X"], "o", 2, "perception factory"),
 ]

@@ -141,10 +141,10 @@ def test_too_few_frames_is_a_clear_error(data_root, max_frames, ok):
 
 
 def fake_pipeline(monkeypatch, load):
-    """Install a stand-in drone_agent.perception.pipeline whose Perception.load is ``load``."""
-    module = types.ModuleType("drone_agent.perception.pipeline")
-    module.Perception = type("Perception", (), {"load": staticmethod(load)})
-    monkeypatch.setitem(sys.modules, "drone_agent.perception.pipeline", module)
+    """Install a stand-in drone_agent.onboard.loader whose load is ``load``."""
+    module = types.ModuleType("drone_agent.onboard.loader")
+    module.load = load
+    monkeypatch.setitem(sys.modules, "drone_agent.onboard.loader", module)
 
 
 def test_cli_writes_json_plots_and_coco(data_root, tmp_path, monkeypatch, capsys):
@@ -218,7 +218,7 @@ def test_cli_without_weights_exits_3(data_root, tmp_path, monkeypatch, capsys, n
             raise WeightsError(f"expected weights at drone_agent/weights/default.pt, got none (asked {weights})")
         fake_pipeline(monkeypatch, load)
     else:
-        monkeypatch.setitem(sys.modules, "drone_agent.perception.pipeline", None)  # import raises ImportError
+        monkeypatch.setitem(sys.modules, "drone_agent.onboard.loader", None)  # import raises ImportError
     out = tmp_path / "eval.json"
     rc = cli.main(["evaluate", "--data", str(data_root), "--json", str(out)])
     err = capsys.readouterr().err
