@@ -14,7 +14,9 @@ ends the source (``ended``; ``latest`` then returns None at once).
 Source specs (:func:`make_reader`): ``0`` (camera index), ``rtsp://...`` / ``/dev/video0`` (a
 live stream), ``path/to/video.mp4``, ``path/to/folder`` (images, sorted by name),
 ``synthetic:SEED`` (:class:`drone_agent.data.synth.SceneStream`, rendered at the wall time since
-the scene's epoch; endless; each frame carries the scene's camera pose and origin).
+the scene's epoch; endless; each frame carries the scene's camera pose and origin), or
+``synthetic:SEED:VIEW``: view VIEW (0, 1, ...) of one world shared by several drones
+(:class:`drone_agent.data.world.SharedWorld`: the same people in every view, scripted events).
 """
 
 from __future__ import annotations
@@ -188,8 +190,9 @@ class SyntheticReader:
     processing of that one, and no rendered frame is wasted."""
 
     def __init__(self, seed: int, *, fps: float | None = None, epoch_s: float | None = None,
-                 size: tuple[int, int] | None = None, clock: Clock = time.time):
-        self.name = f"{SYNTHETIC_PREFIX}{seed}"
+                 size: tuple[int, int] | None = None, clock: Clock = time.time, view: int | None = None):
+        self.name = f"{SYNTHETIC_PREFIX}{seed}" + ("" if view is None else f":{view}")
+        self.view = view
         self.rejected = 0
         self.on_demand = True
         self.period_s = 1.0 / (fps or DEFAULT_PACED_FPS)
@@ -205,7 +208,13 @@ class SyntheticReader:
     def open(self) -> None:
         from drone_agent.data.synth import SceneStream
 
-        self._stream = SceneStream(self.seed) if self._size is None else SceneStream(self.seed, size=self._size)
+        size = {} if self._size is None else {"size": self._size}
+        if self.view is None:
+            self._stream = SceneStream(self.seed, **size)
+        else:
+            from drone_agent.data.world import SharedWorld
+
+            self._stream = SharedWorld(self.seed, self.view, **size)
         self._start_s = self._clock() if self._epoch_s is None else self._epoch_s
         self._index = 0
         self._last_t_s = 0.0
@@ -226,23 +235,31 @@ class SyntheticReader:
         self._stream = None
 
 
-def parse_synthetic_seed(spec: str) -> int | None:
-    """The seed of a ``synthetic:SEED`` spec, None for other specs, SourceError if malformed."""
+def parse_synthetic(spec: str) -> tuple[int, int | None] | None:
+    """(seed, view) of a ``synthetic:SEED`` (view None) or ``synthetic:SEED:VIEW`` spec, None for
+    other specs, SourceError if malformed."""
     if not spec.startswith(SYNTHETIC_PREFIX):
         return None
-    text = spec[len(SYNTHETIC_PREFIX):]
-    if not text.isdigit():
-        raise SourceError(f"expected synthetic:SEED with a non-negative integer seed, got {spec!r}")
-    return int(text)
+    seed, _, view = spec[len(SYNTHETIC_PREFIX):].partition(":")
+    if not seed.isdigit() or (_ and not (view.isdigit() and int(view) < 16)):
+        raise SourceError(f"expected synthetic:SEED with a non-negative integer seed (or synthetic:SEED:VIEW with a view "
+                          f"in [0, 16)), got {spec!r}")
+    return int(seed), (int(view) if _ else None)
+
+
+def parse_synthetic_seed(spec: str) -> int | None:
+    """The seed of a ``synthetic:SEED[:VIEW]`` spec, None for other specs, SourceError if malformed."""
+    parsed = parse_synthetic(spec)
+    return None if parsed is None else parsed[0]
 
 
 def make_reader(spec: str, *, fps: float | None = None, epoch_s: float | None = None, clock: Clock = time.time) -> Reader:
     """The reader a source spec names (see the module docstring); SourceError if none fits."""
     if not isinstance(spec, str) or not spec:
         raise SourceError(f"expected a source (camera index, video, folder or synthetic:SEED), got {spec!r}")
-    seed = parse_synthetic_seed(spec)
-    if seed is not None:
-        return SyntheticReader(seed, fps=fps, epoch_s=epoch_s, clock=clock)
+    parsed = parse_synthetic(spec)
+    if parsed is not None:
+        return SyntheticReader(parsed[0], fps=fps, epoch_s=epoch_s, clock=clock, view=parsed[1])
     if spec.isdigit():
         return CaptureReader(int(spec), live=True, fps=None, clock=clock)
     if "://" in spec or spec.startswith("/dev/"):

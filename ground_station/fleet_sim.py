@@ -1,11 +1,20 @@
 """`fleet-sim`: the demo. A router, N simulated drones and the ground station on this machine.
 
-    fleet-sim --drones N --duration S [--seed S] [--weights W] [--no-mavlink] [--perception-factory M:N]
+    fleet-sim --drones N --duration S [--seed S] [--weights W] [--no-mavlink] [--separate-scenes]
+              [--no-events] [--http HOST:PORT] [--perception-factory M:N]
 
 It starts ``field-router`` on a free 127.0.0.1 port (and waits for its endpoint line), the
-ground station (``ground-station --connect EP --db runs/fleet-sim.db``) and N agents
-(``drone-agent run --source synthetic:<seed+i>``: a different scene and flight path each, the
-shipped weights unless ``--weights``). Each agent gets a simulated MAVLink flight controller
+ground station (``ground-station --connect EP --db runs/fleet-sim.db --http HOST:PORT``, the
+operator's page; its URL is printed) and N agents. By default the drones fly over one shared
+world (``drone-agent run --source synthetic:<seed>:<i>``, drone_agent/data/world.py): the same
+people in every view, neighbouring footprints overlapping, so the ground station fuses the people
+two drones see. Scripted events an operator must see within the first minute: a person lies down
+and stays (a possible casualty), a person walks into a zone given to the ground station
+(``OUT/fleet-sim/zones.json``), and one drone goes silent at ``--silent-at`` seconds (its agent
+is stopped with SIGSTOP: no reports, its link times out). ``--no-events`` leaves out the zone and
+the silent drone; ``--separate-scenes`` gives each drone its own scene (``synthetic:<seed+i>``,
+the old demo; no scripted events). The shipped weights unless ``--weights``. Each agent gets a
+simulated MAVLink flight controller
 (drone_agent/sim_fc.py, a thread of this process) flying its scene's camera path, so the MAVLink
 pose and the pixels agree; it sends to the agent's own UDP loopback port (the agent listens with
 ``--mavlink udpin:127.0.0.1:PORT``). ``--no-mavlink``: the agents use the scene's own pose.
@@ -59,6 +68,8 @@ SUMMARY_PERIOD_S = 2.0
 CHILD_SELF_STOP_MARGIN_S = 30.0  # agents bound their own run, in case fleet-sim is killed outright
 WEIGHTS_EXIT = EXIT_WEIGHTS
 MAX_DRONES = 16
+SHARED_LYING_S = 10.0  # the ground station's --lying-s in the shared world (the scripted casualty lies down at 6 s)
+SHARED_STALE_S = 5.0
 PROG = "fleet-sim"
 _FACTORY_RE = re.compile(r"[A-Za-z_][\w.]*:[A-Za-z_]\w*")  # as drone_agent/config.py checks it
 
@@ -190,11 +201,16 @@ class DronePlan:
     uav: str
     seed: int
     mavlink_port: int | None
+    view: int | None = None  # view of the shared world of ``seed``; None: the drone's own scene
+
+    @property
+    def source(self) -> str:
+        return f"synthetic:{self.seed}" + ("" if self.view is None else f":{self.view}")
 
 
 def agent_command(plan: DronePlan, endpoint: str, args, *, scene_epoch_s: float | None = None,
                   mount_pitch_deg: float | None = None, mount_hfov_deg: float | None = None) -> list[str]:
-    cmd = module_cmd("drone_agent.cli", "run", "--uav-id", plan.uav, "--source", f"synthetic:{plan.seed}",
+    cmd = module_cmd("drone_agent.cli", "run", "--uav-id", plan.uav, "--source", plan.source,
                      "--connect", endpoint, "--threads", str(args.threads), "--max-rate", str(args.max_rate),
                      "--duration", str(args.duration + CHILD_SELF_STOP_MARGIN_S))
     if args.weights:
@@ -216,14 +232,32 @@ def start_flight_controller(plan: DronePlan):
     (controller, scene epoch, mount). The epoch is taken just before the controller starts, so the
     agent's scene time and the controller's flight time agree to about a millisecond."""
     from drone_agent.data.synth import SceneStream
+    from drone_agent.data.world import SharedWorld
     from drone_agent.sim_fc import SimFlightController, scene_flight
 
-    scene = SceneStream(plan.seed)
+    scene = SceneStream(plan.seed) if plan.view is None else SharedWorld(plan.seed, plan.view)
     path, mount = scene_flight(scene.camera_pose, scene.origin_lat_deg, scene.origin_lon_deg)
     fc = SimFlightController(f"udpout:127.0.0.1:{plan.mavlink_port}", path)
     epoch_s = time.time()
     fc.start()
     return fc, epoch_s, mount
+
+
+def write_world_zone(path: Path) -> Path:
+    """The shared world's scripted zone (drone_agent/data/world.py ZONE_EN) as a ground-station
+    zone file in lat/lon of the scene origin."""
+    import json
+
+    import numpy as np
+
+    from common.geo import en_to_latlon
+    from drone_agent.data.synth import DEFAULT_ORIGIN_LAT_DEG, DEFAULT_ORIGIN_LON_DEG
+    from drone_agent.data.world import ZONE_EN
+
+    lat, lon = en_to_latlon(DEFAULT_ORIGIN_LAT_DEG, DEFAULT_ORIGIN_LON_DEG, np.array(ZONE_EN))
+    zone = {"name": "river", "polygon": [[round(float(a), 7), round(float(b), 7)] for a, b in zip(lat, lon)]}
+    path.write_text(json.dumps({"zones": [zone]}, indent=1) + "\n")
+    return path
 
 
 def check_weights(weights: str | None) -> str | None:
@@ -366,6 +400,8 @@ EXAMPLES = [
     "fleet-sim --drones 3 --duration 60",
     "fleet-sim --drones 2 --duration 120 --seed 7 --weights drone_agent/weights/dense_joint.pt --out runs/demo",
     "fleet-sim --drones 4 --no-mavlink --fps 5 --max-rate 5",
+    "fleet-sim --drones 3 --http 0.0.0.0:8080 --silent-at 30",
+    "fleet-sim --drones 2 --separate-scenes --no-events",
 ]
 
 
@@ -397,6 +433,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=positive_float, metavar="FPS",
                    help="synthetic frames per second per drone at most; not given: the agent's own, 10")
     p.add_argument("--out", type=Path, default=Path("runs"), metavar="DIR", help="folder for fleet-sim.db and logs")
+    p.add_argument("--separate-scenes", action="store_true",
+                   help="each drone flies its own scene (synthetic:<seed+i>) instead of one shared world; no scripted events")
+    p.add_argument("--no-events", action="store_true", help="no zone and no silent drone (the shared world's people stay)")
+    p.add_argument("--silent-at", type=positive_float, default=40.0, metavar="S",
+                   help="the last drone goes silent (its agent is stopped) this many seconds in (with 2 drones or more)")
+    p.add_argument("--http", metavar="HOST:PORT", help="the operator's page; not given: 127.0.0.1 on a free port")
     return p
 
 
@@ -415,6 +457,13 @@ def main(argv: list[str] | None = None) -> int:
         ensure_writable_dir(log_dir, "output folder (--out)")
         if db_path.is_dir():
             raise ConfigError(f"expected {db_path} to be a SQLite file or missing, got a folder")
+        http = args.http or f"127.0.0.1:{free_port()}"
+        from ground_station.web.server import parse_listen
+
+        http_host, http_port = parse_listen(http)
+        if http_port == 0:
+            http_port = free_port()
+            http = f"{http_host}:{http_port}"
     except ConfigError as exc:
         return fail(PROG, exc, EXIT_USAGE)
     if args.perception_factory is None and args.weights is not None and not Path(args.weights).is_file():
@@ -438,17 +487,27 @@ def main(argv: list[str] | None = None) -> int:
     watcher = None
     start = time.monotonic()
     failed: list[str] = []
+    silenced: list[Child] = []
     exit_code = 0
     try:
         router, endpoint = start_router(log_dir, die_with_parent=True)
         children.append(router)
         print(f"fleet-sim: router {endpoint} (pid {router.pid}); logs in {log_dir}", flush=True)
-        gs = Child.start("ground-station", module_cmd("ground_station.cli", "--connect", endpoint, "--db", str(db_path)),
-                         log_dir, die_with_parent=True)
+        shared = not args.separate_scenes
+        gs_args = ["--connect", endpoint, "--db", str(db_path), "--http", http]
+        if shared:
+            gs_args += ["--lying-s", f"{SHARED_LYING_S:g}", "--stale-s", f"{SHARED_STALE_S:g}"]
+            if not args.no_events:
+                gs_args += ["--zone", str(write_world_zone(log_dir / "zones.json"))]
+        gs = Child.start("ground-station", module_cmd("ground_station.cli", *gs_args), log_dir, die_with_parent=True)
         children.append(gs)
+        host = f"[{http_host}]" if ":" in http_host else http_host
         print(f"fleet-sim: ground station (pid {gs.pid}), db {db_path}", flush=True)
+        print(f"fleet-sim: operator page at http://{host}:{http_port}/", flush=True)
+        silent = None  # (child, at_s) of the drone that goes silent
         for i in range(args.drones):
-            plan = DronePlan(f"uav-{i + 1}", args.seed + i, None if args.no_mavlink else free_port(socket.SOCK_DGRAM))
+            mavlink_port = None if args.no_mavlink else free_port(socket.SOCK_DGRAM)
+            plan = DronePlan(f"uav-{i + 1}", args.seed if shared else args.seed + i, mavlink_port, i if shared else None)
             extra = {}
             if plan.mavlink_port is not None:
                 fc, epoch_s, mount = start_flight_controller(plan)
@@ -456,8 +515,10 @@ def main(argv: list[str] | None = None) -> int:
                 extra = dict(scene_epoch_s=epoch_s, mount_pitch_deg=mount.pitch_deg, mount_hfov_deg=mount.hfov_deg)
             agent = Child.start(plan.uav, agent_command(plan, endpoint, args, **extra), log_dir)
             children.append(agent)
-            print(f"fleet-sim: {plan.uav} (pid {agent.pid}) on synthetic:{plan.seed}"
+            print(f"fleet-sim: {plan.uav} (pid {agent.pid}) on {plan.source}"
                   + (f", MAVLink on udp {plan.mavlink_port}" if plan.mavlink_port else ", scene pose"), flush=True)
+        if shared and not args.no_events and args.drones >= 2 and args.silent_at < args.duration:
+            silent = (children[-1], args.silent_at)
         watcher = FleetWatcher(endpoint)
         start = time.monotonic()
         next_summary = start + SUMMARY_PERIOD_S
@@ -471,6 +532,12 @@ def main(argv: list[str] | None = None) -> int:
                           file=sys.stderr, flush=True)
                 exit_code = 1
                 break
+            if silent is not None and time.monotonic() - start >= silent[1]:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(silent[0].pid, signal.SIGSTOP)
+                print(f"fleet-sim: {silent[0].name} goes silent (its agent is stopped) at t={silent[1]:g} s", flush=True)
+                silenced.append(silent[0])
+                silent = None
             if time.monotonic() >= next_summary:
                 print(format_summary(watcher.summary, time.monotonic() - start, int(time.time() * 1000)), flush=True)
                 next_summary += SUMMARY_PERIOD_S
@@ -494,6 +561,9 @@ def main(argv: list[str] | None = None) -> int:
         order = [c for c in children if c.name == "ground-station"] + \
                 [c for c in children if c.name not in ("ground-station", "router")] + \
                 [c for c in children if c.name == "router"]
+        for c in silenced:  # stopped on purpose: let it go on, so it can stop cleanly
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(c.pid, signal.SIGCONT)
         for c in order:
             was_alive = c.alive()
             code = c.stop()

@@ -200,6 +200,10 @@ def test_fleet_sim_runs_and_cleans_up(tmp_path):
         assert m and int(m.group(1)) > 10 and m.group(2) == "3" and m.group(3) == "3", final
     assert (tmp_path / "runs" / "fleet-sim.db").exists()
     assert "pose mavlink" in (tmp_path / "runs" / "fleet-sim" / "uav-1.log").read_text()
+    # one shared world (a view each), the operator's page on, the world's zone given to the ground station
+    assert "uav-1 (pid" in out and "on synthetic:0:0," in out and "on synthetic:0:1," in out
+    assert re.search(r"fleet-sim: operator page at http://127\.0\.0\.1:\d+/", out), out
+    assert "river" in (tmp_path / "runs" / "fleet-sim" / "zones.json").read_text()
 
 
 def test_fleet_sim_shuts_down_when_a_child_dies(tmp_path):
