@@ -11,6 +11,12 @@ Report v1 (12 fields)::
      lat_e7: int32 | nil, lon_e7: int32 | nil, alt_dm: int16 | nil, heading_cdeg: uint16 | nil,
      gps_fix: bool, people: bin]
 
+An optional 13th field ``boot: uint32`` names the agent's run (a random number drawn when the
+agent starts): ``seq`` counts within one boot, so a restarted drone's seq starts afresh without
+looking like a duplicate, and reports of an earlier run sent late (store-and-forward) are told
+apart. A report without it (12 fields, as sent by older agents) is as valid as before; the
+ground station then infers restarts from the stamps. The field costs 5 bytes.
+
 ``people`` is a msgpack bin of fixed-size 25-byte little-endian records (``PERSON_RECORD``), one
 per person, so a person costs 25 bytes whatever its values (msgpack ints above 127 would cost
 2-5 bytes each, and an array per person another byte or two):
@@ -29,6 +35,11 @@ Status v1 (11 fields)::
 
     [1, uav, seq, stamp_ms, fps_cHz: uint (fps x 100), frames_dropped: uint, camera_ok: bool,
      gps_fix: bool, link_ok: bool, model_id: str, queue_depth: uint]
+
+optionally followed by three more (14 fields): ``boot: uint32 | nil`` (as in the report),
+``backlog: uint | nil`` (reports waiting in the agent's store-and-forward queue) and
+``matched: bool | nil`` (whether any subscriber matched the agent's reports when it was sent;
+False: the reports go to the queue, not to the router).
 
 Alert v1 (10 fields)::
 
@@ -68,6 +79,7 @@ MAX_PEOPLE = 1024
 MAX_PAYLOAD_BYTES = 64 * 1024
 MAX_UINT = 2**63 - 1  # stamp_ms, counters
 MAX_SEQ = 2**32 - 1  # a report's seq: 4.5 years at 30 fps; it restarts at 0 with the agent
+MAX_BOOT = 2**32 - 1  # a run's random boot id
 MAX_TRACK = 2**32 - 1
 MAX_FRAME_SIDE = 0xFFFF
 ALT_DM_RANGE = (-32768, 32767)  # +-3.2 km above ground (int16 dm): anything else is a broken sensor
@@ -107,6 +119,7 @@ class Report:
     heading_deg: float | None
     gps_fix: bool
     people: tuple[PersonReport, ...]
+    boot: int | None = None  # the agent run's id (seq counts within one boot); None: not sent
 
 
 @dataclass(frozen=True, slots=True)
@@ -121,6 +134,9 @@ class Status:
     link_ok: bool
     model_id: str
     queue_depth: int
+    boot: int | None = None  # the three optional fields: all None -> the 11-field form
+    backlog: int | None = None  # reports waiting in the store-and-forward queue
+    matched: bool | None = None  # a subscriber matched the reports when this was sent
 
 
 @dataclass(frozen=True, slots=True)
@@ -270,6 +286,7 @@ def encode_report(report: Report) -> bytes:
     alt_dm = None if report.alt_m is None else _int(round(_float(report.alt_m, "alt_m") * 10), "alt_m x 10", *ALT_DM_RANGE)
     heading = None if report.heading_deg is None else round(_float(report.heading_deg, "heading_deg") % 360.0 * 100) % 36000
     people = b"".join(_person_record(p, w, h, i) for i, p in enumerate(report.people))
+    tail = [] if report.boot is None else [_int(report.boot, "boot", 0, MAX_BOOT)]
     return msgpack.packb(
         [
             REPORT_VERSION,
@@ -279,6 +296,7 @@ def encode_report(report: Report) -> bytes:
             w, h, lat, lon, alt_dm, heading,
             _bool(report.gps_fix, "gps_fix"),
             people,
+            *tail,
         ],
         use_bin_type=True,
     )
@@ -290,6 +308,11 @@ def encode_status(status: Status) -> bytes:
     fps = _float(status.fps, "fps")
     if not 0.0 <= fps <= 10_000.0:
         raise ReportEncodeError(f"expected fps in [0, 10000], got {fps}")
+    tail = []
+    if (status.boot, status.backlog, status.matched) != (None, None, None):
+        tail = [None if status.boot is None else _int(status.boot, "boot", 0, MAX_BOOT),
+                None if status.backlog is None else _int(status.backlog, "backlog", 0, MAX_UINT),
+                None if status.matched is None else _bool(status.matched, "matched")]
     return msgpack.packb(
         [
             STATUS_VERSION,
@@ -303,6 +326,7 @@ def encode_status(status: Status) -> bytes:
             _bool(status.link_ok, "link_ok"),
             _str(status.model_id, "model_id", MAX_MODEL_ID_LEN),
             _int(status.queue_depth, "queue_depth", 0, MAX_UINT),
+            *tail,
         ],
         use_bin_type=True,
     )
@@ -368,7 +392,7 @@ def encode_alert(alert: Alert) -> bytes:
 _UNPACK_ERRORS = (ValueError, TypeError, OverflowError, RecursionError, UnicodeDecodeError, msgpack.UnpackException)
 
 
-def _unpack(data: Any, what: str, version: int, n_fields: int) -> list:
+def _unpack(data: Any, what: str, version: int, n_fields: int | tuple[int, ...]) -> list:
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise ReportDecodeError(f"expected {what} payload as bytes, got {type(data).__name__}")
     if len(data) > MAX_PAYLOAD_BYTES:
@@ -387,8 +411,10 @@ def _unpack(data: Any, what: str, version: int, n_fields: int) -> list:
         raise ReportDecodeError(f"expected a {what} starting with an int version, got {msg[:1]!r}")
     if msg[0] != version:
         raise ReportDecodeError(f"expected {what} version {version}, got {msg[0]}")
-    if len(msg) != n_fields:
-        raise ReportDecodeError(f"expected a {what} v{version} of {n_fields} fields, got {len(msg)}")
+    allowed = (n_fields,) if isinstance(n_fields, int) else n_fields
+    if len(msg) not in allowed:
+        counts = " or ".join(str(n) for n in allowed)
+        raise ReportDecodeError(f"expected a {what} v{version} of {counts} fields, got {len(msg)}")
     return msg
 
 
@@ -465,7 +491,7 @@ def _decode_person(record: tuple, frame_w: int, frame_h: int, i: int) -> PersonR
 
 def decode_report(data: bytes) -> Report:
     """A fully valid Report from wire bytes, else ReportDecodeError."""
-    m = _unpack(data, "report", REPORT_VERSION, 12)
+    m = _unpack(data, "report", REPORT_VERSION, (12, 13))
     w = _wire_int(m[4], "frame width", 1, MAX_FRAME_SIDE)
     h = _wire_int(m[5], "frame height", 1, MAX_FRAME_SIDE)
     lat, lon = _wire_latlon(m[6], m[7], "uav")
@@ -490,12 +516,14 @@ def decode_report(data: bytes) -> Report:
         heading_deg=None if heading is None else heading / 100.0,
         gps_fix=_wire_bool(m[10], "gps_fix"),
         people=people,
+        boot=_wire_int(m[12], "boot", 0, MAX_BOOT) if len(m) == 13 else None,
     )
 
 
 def decode_status(data: bytes) -> Status:
     """A fully valid Status from wire bytes, else ReportDecodeError."""
-    m = _unpack(data, "status", STATUS_VERSION, 11)
+    m = _unpack(data, "status", STATUS_VERSION, (11, 14))
+    extended = len(m) == 14
     return Status(
         uav=_wire_id(validate_uav_id, m[1]),
         seq=_wire_int(m[2], "seq", 0, MAX_UINT),
@@ -507,6 +535,9 @@ def decode_status(data: bytes) -> Status:
         link_ok=_wire_bool(m[8], "link_ok"),
         model_id=_wire_str(m[9], "model_id", MAX_MODEL_ID_LEN),
         queue_depth=_wire_int(m[10], "queue_depth", 0, MAX_UINT),
+        boot=_wire_opt_int(m[11], "boot", 0, MAX_BOOT) if extended else None,
+        backlog=_wire_opt_int(m[12], "backlog", 0, MAX_UINT) if extended else None,
+        matched=(None if m[13] is None else _wire_bool(m[13], "matched")) if extended else None,
     )
 
 

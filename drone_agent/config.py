@@ -10,6 +10,7 @@ from common.errors import ConfigError, KeyExprError
 from common.geo import CameraMount, CameraPose
 from common.keys import validate_uav_id
 from common.zenoh_config import ZenohSettings, settings_json5
+from drone_agent.outbox import OutboxConfig
 from drone_agent.perception.tiling import Tiling, check_input_wh
 
 _FACTORY_RE = re.compile(r"[A-Za-z_][\w.]*:[A-Za-z_]\w*")
@@ -48,6 +49,7 @@ class AgentConfig:
     source_fps: float | None = None  # pace files / folders / synthetic at this rate (None: their own)
     scene_epoch_s: float | None = None  # synthetic: wall time of the scene's t = 0 (None: start)
     perception_factory: str | None = None  # test hook "module:name", called like Perception.load
+    outbox: OutboxConfig = OutboxConfig()  # store-and-forward of reports the router did not take
 
     def __post_init__(self) -> None:
         try:

@@ -11,7 +11,11 @@ A client session (or a peer where no router exists; multicast scouting off, via 
 
 A Zenoh client cannot open a session without a router, so the session opens in the node's
 thread, retrying until a router answers; the agent's loop never waits for it. While no router is
-connected (not yet, or lost), puts are skipped and counted (``dropped_offline``); an open client
+connected (not yet, or lost), or no subscriber matches the reports (a Zenoh publisher sends
+nothing then: the ground station is away, or an access rule keeps its subscription from the
+drone), reports go to the store-and-forward ``Outbox`` (drone_agent/outbox.py; counted in
+``dropped_offline``) and a forwarder thread sends them oldest first at the outbox's catch-up
+rate once both are back; statuses are skipped. An open client
 retries its connect endpoints by itself (``CONNECT_RETRY_JSON5``) and, once a router is back,
 re-declares its token and queryable there. Queries are handed by Zenoh to a FIFO channel and
 answered by one small thread of this module (no work in Zenoh callbacks).
@@ -21,6 +25,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from dataclasses import dataclass, replace
 
 import zenoh
@@ -28,6 +33,7 @@ import zenoh
 from common import keys
 from common.errors import ConfigError
 from common.zenoh_config import CONNECT_RETRY_JSON5, ZenohSettings, build_config, open_until_router
+from drone_agent.outbox import Outbox
 
 log = logging.getLogger(__name__)
 
@@ -39,10 +45,14 @@ class LinkCounters:
     link_ok: bool
     reports_sent: int
     statuses_sent: int
-    dropped_offline: int  # puts skipped because no router was connected
+    dropped_offline: int  # reports not sent at once (no router, or no subscriber matched): queued
     queries_answered: int
     reconnects: int  # times the link came back after being lost
     open_attempts: int  # zenoh.open attempts before the session opened
+    matched: bool = False  # a subscriber matches the reports now
+    backlog: int = 0  # reports waiting in the outbox
+    forwarded: int = 0  # reports sent from the outbox
+    outbox_dropped: int = 0  # reports that fell off the outbox's bound
 
 
 class AgentNode:
@@ -50,9 +60,10 @@ class AgentNode:
     thread as soon as a router answers (until then every put is dropped and counted), then the
     same thread answers latest-report queries. ``close()`` or a ``with`` block ends it."""
 
-    def __init__(self, uav_id: str, settings: ZenohSettings):
+    def __init__(self, uav_id: str, settings: ZenohSettings, outbox: Outbox | None = None):
         """``settings``: a client (or peer) session's ZenohSettings, e.g. from the zenoh flags of
-        common/zenoh_config.py; the connect timeout is set here (one open attempt)."""
+        common/zenoh_config.py; the connect timeout is set here (one open attempt). ``outbox``:
+        where reports wait for the link (default: one in memory with the default bounds)."""
         self.uav_id = keys.validate_uav_id(uav_id)
         if settings.mode == "router":
             raise ConfigError(f"expected a client or peer session for an agent, got mode {settings.mode!r}")
@@ -80,6 +91,11 @@ class AgentNode:
         self._queries_answered = 0
         self._reconnects = 0
         self._open_attempts = 0
+        self.outbox = outbox if outbox is not None else Outbox()
+        self._matched = False
+        self._matching_listener = None
+        self._said_unmatched = False
+        self._forwarder: threading.Thread | None = None
 
     def open(self) -> AgentNode:
         """Start connecting (ConfigError at once if the settings are invalid)."""
@@ -90,7 +106,37 @@ class AgentNode:
         self._config = config
         self._thread = threading.Thread(target=self._run, name=f"zenoh {self.uav_id}", daemon=True)
         self._thread.start()
+        self._forwarder = threading.Thread(target=self._forward, name=f"outbox {self.uav_id}", daemon=True)
+        self._forwarder.start()
         return self
+
+    def _on_matching(self, status) -> None:  # a Zenoh callback: only a flag
+        self._matched = bool(status.matching)
+
+    def matched(self) -> bool:
+        """Whether a subscriber matches this drone's reports now (says so once when none does)."""
+        ok = self._matched
+        if not ok and self._link_ok and not self._said_unmatched:
+            self._said_unmatched = True
+            log.warning("no subscriber matches %s: reports wait in the outbox (is the ground station up, "
+                        "and may this drone see its subscription?)", keys.report_key(self.uav_id))
+        elif ok and self._said_unmatched:
+            self._said_unmatched = False
+            log.info("a subscriber matches %s again", keys.report_key(self.uav_id))
+        return ok
+
+    def _forward(self) -> None:
+        """Send the outbox, oldest first, at its catch-up rate while the link is up and matched."""
+        period_s = 1.0 / self.outbox.config.catchup_hz
+        while not self._stop.wait(period_s):
+            if not len(self.outbox) or not self._matched:
+                continue
+            item = self.outbox.oldest()
+            if item is None:
+                continue
+            handle, payload = item
+            if self._put("_report_pub", payload):
+                self.outbox.done(handle)
 
     def wait_open(self, timeout_s: float) -> bool:
         """Wait until the session is open (a router answered once); False on timeout."""
@@ -110,6 +156,7 @@ class AgentNode:
 
     def _declare(self, s) -> None:
         self._report_pub = s.declare_publisher(keys.report_key(self.uav_id), congestion_control=zenoh.CongestionControl.DROP)
+        self._matching_listener = self._report_pub.declare_matching_listener(self._on_matching)
         self._status_pub = s.declare_publisher(keys.status_key(self.uav_id), congestion_control=zenoh.CongestionControl.DROP)
         self._token = s.liveliness().declare_token(keys.alive_key(self.uav_id))
         self._queryable = s.declare_queryable(keys.latest_key(self.uav_id))  # default handler: a FIFO channel
@@ -165,9 +212,12 @@ class AgentNode:
                     log.debug("put failed: %s", exc)
         return False
 
-    def put_report(self, payload: bytes) -> bool:
-        """Put an encoded report; False (and counted) when no router is connected."""
-        sent = self._put("_report_pub", payload)
+    def put_report(self, payload: bytes, stamp_ms: int | None = None) -> bool:
+        """Put an encoded report; False when it went to the outbox instead (no router connected,
+        or no subscriber matched). ``stamp_ms``: its capture stamp (the outbox's age bound)."""
+        sent = self.matched() and self._put("_report_pub", payload)
+        if not sent:
+            self.outbox.put(time.time_ns() // 1_000_000 if stamp_ms is None else stamp_ms, payload)
         with self._lock:
             if sent:
                 self._reports_sent += 1
@@ -225,7 +275,8 @@ class AgentNode:
     def counters(self) -> LinkCounters:
         with self._lock:
             return LinkCounters(self._link_ok, self._reports_sent, self._statuses_sent, self._dropped_offline,
-                                self._queries_answered, self._reconnects, self._open_attempts)
+                                self._queries_answered, self._reconnects, self._open_attempts, self._matched,
+                                len(self.outbox), self.outbox.sent, self.outbox.dropped)
 
     def _serve_queries(self) -> None:
         key = keys.latest_key(self.uav_id)
@@ -252,8 +303,10 @@ class AgentNode:
         self._stop.set()
         with self._lock:
             session, self._session = self._session, None
-            handles = [self._token, self._queryable, self._crop_queryable, self._report_pub, self._status_pub]
+            handles = [self._matching_listener, self._token, self._queryable, self._crop_queryable, self._report_pub,
+                       self._status_pub]
             self._token = self._queryable = self._crop_queryable = self._report_pub = self._status_pub = None
+            self._matching_listener = None
             self._link_ok = False
         for obj in handles:
             if obj is not None:
@@ -261,6 +314,13 @@ class AgentNode:
                     obj.undeclare()
                 except zenoh.ZError as exc:
                     log.debug("undeclare: %s", exc)
+        if self._forwarder is not None:
+            self._forwarder.join(2.0)
+            self._forwarder = None
+        if len(self.outbox):
+            log.warning("%d report(s) still in the outbox at exit%s", len(self.outbox),
+                        "" if self.outbox.config.path is None else f" (kept in {self.outbox.config.path})")
+        self.outbox.close()
         if self._thread is not None:
             self._thread.join(OPEN_ATTEMPT_MS / 1000.0 + 2.0)
             if self._thread.is_alive():

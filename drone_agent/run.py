@@ -24,6 +24,7 @@ import importlib
 import logging
 import math
 import os
+import secrets
 import signal
 import sys
 import threading
@@ -110,7 +111,7 @@ def _finite_or_none(value: float) -> float | None:
 
 
 def build_report(uav: str, seq: int, stamp_s: float, frame_wh: tuple[int, int], dets: Detections,
-                 fix: PoseFix | None, max_people: int = MAX_REPORT_PEOPLE) -> Report:
+                 fix: PoseFix | None, max_people: int = MAX_REPORT_PEOPLE, boot: int | None = None) -> Report:
     """A Report of one frame's detections (the most confident ``max_people``), each person
     located on the ground by the bottom-centre of its box when ``fix`` is given."""
     order = np.argsort(-dets.conf, kind="stable")[:max_people]
@@ -147,6 +148,7 @@ def build_report(uav: str, seq: int, stamp_s: float, frame_wh: tuple[int, int], 
         heading_deg=None if fix is None else fix.heading_deg,
         gps_fix=fix is not None,
         people=tuple(people),
+        boot=boot,
     )
 
 
@@ -263,8 +265,10 @@ def run_agent(config: AgentConfig, stop: threading.Event, *, node=None, clock: C
     mount = config.camera_mount()
     if node is None:
         from drone_agent.node import AgentNode
+        from drone_agent.outbox import Outbox
 
-        node = AgentNode(config.uav_id, config.zenoh)
+        node = AgentNode(config.uav_id, config.zenoh, outbox=Outbox(config.outbox))
+    boot = secrets.randbits(32)  # this run's id: seq counts within it (common/report.py)
     limiter = RateLimiter(config.max_rate_hz)
     ring = FrameRing()  # recent frames for fleet/<uav>/crop (a person's picture, only when asked)
     if hasattr(node, "set_crop_source"):
@@ -297,11 +301,12 @@ def run_agent(config: AgentConfig, stop: threading.Event, *, node=None, clock: C
                 ring.add(frame.image, dets.xyxy, dets.track, round(frame.stamp_s * 1000))
                 if limiter.allow(time.monotonic()):
                     last_fix = resolve_pose(frame, config, mount, telemetry)
-                    payload = encode_report(build_report(config.uav_id, seq, frame.stamp_s, frame.frame_wh, dets, last_fix))
+                    report = build_report(config.uav_id, seq, frame.stamp_s, frame.frame_wh, dets, last_fix, boot=boot)
+                    payload = encode_report(report)
                     seq += 1
                     c.reports += 1
                     node.set_latest(payload)
-                    node.put_report(payload)
+                    node.put_report(payload, report.stamp_ms)
                 else:
                     c.limited += 1
             elif source.ended:
@@ -309,7 +314,7 @@ def run_agent(config: AgentConfig, stop: threading.Event, *, node=None, clock: C
                 break
             now = time.monotonic()
             if now >= next_status:
-                _status(config, node, source, telemetry, c, last_fix, model_id, status_seq, now - last_status, clock)
+                _status(config, node, source, telemetry, c, last_fix, model_id, status_seq, now - last_status, clock, boot)
                 status_seq += 1
                 last_status = now
                 next_status = max(next_status + config.status_period_s, now)
@@ -325,7 +330,7 @@ def run_agent(config: AgentConfig, stop: threading.Event, *, node=None, clock: C
 
 
 def _status(config, node, source: FrameSource, telemetry, c: _Counters, fix: PoseFix | None, model_id: str,
-            seq: int, period_s: float, clock) -> None:
+            seq: int, period_s: float, clock, boot: int | None = None) -> None:
     src = source.status()
     fps = c.frames_since_status / period_s if period_s > 0 else 0.0
     infer_ms = c.infer_ms_sum / c.frames_since_status if c.frames_since_status else 0.0
@@ -337,15 +342,17 @@ def _status(config, node, source: FrameSource, telemetry, c: _Counters, fix: Pos
         t = telemetry.status()
         mav = f", mavlink {'ok' if t.get('link_ok') else 'LOST'} fix {bool(t.get('gps_fix'))}"
     link_ok = node.link_ok()
+    k = node.counters()
     status = Status(uav=config.uav_id, seq=seq, stamp_ms=int(clock() * 1000), fps=min(fps, 10_000.0),
                     frames_dropped=src.frames_dropped, camera_ok=src.ok, gps_fix=gps_fix, link_ok=link_ok,
-                    model_id=model_id, queue_depth=source.queue_depth)
+                    model_id=model_id, queue_depth=source.queue_depth, boot=boot, backlog=k.backlog,
+                    matched=k.matched)
     node.put_status(encode_status(status))
-    k = node.counters()
     log.info("%s: %.1f fps, %.0f ms/frame, %d people, reports %d (sent %d, offline-dropped %d, limited %d), "
-             "frames dropped %d, camera %s, pose %s, link %s%s", config.uav_id, fps, infer_ms, c.people, c.reports,
-             k.reports_sent, k.dropped_offline, c.limited, src.frames_dropped, "ok" if src.ok else "LOST",
-             fix.source if fix else "none", "ok" if link_ok else "DOWN", mav)
+             "frames dropped %d, camera %s, pose %s, link %s%s, outbox %d (forwarded %d, fell off %d)%s", config.uav_id,
+             fps, infer_ms, c.people, c.reports, k.reports_sent, k.dropped_offline, c.limited, src.frames_dropped,
+             "ok" if src.ok else "LOST", fix.source if fix else "none", "ok" if link_ok else "DOWN", mav, k.backlog,
+             k.forwarded, k.outbox_dropped, "" if k.matched or not link_ok else ", NO SUBSCRIBER MATCHES the reports")
 
 
 # --------------------------------------------------------------------------- command line
@@ -407,13 +414,18 @@ def add_arguments(parser) -> None:
                         help="synthetic: wall time of the scene's t = 0, shared with a simulated FC; none given: start")
     parser.add_argument("--status-period", dest="status_period_s", type=positive_float, default=d["status_period_s"],
                         metavar="S", help="seconds between status messages")
+    from drone_agent.outbox import add_arguments as add_outbox_arguments
+
+    add_outbox_arguments(parser)
     parser.add_argument("--perception-factory", dest="perception_factory", default=d["perception_factory"],
                         help=argparse.SUPPRESS)  # test hook, see load_perception_factory
 
 
 def config_from_args(args) -> AgentConfig:
-    values = {f.name: getattr(args, f.name) for f in fields(AgentConfig) if f.name != "zenoh"}
-    return AgentConfig(zenoh=settings_from_args(args), **values)
+    values = {f.name: getattr(args, f.name) for f in fields(AgentConfig) if f.name not in ("zenoh", "outbox")}
+    from drone_agent.outbox import config_from_args as outbox_config
+
+    return AgentConfig(zenoh=settings_from_args(args), outbox=outbox_config(args), **values)
 
 
 def main(args) -> int:

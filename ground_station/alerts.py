@@ -9,7 +9,11 @@ seen again before it counts as ended).
 
 Rules: ``LyingRule`` (a person lying for N s: possible casualty), ``ZoneRule`` (a located person
 inside a polygon zone), ``UavLostRule`` (the UAV's liveliness token was deleted),
-``UavStaleRule`` (a UAV not lost but with no report for N s).
+``UavStaleRule`` (a UAV not lost but with no report for N s), ``RouterOutageRule`` (the ground
+station's own router link is down: one alert for the outage, not one per drone; while it lasts,
+and for ``LINK_GRACE_MS`` after it, no UAV is called lost or stale, since the liveliness and
+reports of every drone go with the link), ``RefusedUavRule`` (messages of UAV ids not admitted,
+by the roster or the cap on new ids: one alert).
 
 Alert ids are key chunks (``fleet/alerts/<id>``): a type prefix and a hash of condition and
 onset time, e.g. ``cas-3f2a9c01be77``.
@@ -33,6 +37,20 @@ CASUALTY = "possible_casualty"
 ZONE = "zone_entry"
 UAV_LOST = "uav_lost"
 UAV_STALE = "uav_stale"
+ROUTER_OUTAGE = "router_outage"
+UAV_REFUSED = "uav_refused"
+LINK_GRACE_MS = 3000  # after the router link is back: time for liveliness and reports to come again
+OUTAGE_AFTER_MS = 2000  # a router link down this long is an outage (not a start-up or a blink)
+
+
+def _link_quiet(state: FleetSnapshot, now_ms: int) -> bool:
+    """True while the ground station's router link is down, or came back less than LINK_GRACE_MS ago."""
+    if state.router_link is None:
+        return False
+    if state.router_link is False:
+        return True
+    since = state.router_link_since_ms
+    return since is not None and now_ms - since < LINK_GRACE_MS
 
 
 def alert_id(prefix: str, condition: str, onset_ms: int) -> str:
@@ -193,6 +211,8 @@ class UavLostRule(Rule):
     type, prefix = UAV_LOST, "lost"
 
     def conditions(self, state: FleetSnapshot, now_ms: int) -> dict[str, dict]:
+        if _link_quiet(state, now_ms):  # it is the router that went, not the drones
+            return {k: {} for k in self._active}  # what was lost before stays so, raised once
         return {
             f"lost:{u.uav}": dict(uav=u.uav, message=f"UAV {u.uav} lost (liveliness gone)",
                                   lat_deg=u.lat_deg, lon_deg=u.lon_deg,
@@ -215,11 +235,14 @@ class UavStaleRule(Rule):
         self.seed_grace_ms = self.stale_ms + 5000
 
     def conditions(self, state: FleetSnapshot, now_ms: int) -> dict[str, dict]:
+        if _link_quiet(state, now_ms):
+            return {k: {} for k in self._active}
         out = {}
+        link_back = state.router_link_since_ms if state.router_link else None
         for u in state.uavs:
             if u.alive is False:
                 continue
-            marks = (u.first_seen_ms, u.last_report_rx_ms, u.alive_changed_ms if u.alive else None)
+            marks = (u.first_seen_ms, u.last_report_rx_ms, u.alive_changed_ms if u.alive else None, link_back)
             since = max(m for m in marks if m is not None)  # a UAV that came back gets a fresh start
             silent_ms = now_ms - since
             if silent_ms >= self.stale_ms:
@@ -227,6 +250,37 @@ class UavStaleRule(Rule):
                                              lat_deg=u.lat_deg, lon_deg=u.lon_deg,
                                              extra={"silent_s": round(silent_ms / 1000, 1)})
         return out
+
+
+class RouterOutageRule(Rule):
+    """The ground station's own router link is down (one alert per outage)."""
+
+    type, prefix = ROUTER_OUTAGE, "router"
+
+    def conditions(self, state: FleetSnapshot, now_ms: int) -> dict[str, dict]:
+        if state.router_link is not False:
+            return {}
+        since = state.router_link_since_ms
+        down_ms = 0 if since is None else now_ms - since
+        if down_ms < OUTAGE_AFTER_MS:
+            return {}
+        down_s = down_ms / 1000
+        return {"router:down": dict(uav=None, message=f"router link down for {down_s:.0f} s: no drone can be heard",
+                                    extra={"since_ms": since})}
+
+
+class RefusedUavRule(Rule):
+    """Messages of UAV ids that are not admitted (not in the roster, or over the cap): one alert,
+    naming the first ids."""
+
+    type, prefix = UAV_REFUSED, "refused"
+
+    def conditions(self, state: FleetSnapshot, now_ms: int) -> dict[str, dict]:
+        if not state.refused_uavs:
+            return {}
+        ids = ", ".join(state.refused_uav_ids[:5])
+        return {"refused": dict(uav=None, message=f"messages of UAV ids not admitted refused ({ids}...)"[:500],
+                                extra={"first_ids": ids[:200]})}
 
 
 @dataclass
@@ -255,7 +309,7 @@ class AlertEngine:
 
 
 def default_rules(lying_s: float = 30.0, stale_s: float = 10.0, zones: Iterable[Zone] = ()) -> list[Rule]:
-    rules: list[Rule] = [LyingRule(lying_s), UavLostRule(), UavStaleRule(stale_s)]
+    rules: list[Rule] = [LyingRule(lying_s), UavLostRule(), UavStaleRule(stale_s), RouterOutageRule(), RefusedUavRule()]
     zones = tuple(zones)
     if zones:
         rules.append(ZoneRule(zones))

@@ -2,6 +2,7 @@
 
     ground-station --connect tcp/127.0.0.1:7447 --db gs.db [--lying-s 30] [--stale-s 10]
                    [--zone zones.json] [--duration S] [--json-log] [--stats-json PATH]
+                   [--roster FILE | --max-uavs N] [--clock-skew-s S]
     ground-station tail --connect tcp/127.0.0.1:7447 [--json] [--duration S]
 
 Shows a live view (redrawn a few times a second on a terminal; plain lines otherwise; JSON
@@ -29,6 +30,9 @@ from pathlib import Path
 from common.cli import EXIT_RUNTIME, EXIT_USAGE, fail, make_parser, non_negative_int, positive_float, positive_int
 from common.errors import ConfigError
 from common.zenoh_config import add_zenoh_arguments, build_config, check_zenoh_args, settings_from_args, zenoh_message
+from ground_station.fleet import DEFAULT_MAX_UAVS
+from ground_station.roster import load_roster
+from ground_station.sequence import DEFAULT_SKEW_MS
 
 log = logging.getLogger("ground_station")
 PROG = "ground-station"
@@ -64,6 +68,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--duration", type=positive_float, metavar="S", help="stop after S seconds; not given: run until stopped")
     parser.add_argument("--json-log", action="store_true", help="JSON lines (alerts, UAV changes, stats) instead of the view")
     parser.add_argument("--stats-json", type=Path, metavar="PATH", help="counters as JSON, rewritten every second")
+    trust = parser.add_argument_group("trust", "which UAVs and which values are taken")
+    trust.add_argument("--roster", type=Path, metavar="FILE",
+                       help="the fleet's UAV ids, one a line (# comments); messages of any other id are refused and counted")
+    trust.add_argument("--max-uavs", type=non_negative_int, default=DEFAULT_MAX_UAVS, metavar="N",
+                       help="without --roster: the first N ids heard are taken, later new ids refused and counted "
+                            f"(one alert; default {DEFAULT_MAX_UAVS})")
+    trust.add_argument("--clock-skew-s", type=positive_float, default=DEFAULT_SKEW_MS / 1000, metavar="S",
+                       help="reports stamped more than S ahead of this clock are refused; older than S, stored as late "
+                            f"(default {DEFAULT_SKEW_MS / 1000:g})")
     parser.add_argument("--tick-ms", type=positive_int, default=200, metavar="MS",
                         help=f"rules / view period, {TICK_MS_RANGE[0]} to {TICK_MS_RANGE[1]}")
     parser.add_argument("--http", metavar="HOST:PORT",
@@ -127,6 +140,7 @@ def main(argv: list[str] | None = None) -> int:
                 fusion_step = Fusion(gate_m=args.fusion_gate_m, window_ms=round(args.person_timeout_s * 1000))
             except ValueError:
                 raise ConfigError(f"expected --fusion-gate-m in (0, 25] m, got {args.fusion_gate_m:g}") from None
+        roster = None if args.roster is None else load_roster(args.roster)
         ensure_writable_file(args.stats_json, "stats file (--stats-json)")
         ensure_writable_file(args.db, "SQLite database (--db)")
         if args.http is not None or args.basemap is not None or args.basemap_bounds is not None:
@@ -150,7 +164,9 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         with store, FleetLink(config, acks=True, on_event=say(PROG)) as link:
-            gs = GroundStation(link, store, FleetState(person_timeout_ms=round(args.person_timeout_s * 1000)),
+            fleet = FleetState(person_timeout_ms=round(args.person_timeout_s * 1000), roster=roster,
+                               max_uavs=args.max_uavs, skew_ms=round(args.clock_skew_s * 1000))
+            gs = GroundStation(link, store, fleet,
                                AlertEngine(rules), fusion=fusion,
                                config=NodeConfig(tick_ms=args.tick_ms, stats_path=args.stats_json))
             if web is not None:

@@ -31,6 +31,11 @@ tracker renumbered that person, and the old track is dropped so it is not counte
 
 Actions: the most common primary / secondary among the members; ties go to the most certain
 (smallest err_m) member.
+
+Scale: no merge spans more than ``max_gate_m``, so the clustering runs per connected component
+of the graph of observations within ``max_gate_m`` of each other (scipy's cKDTree finds the
+pairs), and the id matching per component of the gated cluster-to-person pairs: thousands of
+people spread over a field cost about as much per person as a few dozen.
 """
 
 from __future__ import annotations
@@ -43,8 +48,37 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
-from common.geo import en_to_latlon, latlon_to_en
+_WGS84_A = 6_378_137.0
+_WGS84_E2 = 6.69437999014e-3
+
+
+def _radii(lat0_deg: float) -> tuple[float, float]:
+    """Metres per radian north (meridional) and east (prime vertical x cos) at a latitude."""
+    phi = math.radians(lat0_deg)
+    w = 1.0 - _WGS84_E2 * math.sin(phi) ** 2
+    return _WGS84_A * (1.0 - _WGS84_E2) / w ** 1.5, _WGS84_A / math.sqrt(w) * math.cos(phi)
+
+
+def latlon_to_en(lat0_deg: float, lon0_deg: float, lat_deg, lon_deg) -> np.ndarray:
+    """Local east/north metres (N, 2) of lat/lon points around an origin: a tangent-plane
+    projection with the origin's radii of curvature, vectorised (the fusion's own frame; over
+    a field of a few km it differs from the geodesic by well under a metre, and the way back,
+    ``en_to_latlon``, is its exact inverse)."""
+    m_north, m_east = _radii(lat0_deg)
+    lat = np.asarray(lat_deg, dtype=np.float64).reshape(-1)
+    lon = np.asarray(lon_deg, dtype=np.float64).reshape(-1)
+    dlon = (lon - lon0_deg + 180.0) % 360.0 - 180.0
+    return np.stack([np.radians(dlon) * m_east, np.radians(lat - lat0_deg) * m_north], axis=1)
+
+
+def en_to_latlon(lat0_deg: float, lon0_deg: float, en) -> tuple[np.ndarray, np.ndarray]:
+    m_north, m_east = _radii(lat0_deg)
+    en = np.asarray(en, dtype=np.float64).reshape(-1, 2)
+    return lat0_deg + np.degrees(en[:, 1] / m_north), lon0_deg + np.degrees(en[:, 0] / max(m_east, 1e-9))
 
 log = logging.getLogger(__name__)
 
@@ -166,15 +200,27 @@ class Fusion:
         """False for an observation that a newer one of the same UAV gates with (obs sorted by uav,
         newest first): the drone's tracker renumbered the person, or it is the same person later."""
         keep = np.ones(len(obs), dtype=bool)
-        for i, o in enumerate(obs):
-            for j in range(i - 1, -1, -1):
-                k = obs[j]
-                if k.uav != o.uav:
-                    break
-                if keep[j] and k.stamp_ms > o.stamp_ms and \
-                        np.sum((xy[i] - xy[j]) ** 2) <= self._gate2(np.array(var[i] + var[j])):
-                    keep[i] = False
-                    break
+        uavs = [o.uav for o in obs]
+        stamps = np.array([o.stamp_ms for o in obs], dtype=np.int64)
+        start = 0
+        while start < len(obs):
+            end = start
+            while end < len(obs) and uavs[end] == uavs[start]:
+                end += 1
+            if end - start > 1:
+                p, v, st = xy[start:end], var[start:end], stamps[start:end]
+                pairs = cKDTree(p).query_pairs(self.max_gate_m, output_type="ndarray")
+                if len(pairs):
+                    a, b = pairs.min(axis=1), pairs.max(axis=1)  # a newer-or-equal (sorted newest first)
+                    d2 = np.sum((p[a] - p[b]) ** 2, axis=1)
+                    hit = (st[a] > st[b]) & (d2 <= self._gate2(v[a] + v[b]))
+                    local = np.ones(end - start, dtype=bool)
+                    order = np.argsort(b[hit], kind="stable")
+                    for i, j in zip(b[hit][order], a[hit][order]):  # in order: j's own fate is settled first
+                        if local[j]:
+                            local[i] = False
+                    keep[start:end] = local
+            start = end
         return keep
 
     def _uav_shifts(self, obs, xy: np.ndarray, var: np.ndarray, clusters: list[list[int]]) -> np.ndarray | None:
@@ -206,8 +252,32 @@ class Fusion:
         """Squared gate distance (m^2) for a summed per-axis variance."""
         return np.clip(self.chi2_gate * var_sum, self.gate_m ** 2, self.max_gate_m ** 2)
 
+    def _components(self, xy: np.ndarray, radius: float) -> list[np.ndarray]:
+        """Index arrays of the connected components of the graph of points within ``radius``."""
+        n = len(xy)
+        if n == 0:
+            return []
+        pairs = cKDTree(xy).query_pairs(radius, output_type="ndarray")
+        graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])) if len(pairs) else ([], ([], [])),
+                           shape=(n, n))
+        _, labels = connected_components(graph, directed=False)
+        order = np.argsort(labels, kind="stable")
+        cuts = np.flatnonzero(np.diff(labels[order])) + 1
+        return np.split(order, cuts)
+
     def _cluster(self, obs: list[PersonObservation], xy: np.ndarray, var: np.ndarray) -> list[list[int]]:
-        """Agglomerative clustering under the gate and the one-observation-per-UAV rule."""
+        """Agglomerative clustering under the gate and the one-observation-per-UAV rule, per
+        component of the max-gate graph (no merge reaches further)."""
+        out = []
+        for comp in self._components(xy, self.max_gate_m):
+            if len(comp) == 1:
+                out.append([int(comp[0])])
+                continue
+            for c in self._cluster_dense([obs[i] for i in comp], xy[comp], var[comp]):
+                out.append(sorted(int(comp[k]) for k in c))
+        return sorted(out)
+
+    def _cluster_dense(self, obs: list[PersonObservation], xy: np.ndarray, var: np.ndarray) -> list[list[int]]:
         uavs = sorted({o.uav for o in obs})
         col = {u: i for i, u in enumerate(uavs)}
         n = len(obs)
@@ -244,29 +314,16 @@ class Fusion:
         prev = self._people
         ids: list[int | None] = [None] * len(clusters)
         if prev and clusters:
-            pxy = latlon_to_en(ref[0], ref[1], [p.lat_deg for p in prev], [p.lon_deg for p in prev])
-            cost = np.full((len(clusters), len(prev)), _INFEASIBLE)
-            for a, c in enumerate(clusters):
-                keys = {(obs[k].uav, obs[k].track) for k in c}
-                for b, p in enumerate(prev):
-                    d2 = float(np.sum((est[a][0] - pxy[b]) ** 2))
-                    vs = est[a][1] + p.err_m ** 2 / 2.0
-                    shared = len(keys & p.members)
-                    if shared:
-                        cost[a, b] = d2 / vs - _SHARED_MEMBER_BONUS * shared
-                    elif d2 <= float(self._gate2(np.array(vs))):
-                        cost[a, b] = d2 / vs
-            rows, cols = linear_sum_assignment(cost)
-            for a, b in zip(rows, cols):
-                if cost[a, b] < _INFEASIBLE:
-                    ids[a] = prev[b].id
+            for a, b in self._match(obs, clusters, est, prev, ref):
+                ids[a] = prev[b].id
         people = []
+        lats, lons = en_to_latlon(ref[0], ref[1], np.array([e[0] for e in est]).reshape(-1, 2))
         for a, c in enumerate(clusters):
             if ids[a] is None:
                 ids[a] = self._next_id
                 self._next_id += 1
-            (e, n), v = est[a]
-            lat, lon = en_to_latlon(ref[0], ref[1], np.array([[e, n]]))
+            v = est[a][1]
+            lat, lon = lats[a:a + 1], lons[a:a + 1]
             ranked = sorted((obs[k] for k in c), key=lambda o: o.err_m)
             people.append(FusedPerson(
                 id=ids[a], lat_deg=float(lat[0]), lon_deg=float(lon[0]), err_m=math.sqrt(2.0 * v),
@@ -274,6 +331,55 @@ class Fusion:
                 primary=_vote([o.primary for o in ranked]), secondary=_vote([o.secondary for o in ranked]),
                 last_seen_ms=max(o.stamp_ms for o in ranked)))
         return sorted(people, key=lambda p: p.id)
+
+
+    def _match(self, obs, clusters, est, prev, ref) -> list[tuple[int, int]]:
+        """(cluster, previous person) pairs: shared members first, then gated distance, by a
+        Hungarian assignment per component of the candidate pairs."""
+        cxy = np.array([e[0] for e in est])
+        cv = np.array([e[1] for e in est])
+        pxy = latlon_to_en(ref[0], ref[1], [p.lat_deg for p in prev], [p.lon_deg for p in prev])
+        pv = np.array([p.err_m ** 2 / 2.0 for p in prev])
+        owner = {m: b for b, p in enumerate(prev) for m in p.members}
+        shared: dict[tuple[int, int], int] = {}
+        for a, c in enumerate(clusters):
+            for k in c:
+                b = owner.get((obs[k].uav, obs[k].track))
+                if b is not None:
+                    shared[(a, b)] = shared.get((a, b), 0) + 1
+        near = cKDTree(cxy).sparse_distance_matrix(cKDTree(pxy), self.max_gate_m, output_type="ndarray")
+        cand: dict[tuple[int, int], float] = {}
+        for a, b, _ in near.tolist() if len(near) else []:
+            a, b = int(a), int(b)
+            d2 = float(np.sum((cxy[a] - pxy[b]) ** 2))
+            vs = cv[a] + pv[b]
+            if d2 <= float(self._gate2(np.array(vs))):
+                cand[(a, b)] = d2 / vs
+        for (a, b), n in shared.items():
+            d2 = float(np.sum((cxy[a] - pxy[b]) ** 2))
+            cand[(a, b)] = d2 / (cv[a] + pv[b]) - _SHARED_MEMBER_BONUS * n
+        if not cand:
+            return []
+        na = len(clusters)
+        keys = list(cand)
+        rows = np.array([a for a, _ in keys])
+        cols = np.array([na + b for _, b in keys])
+        graph = coo_matrix((np.ones(len(keys)), (rows, cols)), shape=(na + len(prev), na + len(prev)))
+        _, labels = connected_components(graph, directed=False)
+        groups: dict[int, list[tuple[int, int]]] = {}
+        for a, b in keys:
+            groups.setdefault(int(labels[a]), []).append((a, b))
+        out = []
+        for pairs in groups.values():
+            ra = sorted({a for a, _ in pairs})
+            rb = sorted({b for _, b in pairs})
+            ia, ib = {a: i for i, a in enumerate(ra)}, {b: i for i, b in enumerate(rb)}
+            cost = np.full((len(ra), len(rb)), _INFEASIBLE)
+            for a, b in pairs:
+                cost[ia[a], ib[b]] = cand[(a, b)]
+            r, c = linear_sum_assignment(cost)
+            out += [(ra[i], rb[j]) for i, j in zip(r, c) if cost[i, j] < _INFEASIBLE]
+        return out
 
 
 def _vote(values: list[int | None]) -> int | None:

@@ -10,8 +10,16 @@ whether the router is up yet or not, and through a router that goes away and com
 ``GroundStation`` is the one owned loop: it takes messages from the inbox, decodes them
 (malformed payloads are logged rate-limited, counted per key, dropped), updates the fleet
 state, stores every report/status, and every ``tick_ms`` runs fusion (optional) and the alert
-rules, stores then publishes new alerts. It works on anything with ``get(timeout_s)`` and
-``publish_alert(alert)`` (tests use a plain queue).
+rules, stores then publishes new alerts (an alert the router could not take is published again
+once the link is back). It works on anything with ``get(timeout_s)`` and
+``publish_alert(alert)`` (tests use a plain queue); a link with ``link_ok`` also gives the ground
+station its own router link (``router_link``: ok or down, and since when), which the rules read
+(one router-outage alert, no UAV called lost while it lasts).
+
+Reports are judged by the fleet state (bounded trust, ground_station/sequence.py), stored by
+(uav, boot, seq) exactly once, late ones marked so; refused ones are counted, never stored. On
+start, each UAV's latest run in the store (the last ``RESEED_MS``) is taken back, so the lost
+count goes on across a restart of the ground station.
 """
 
 from __future__ import annotations
@@ -25,7 +33,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Protocol
 
@@ -40,6 +48,17 @@ from ground_station.store import Store
 log = logging.getLogger("ground_station")
 
 MAX_MALFORMED_KEYS = 256  # distinct keys counted; the rest are counted under "other"
+RESEED_MS = 3_600_000  # runs stored this recently are taken back on start
+STOP_DRAIN_S = 1.0  # after stop: time for what already arrived to be stored (SIGTERM is honoured within 2 s)
+UNPUBLISHED_KEPT = 200  # alerts kept for publishing again once the router link is back
+
+
+@dataclass(frozen=True, slots=True)
+class RouterLink:
+    """The ground station's own router link: ok (None: the link cannot tell) since ``since_ms``."""
+
+    ok: bool | None
+    since_ms: int | None
 
 
 def wall_ms() -> int:
@@ -313,6 +332,7 @@ class Counters:
     malformed: dict[str, int] = field(default_factory=dict)  # key -> count
     alerts: int = 0  # raised (stored) alerts
     publish_errors: int = 0
+    republished: int = 0  # alerts published once the router link was back
     ticks: int = 0
 
 
@@ -334,9 +354,32 @@ class GroundStation:
         self.calls: queue.Queue[Callable[[GroundStation], None]] = queue.Queue()  # run by the loop (see submit)
         self.snapshot: FleetSnapshot = fleet.snapshot(int(clock_ms()))
         self._last_malformed_log: dict[str, int] = {}
-        seeded = engine.seed(store.active_alerts(), int(clock_ms()))
+        self._router = RouterLink(None, None)
+        self._unpublished: deque[Alert] = deque(maxlen=UNPUBLISHED_KEPT)
+        now = int(clock_ms())
+        seeded = engine.seed(store.active_alerts(), now)
         if seeded:
             log.info("restored %d active alert condition(s) from %s", seeded, store.path)
+        streams = 0
+        for row in store.recent_streams(now - RESEED_MS):
+            streams += fleet.seed_stream(now_ms=now, **row)
+        if streams:
+            log.info("took back %d UAV run(s) from %s", streams, store.path)
+
+    @property
+    def router_link(self) -> RouterLink:
+        """The ground station's own router link as the last tick saw it."""
+        return self._router
+
+    def _update_router_link(self, now_ms: int) -> None:
+        ok = getattr(self.link, "link_ok", None)
+        if ok is None:
+            return
+        ok = bool(ok)
+        if ok != self._router.ok:
+            if self._router.ok is not None:
+                log.warning("router link %s", "back" if ok else "down")
+            self._router = RouterLink(ok, now_ms)
 
     # -- one message ----------------------------------------------------------------------
 
@@ -369,10 +412,12 @@ class GroundStation:
 
     def _handle_report(self, msg: Inbound) -> None:
         report = decode_report(msg.payload)
-        self.latencies_ms.append(self.clock_ms() - report.stamp_ms)  # capture -> decoded here
         self._check_key_uav(msg.key, report.uav)
-        outcome = self.fleet.apply_report(report, msg.rx_ms)
-        self.store.add_report(report, msg.payload, msg.rx_ms, outcome.kind)
+        outcome = self.fleet.apply_report(report, msg.rx_ms, known=self.store.has_report)
+        if outcome.applied:  # capture -> decoded here, of live reports (not replayed history)
+            self.latencies_ms.append(self.clock_ms() - report.stamp_ms)
+        if outcome.stored:
+            self.store.add_report(report, msg.payload, msg.rx_ms, outcome.kind)
         self.counters.reports += 1
 
     @staticmethod
@@ -425,7 +470,9 @@ class GroundStation:
         """Rules over the current state; stores, publishes and returns the new alerts."""
         now_ms = int(self.clock_ms()) if now_ms is None else now_ms
         self._run_calls()
+        self._update_router_link(now_ms)
         snap = self.fleet.snapshot(now_ms)
+        snap = replace(snap, router_link=self._router.ok, router_link_since_ms=self._router.since_ms)
         if self.fusion is not None:
             snap = snap.with_people(self.fusion(snap.people, now_ms))
         self.snapshot = snap
@@ -439,8 +486,12 @@ class GroundStation:
             log.info("alert %s %s: %s", alert.id, alert.type, alert.message)
             if not self.link.publish_alert(alert):  # it is stored all the same
                 self.counters.publish_errors += 1
+                self._unpublished.append(alert)
             if self.on_alert is not None:
                 self.on_alert(alert)
+        while self._unpublished and self._router.ok and self.link.publish_alert(self._unpublished[0]):
+            self._unpublished.popleft()
+            self.counters.republished += 1
         self.store.end_conditions(self.engine.pop_ended(), now_ms)
         self.store.commit()
         self.counters.ticks += 1
@@ -457,6 +508,9 @@ class GroundStation:
             "lost": totals["lost"],
             "duplicates": totals["duplicates"],
             "reordered": totals["reordered"],
+            "late": totals["late"],
+            "refused": totals["refused"],
+            "refused_uavs": totals["refused_uavs"],
             "restarts": totals["restarts"],
             "statuses": c.statuses,
             "alive_events": c.alive_events,
@@ -464,8 +518,10 @@ class GroundStation:
             "malformed_total": sum(c.malformed.values()),
             "inbox_drops": self.link.drops,
             "link_ok": getattr(self.link, "link_ok", None),  # a router connected now (None: not a Zenoh link)
+            "router_link": {"ok": self._router.ok, "since_ms": self._router.since_ms},
             "alerts": c.alerts,
             "publish_errors": c.publish_errors,
+            "republished": c.republished,
             "latency_ms": None if not with_latency else {
                 "n": len(lat),
                 "median": lat[len(lat) // 2] if lat else None,
@@ -474,7 +530,8 @@ class GroundStation:
             },
             "uavs": {
                 u.uav: {"alive": u.alive, "reports": u.reports, "lost": u.lost, "duplicates": u.duplicates,
-                        "restarts": u.restarts, "seq": u.seq, "n_people": u.n_people}
+                        "restarts": u.restarts, "seq": u.seq, "n_people": u.n_people, "boot": u.boot,
+                        "late": u.late, "refused": u.refused}
                 for u in self.snapshot.uavs
             },
             "people": len(self.snapshot.people),
@@ -517,7 +574,8 @@ class GroundStation:
                 if now >= next_stats:
                     self.write_stats()
                     next_stats = now + self.config.stats_every_ms / 1000
-        for _ in range(100_000):  # what already arrived is still stored (bounded under a flood)
+        drain_end = time.monotonic() + STOP_DRAIN_S  # what already arrived is still stored (bounded in time)
+        while time.monotonic() < drain_end:
             if (msg := self.link.get(0)) is None:
                 break
             self.handle(msg)

@@ -5,6 +5,13 @@ Writes are batched: ``add_*`` inserts, ``commit()`` makes them durable (the node
 per loop turn, a few times a second). An alert is committed at once (``add_alert``), so a
 restart never loses one; ``active_alerts()`` gives the alerts whose condition has not been
 marked ended, for the rules to re-seed after a restart.
+
+Reports are kept by (uav, boot, seq) exactly once: a report with a boot id (common/report.py)
+that is already stored is not stored again (``add_report`` returns False), whether it came
+twice over the network or was replayed from the agent's queue; ``recent_streams`` gives each
+UAV's latest run back after a restart, so its lost count goes on and what it holds stays a
+duplicate. (The ``boot`` column and its unique index are added to a database made before
+them; its older rows, without a boot, stay as they are.)
 """
 
 from __future__ import annotations
@@ -24,7 +31,7 @@ CREATE TABLE IF NOT EXISTS reports (
     id INTEGER PRIMARY KEY,
     uav TEXT NOT NULL, seq INTEGER NOT NULL, stamp_ms INTEGER NOT NULL, rx_ms INTEGER NOT NULL,
     lat_deg REAL, lon_deg REAL, alt_m REAL, heading_deg REAL, gps_fix INTEGER NOT NULL,
-    n_people INTEGER NOT NULL, outcome TEXT NOT NULL, raw BLOB NOT NULL
+    n_people INTEGER NOT NULL, outcome TEXT NOT NULL, raw BLOB NOT NULL, boot INTEGER
 );
 CREATE INDEX IF NOT EXISTS reports_uav_stamp ON reports (uav, stamp_ms);
 CREATE TABLE IF NOT EXISTS statuses (
@@ -44,6 +51,8 @@ CREATE INDEX IF NOT EXISTS alerts_active ON alerts (ended_ms);
 """
 # added to version 1 (an older file gets it on open): acknowledgements, from this station or another
 _ACKS = "CREATE TABLE IF NOT EXISTS alert_acks (alert_id TEXT PRIMARY KEY, stamp_ms INTEGER NOT NULL, by TEXT NOT NULL)"
+_REPORTS_ONCE = ("CREATE UNIQUE INDEX IF NOT EXISTS reports_once ON reports (uav, boot, seq)"
+                 " WHERE boot IS NOT NULL")
 
 
 class Store:
@@ -62,8 +71,16 @@ class Store:
                 raise ConfigError(f"expected store schema version {SCHEMA_VERSION}, got {version} in {str(self.path)!r}")
             self.db.execute(_ACKS)
             self.db.commit()
+            self._add_boot_column()
         except sqlite3.DatabaseError as exc:
             raise ConfigError(f"expected a ground-station SQLite database at {str(self.path)!r}, got {exc}") from None
+
+    def _add_boot_column(self) -> None:
+        columns = {row[1] for row in self.db.execute("PRAGMA table_info(reports)")}
+        if "boot" not in columns:
+            self.db.execute("ALTER TABLE reports ADD COLUMN boot INTEGER")
+        self.db.execute(_REPORTS_ONCE)
+        self.db.commit()
 
     def _version(self) -> int | None:
         has = self.db.execute("SELECT 1 FROM sqlite_master WHERE type='table' AND name='schema_version'").fetchone()
@@ -72,14 +89,39 @@ class Store:
         row = self.db.execute("SELECT version FROM schema_version").fetchone()
         return row[0] if row else None
 
-    def add_report(self, report: Report, raw: bytes, rx_ms: int, outcome: str = "new") -> None:
+    def add_report(self, report: Report, raw: bytes, rx_ms: int, outcome: str = "new") -> bool:
+        """Insert ``report``; False if one of its (uav, boot, seq) is already stored."""
         r = report
-        self.db.execute(
-            "INSERT INTO reports (uav, seq, stamp_ms, rx_ms, lat_deg, lon_deg, alt_m, heading_deg, gps_fix,"
-            " n_people, outcome, raw) VALUES (?,?,?,?,?,?,?,?,?,?,?,?)",
+        cur = self.db.execute(
+            "INSERT OR IGNORE INTO reports (uav, seq, stamp_ms, rx_ms, lat_deg, lon_deg, alt_m, heading_deg, gps_fix,"
+            " n_people, outcome, raw, boot) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?)",
             (r.uav, r.seq, r.stamp_ms, rx_ms, r.lat_deg, r.lon_deg, r.alt_m, r.heading_deg, int(r.gps_fix),
-             len(r.people), outcome, bytes(raw)),
+             len(r.people), outcome, bytes(raw), r.boot),
         )
+        return cur.rowcount == 1
+
+    def has_report(self, uav: str, boot: int, seq: int) -> bool:
+        return self.db.execute("SELECT 1 FROM reports WHERE uav = ? AND boot = ? AND seq = ?",
+                               (uav, boot, seq)).fetchone() is not None
+
+    def recent_streams(self, since_stamp_ms: int, seen: int = 4096) -> list[dict]:
+        """Per UAV, its latest run (boot) with a report stamped at or after ``since_stamp_ms``:
+        ``uav, boot, first_seq, max_seq, first_stamp_ms, max_stamp_ms, received`` and ``seen``
+        (its highest ``seen`` seqs)."""
+        rows = self.db.execute(
+            "SELECT uav, boot, MIN(seq), MAX(seq), COUNT(*), MAX(stamp_ms) FROM reports"
+            " WHERE boot IS NOT NULL GROUP BY uav, boot HAVING MAX(stamp_ms) >= ? ORDER BY uav, MAX(stamp_ms)",
+            (since_stamp_ms,)).fetchall()
+        latest = {row[0]: row for row in rows}  # the last of each uav: its newest run
+        out = []
+        for uav, boot, lo, hi, n, max_stamp in latest.values():
+            first_stamp = self.db.execute("SELECT stamp_ms FROM reports WHERE uav = ? AND boot = ? AND seq = ?",
+                                          (uav, boot, lo)).fetchone()[0]
+            top = self.db.execute("SELECT seq FROM reports WHERE uav = ? AND boot = ? ORDER BY seq DESC LIMIT ?",
+                                  (uav, boot, seen)).fetchall()
+            out.append(dict(uav=uav, boot=boot, first_seq=lo, max_seq=hi, first_stamp_ms=first_stamp,
+                            max_stamp_ms=max_stamp, received=n, seen={q for (q,) in top}))
+        return out
 
     def add_status(self, status: Status, raw: bytes, rx_ms: int) -> None:
         s = status

@@ -109,7 +109,7 @@ class FakeNode:
     def set_latest(self, payload: bytes) -> None:
         self.latest = payload
 
-    def put_report(self, payload: bytes) -> bool:
+    def put_report(self, payload: bytes, stamp_ms: int | None = None) -> bool:
         if not self._link_ok:
             self.dropped_offline += 1
             return False
@@ -122,7 +122,8 @@ class FakeNode:
         return self._link_ok
 
     def counters(self) -> LinkCounters:
-        return LinkCounters(self._link_ok, len(self.reports), len(self.statuses), self.dropped_offline, 0, 0, 1)
+        return LinkCounters(self._link_ok, len(self.reports), len(self.statuses), self.dropped_offline, 0, 0, 1,
+                            self._link_ok, self.dropped_offline)
 
 
 class NoWeightsPerception:

@@ -149,7 +149,7 @@ def _person_bytes(**kw) -> bytes:
         (msgpack.packb([]), "int version"),
         (msgpack.packb(["1"]), "int version"),
         (_patch(0, 2), "version 1, got 2"),
-        (msgpack.packb([1, "uav"]), "of 12 fields, got 2"),
+        (msgpack.packb([1, "uav"]), "of 12 or 13 fields, got 2"),
         (_patch(1, "UAV"), "uav id"),
         (_patch(1, "a/b"), "uav id"),
         (_patch(1, "*"), "uav id"),
@@ -313,8 +313,8 @@ def test_alert_encode_errors(a: Alert, expected: str) -> None:
     "data, decode, expected",
     [
         (b"", decode_status, "undecodable"),
-        (encode_report(report(0)), decode_status, "of 11 fields"),
-        (encode_status(status()), decode_report, "of 12 fields"),
+        (encode_report(report(0)), decode_status, "of 11 or 14 fields"),
+        (encode_status(status()), decode_report, "of 12 or 13 fields"),
         (encode_status(status()), decode_alert, "of 10 fields"),
         (msgpack.packb([1, "a", "t", None, 0, "m", None, None, None, {"k": float("nan")}]), decode_alert, "finite"),
         (msgpack.packb([1, "a", "t", None, 0, "m", None, None, None, {1: 2}]), decode_alert, "undecodable"),
@@ -330,3 +330,50 @@ def test_status_alert_decode_errors(data: bytes, decode, expected: str) -> None:
 def test_person_record_is_little_endian() -> None:
     rec = encode_report(report(1, people=(person(0, track=0x01020304),)))[-PERSON_RECORD.size:]
     assert struct.unpack_from("<I", rec)[0] == 0x01020304 and rec[:4] == b"\x04\x03\x02\x01"
+
+
+# -- the optional boot id (report) and store-and-forward fields (status) ----------------------
+
+
+@pytest.mark.parametrize("boot", [0, 1, 2**32 - 1])
+def test_report_boot_round_trip(boot: int) -> None:
+    r = report(2, boot=boot)
+    data = encode_report(r)
+    assert len(data) - len(encode_report(report(2))) <= 5  # the field's cost
+    assert decode_report(data).boot == boot
+    assert decode_report(encode_report(report(2))).boot is None  # the 12-field form stays valid
+
+
+def test_report_boot_typical_within_budget() -> None:
+    assert len(encode_report(report(1, boot=2**32 - 1))) <= 100
+
+
+@pytest.mark.parametrize("boot, expected", [(-1, "boot in"), (2**32, "boot in"), (1.5, "boot as int"), (True, "boot as int")])
+def test_report_boot_encode_errors(boot, expected: str) -> None:
+    with pytest.raises(ReportEncodeError, match=expected):
+        encode_report(report(0, boot=boot))
+
+
+@pytest.mark.parametrize("value, expected", [(-1, "boot in"), (2**32, "boot in"), ("x", "boot as int"), (None, "boot as int")])
+def test_report_boot_decode_errors(value, expected: str) -> None:
+    fields = msgpack.unpackb(encode_report(report(0)), raw=False)
+    with pytest.raises(ReportDecodeError, match=expected):
+        decode_report(msgpack.packb([*fields, value], use_bin_type=True))
+
+
+@pytest.mark.parametrize("kw", [dict(boot=7, backlog=0, matched=True), dict(boot=None, backlog=12, matched=False),
+                                dict(boot=2**32 - 1, backlog=None, matched=None)])
+def test_status_extended_round_trip(kw) -> None:
+    s = status(**kw)
+    data = encode_status(s)
+    assert len(msgpack.unpackb(data, raw=False)) == 14
+    assert decode_status(data) == s
+    assert len(msgpack.unpackb(encode_status(status()), raw=False)) == 11
+
+
+@pytest.mark.parametrize("tail, expected", [([1, 2, "yes"], "matched as bool"), ([1, -2, True], "backlog in"),
+                                             ([2**32, 0, True], "boot in")])
+def test_status_extended_decode_errors(tail, expected: str) -> None:
+    fields = msgpack.unpackb(encode_status(status()), raw=False)
+    with pytest.raises(ReportDecodeError, match=expected):
+        decode_status(msgpack.packb([*fields, *tail], use_bin_type=True))

@@ -184,3 +184,41 @@ def test_load_zones(tmp_path, content: str, expected) -> None:
 def test_bad_rule_parameters(make) -> None:
     with pytest.raises(ConfigError):
         make()
+
+
+def test_router_outage_is_one_alert_and_no_uav_is_lost_meanwhile() -> None:
+    from dataclasses import replace
+
+    from ground_station.alerts import LINK_GRACE_MS, ROUTER_OUTAGE, UAV_REFUSED
+
+    fleet = FleetState(max_uavs=3)
+    engine = AlertEngine(default_rules(stale_s=5))
+    for uav in ("a", "b", "c"):
+        fleet.apply_report(report(uav, seq=0), T0_MS)
+        fleet.set_alive(uav, True, T0_MS)
+    link = {"ok": True, "since": T0_MS}
+
+    def run(t_s: float) -> list[tuple[str, str | None]]:
+        now = T0_MS + int(t_s * 1000)
+        for uav in ("a", "b", "c"):
+            if link["ok"] and fleet.snapshot(now).uav(uav).alive:
+                fleet.apply_report(report(uav, seq=int(t_s * 10), stamp_ms=now), now)
+        snap = replace(fleet.snapshot(now), router_link=link["ok"], router_link_since_ms=link["since"])
+        return [(a.type, a.uav) for a in engine.run(snap, now)]
+
+    assert run(1) == []
+    link.update(ok=False, since=T0_MS + 2000)  # the router goes: every drone's liveliness goes with it
+    for uav in ("a", "b", "c"):
+        fleet.set_alive(uav, False, T0_MS + 2000)
+    assert run(2.5) == []  # a blink is not an outage yet
+    assert run(4) == [(ROUTER_OUTAGE, None)]
+    assert run(20) == []  # 16 s without reports: neither lost nor stale, the outage says why
+    link.update(ok=True, since=T0_MS + 21_000)
+    fleet.set_alive("a", True, T0_MS + 21_100)  # a and b come back, c does not
+    fleet.set_alive("b", True, T0_MS + 21_100)
+    assert run(21 + LINK_GRACE_MS / 1000 - 0.5) == []
+    assert run(21 + LINK_GRACE_MS / 1000) == [(UAV_LOST, "c")]
+    assert engine.pop_ended() == ["router:down"]
+    fleet.apply_report(report("zz", seq=0), T0_MS + 30_000)  # over the cap of 3
+    fleet.apply_report(report("zy", seq=0), T0_MS + 30_000)
+    assert run(30) == [(UAV_REFUSED, None)] and run(31) == []

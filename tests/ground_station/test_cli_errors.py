@@ -61,6 +61,10 @@ GS_CASES = [
     (["--db", "{db}", "--config", "{bad_json5}"], "expected a valid zenoh json5 config file, got {bad_json5}: at 1:"),
     (["--db", "{db}", "--lease-ms", "1"], "expected lease_ms in [500, 600000], got 1"),
     (["--db", "{db}", "--user-password-file", "{tmp}/nope"], "expected user:password file to be an existing file"),
+    (["--db", "{db}", "--roster", "{tmp}/nope"], "expected a readable roster file (--roster), got '{tmp}/nope'"),
+    (["--db", "{db}", "--roster", "{bad_zone}"], "expected one UAV id a line in roster '{bad_zone}', got '[]]' on line 1"),
+    (["--db", "{db}", "--max-uavs", "-1"], "argument --max-uavs: expected an integer >= 0, got -1"),
+    (["--db", "{db}", "--clock-skew-s", "0"], "argument --clock-skew-s: expected a number > 0, got 0"),
 ]
 
 

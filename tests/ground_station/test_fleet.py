@@ -34,11 +34,91 @@ def test_sequence_accounting(sequence, kinds, lost, dups, reordered, restarts) -
     assert (totals["lost"], totals["duplicates"], totals["reordered"], totals["restarts"]) == (lost, dups, reordered, restarts)
 
 
-def test_huge_gap_is_bounded_in_memory() -> None:
+def test_implausible_jump_is_refused_and_lost_stays_bounded() -> None:
     fleet = FleetState()
-    feed(fleet, [(0, 0), (10_000_000, 1000)])
-    assert fleet.totals()["lost"] == 9_999_999
-    assert feed(fleet, [(9_999_999, 900)]) == ["late"]
+    assert feed(fleet, [(0, 0), (10_000_000, 1000), (2**31, 1100)]) == ["new", "jump", "jump"]
+    assert fleet.totals()["lost"] == 0 and fleet.totals()["refused"] == 2
+    # a gap its stamps explain (a ground station that heard nothing for 60 s at 10 Hz) counts
+    assert feed(fleet, [(600, 60_000)]) == ["new"]
+    assert fleet.totals()["lost"] == 599
+
+
+def _real(fleet: FleetState, seqs, t0_s: float, boot=None, uav="u1") -> list[str]:
+    """Reports of seqs at 5 Hz from t0_s, received as captured."""
+    out = []
+    for i, seq in enumerate(seqs):
+        t = T0_MS + int((t0_s + i * 0.2) * 1000)
+        out.append(fleet.apply_report(report(uav=uav, seq=seq, stamp_ms=t, boot=boot), t).kind)
+    return out
+
+
+@pytest.mark.parametrize("boot", [None, 77], ids=["no-boot", "boot"])
+@pytest.mark.parametrize("forged", [(2**32 - 1, 10 * 365 * 86_400_000), (2**32 - 1, 0), (2**31, 5000)],
+                         ids=["seq-max-10-years", "seq-max-now", "seq-2^31-in-skew"])
+def test_a_forged_report_silences_no_one(boot, forged) -> None:
+    fleet = FleetState()
+    assert _real(fleet, range(0, 10), 0.0, boot) == ["new"] * 10
+    seq, ahead_ms = forged
+    t = T0_MS + 2000
+    forged_kind = fleet.apply_report(report(seq=seq, stamp_ms=t + ahead_ms, boot=boot), t).kind
+    assert forged_kind in ("future", "jump")
+    assert _real(fleet, range(10, 85), 2.0, boot) == ["new"] * 75  # 15 s of real reports, all taken
+    u = fleet.snapshot(T0_MS + 17_000).uav("u1")
+    assert (u.seq, u.lost, u.refused, u.duplicates) == (84, 0, 1, 0)
+
+
+@pytest.mark.parametrize("boot, first", [(None, ["restart"]), (5, ["jump", "jump", "new"])], ids=["no-boot", "boot"])
+def test_a_forged_first_report_is_outvoted_by_the_real_ones(boot, first) -> None:
+    fleet = FleetState()
+    assert fleet.apply_report(report(seq=2**31, stamp_ms=T0_MS, boot=boot), T0_MS).kind == "new"  # nothing to hold it against
+    kinds = _real(fleet, range(0, 10), 0.2, boot)
+    assert kinds == first + ["new"] * (10 - len(first))
+    u = fleet.snapshot(T0_MS + 3000).uav("u1")
+    assert (u.seq, u.lost) == (9, 0)
+
+
+def test_boots_are_separate_streams() -> None:
+    fleet = FleetState()
+    assert _real(fleet, range(0, 5), 0.0, boot=1) == ["new"] * 5
+    assert _real(fleet, range(0, 5), 1.0, boot=2) == ["restart"] + ["new"] * 4  # seq afresh, not duplicates
+    # the first run's history arrives later (replayed from the agent's queue): late, not applied
+    t = T0_MS + 3000
+    assert fleet.apply_report(report(seq=5, stamp_ms=T0_MS + 950, boot=1), t).kind == "late"
+    assert fleet.apply_report(report(seq=5, stamp_ms=T0_MS + 950, boot=1), t).kind == "duplicate"
+    u = fleet.snapshot(t).uav("u1")
+    assert (u.boot, u.seq, u.restarts, u.late, u.duplicates, u.lost) == (2, 4, 1, 1, 1, 0)
+
+
+def test_replayed_history_fills_the_gap_and_is_late() -> None:
+    fleet = FleetState()
+    _real(fleet, range(0, 5), 0.0, boot=3)
+    _real(fleet, range(30, 35), 6.0, boot=3)  # 25 reports queued on the agent during an outage
+    assert fleet.totals()["lost"] == 25
+    now = T0_MS + 8000
+    kinds = [fleet.apply_report(report(seq=s, stamp_ms=T0_MS + 1000 + 200 * (s - 5), boot=3,
+                                       people=[person(1, primary=LYING)]), now).kind for s in range(5, 30)]
+    assert set(kinds) == {"late"}
+    assert fleet.totals()["lost"] == 0 and fleet.totals()["late"] == 25
+    assert fleet.snapshot(now).people == ()  # history moves no one on the map
+
+
+def test_old_reports_are_late_even_in_order() -> None:
+    fleet = FleetState(late_ms=5000)
+    assert fleet.apply_report(report(seq=0, stamp_ms=T0_MS, people=[person(1)]), T0_MS + 6000).kind == "late"
+    assert fleet.snapshot(T0_MS + 6000).people == ()
+
+
+@pytest.mark.parametrize("roster, max_uavs, admitted, refused",
+                         [(None, 64, 64, 2000 - 64), (("u1", "u7"), 64, 2, 1998), (None, 0, 0, 2000), ((), 64, 0, 2000)],
+                         ids=["cap", "roster", "cap-0", "empty-roster"])
+def test_admission_of_uav_ids(roster, max_uavs, admitted, refused) -> None:
+    fleet = FleetState(roster=roster, max_uavs=max_uavs)
+    for i in range(2000):
+        fleet.apply_report(report(uav=f"u{i}", seq=0), T0_MS)
+        fleet.set_alive(f"u{i}", True, T0_MS)
+    snap = fleet.snapshot(T0_MS)
+    assert len(snap.uavs) == admitted
+    assert snap.refused_uavs == 2 * refused and len(snap.refused_uav_ids) <= 32
 
 
 def test_only_newest_report_updates_pose() -> None:

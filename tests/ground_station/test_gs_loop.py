@@ -142,3 +142,48 @@ def test_alert_key_of_every_raised_alert_is_valid(tmp_path) -> None:
     gs.handle(alive_msg("u-with-a-long-name-0123456789ab", False, T0_MS))
     [alert] = gs.tick()
     assert keys.parse_alert_id(keys.alert_key(alert.id)) == alert.id
+
+
+def test_replayed_history_across_a_restart_is_stored_once_late_and_raises_nothing(tmp_path) -> None:
+    lying = [person(3, primary=LYING)]
+    clock = Clock(T0_MS)
+    gs = make_gs(tmp_path, clock=clock)
+    for seq in [*range(0, 10), *range(20, 30)]:  # 10..19 stayed in the agent's queue
+        clock.t_ms = T0_MS + 200 * seq
+        gs.handle(report_msg(report(seq=seq, stamp_ms=clock.t_ms, boot=5)))
+    gs.tick()
+    assert gs.stats()["lost"] == 10
+    gs.store.close()
+    clock.t_ms = T0_MS + 60_000  # the ground station restarts; the queue drains a minute later
+    again = make_gs(tmp_path, clock=clock)
+    assert again.stats()["lost"] == 10  # taken back from the store
+    for seq in [*range(10, 20), 5, 25]:
+        again.handle(report_msg(report(seq=seq, stamp_ms=T0_MS + 200 * seq, boot=5, people=lying), clock.t_ms))
+    alerts = again.tick()
+    stats = again.stats()
+    assert (stats["lost"], stats["late"], stats["duplicates"]) == (0, 10, 2)
+    assert again.store.count("reports") == 30 and alerts == []
+
+
+class LinkWithState(QueueLink):
+    link_ok = True
+
+
+def test_router_link_is_told_and_alerts_go_out_once_it_is_back(tmp_path) -> None:
+    link = LinkWithState(fail_publish=True)
+    clock = Clock(T0_MS)
+    gs = make_gs(tmp_path, link=link, clock=clock)
+    gs.tick()
+    assert gs.router_link.ok is True and gs.router_link.since_ms == T0_MS
+    link.link_ok = False
+    clock.t_ms = T0_MS + 1000
+    gs.tick()
+    assert (gs.router_link.ok, gs.router_link.since_ms) == (False, T0_MS + 1000)
+    clock.t_ms = T0_MS + 3500
+    [alert] = gs.tick()
+    assert alert.type == "router_outage" and link.published == [] and gs.stats()["publish_errors"] == 1
+    link.link_ok, link.fail_publish = True, False
+    clock.t_ms = T0_MS + 5000
+    gs.tick()
+    assert [a.id for a in link.published] == [alert.id] and gs.stats()["republished"] == 1
+    assert gs.stats()["router_link"] == {"ok": True, "since_ms": T0_MS + 5000}

@@ -218,3 +218,30 @@ def test_started_before_the_router_and_through_a_router_restart(tmp_path: Path) 
         assert "Traceback" not in text, text
     rows = sqlite3.connect(db).execute("SELECT seq FROM reports WHERE uav = 'u1'").fetchall()
     assert len(rows) == read_stats(stats_path)["reports"] and len(rows) >= 2
+
+
+def test_made_up_ids_are_capped_and_sigterm_is_honoured_at_once(router: str, tmp_path: Path) -> None:
+    """2000 valid reports from made-up UAV ids: the first --max-uavs are taken, the rest refused
+    and counted with one alert, and SIGTERM ends the ground station within 2 s."""
+    db, stats_path = tmp_path / "gs.db", tmp_path / "stats.json"
+    gs = spawn(["--connect", router, "--db", str(db), "--stats-json", str(stats_path), "--tick-ms", "50",
+                "--max-uavs", "50", "--json-log"])
+    try:
+        wait_for(lambda: read_stats(stats_path).get("link_ok") is True, "the ground station's link")
+        with zenoh.open(client_config(router)) as s:
+            t0 = time.time_ns() // 1_000_000
+            for i in range(2000):
+                s.put(keys.report_key(f"made-up-{i}"), encode_report(report(
+                    uav=f"made-up-{i}", seq=0, stamp_ms=t0,
+                    people=[person(1, lat_deg=35.0 + (i % 50) * 1e-4, lon_deg=139.0 + (i // 50) * 1e-4)])))
+            wait_for(lambda: read_stats(stats_path).get("reports") == 2000, "every report judged", timeout_s=60)
+    finally:
+        t_stop = time.monotonic()
+        rc, _out, err = stop(gs)
+        stop_s = time.monotonic() - t_stop
+    assert rc == 0, err
+    assert stop_s < 2.0, f"SIGTERM took {stop_s:.2f} s"
+    stats = read_stats(stats_path)
+    assert (len(stats["uavs"]), stats["refused_uavs"]) == (50, 1950)
+    types = [r[0] for r in sqlite3.connect(db).execute("SELECT type FROM alerts")]
+    assert types.count("uav_refused") == 1

@@ -68,3 +68,33 @@ def test_not_a_database(tmp_path) -> None:
     path.write_bytes(b"this is not sqlite" * 100)
     with pytest.raises(ConfigError, match="SQLite"):
         Store(path)
+
+
+def test_reports_with_a_boot_are_stored_once(tmp_path) -> None:
+    with Store(tmp_path / "gs.db") as store:
+        for boot, seq in ((7, 1), (7, 2), (7, 1), (8, 1), (None, 1), (None, 1)):
+            r = report(seq=seq, boot=boot)
+            store.add_report(r, encode_report(r), T0_MS)
+        assert store.count("reports") == 5  # (7, 1) once; reports without a boot are not keyed
+        assert store.has_report("u1", 7, 2) and not store.has_report("u1", 7, 3) and not store.has_report("u2", 7, 1)
+        [row] = store.recent_streams(T0_MS - 1)
+        assert row == dict(uav="u1", boot=8, first_seq=1, max_seq=1, first_stamp_ms=T0_MS, max_stamp_ms=T0_MS,
+                           received=1, seen={1})
+        assert store.recent_streams(T0_MS + 1) == []
+
+
+def test_a_database_made_before_the_boot_column_gets_it(tmp_path) -> None:
+    path = tmp_path / "old.db"
+    db = sqlite3.connect(path)
+    from ground_station import store as store_module
+
+    db.executescript(store_module._SCHEMA.replace(", boot INTEGER", ""))
+    db.execute("INSERT INTO schema_version (version) VALUES (?)", (SCHEMA_VERSION,))
+    db.execute("INSERT INTO reports (uav, seq, stamp_ms, rx_ms, gps_fix, n_people, outcome, raw)"
+               " VALUES ('u1', 1, 0, 0, 1, 0, 'new', x'00')")
+    db.commit()
+    db.close()
+    with Store(path) as store:
+        r = report(seq=1, boot=3)
+        assert store.add_report(r, encode_report(r), T0_MS) and not store.add_report(r, encode_report(r), T0_MS)
+        assert store.count("reports") == 2
