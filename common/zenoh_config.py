@@ -115,7 +115,7 @@ def settings_json5(s: ZenohSettings) -> list[tuple[str, str]]:
             raise ConfigError(f"expected connect_timeout_ms >= -1, got {s.connect_timeout_ms!r}")
         out.append(("connect/timeout_ms", s.connect_timeout_ms))
     tls_listen = any(ep.startswith(("tls/", "quic/")) for ep in listen)
-    if tls_listen and (s.tls is None or s.tls.cert is None):
+    if tls_listen and s.config_file is None and (s.tls is None or s.tls.cert is None):  # a config file may hold them
         raise ConfigError("expected a TLS cert and key to listen on tls/ or quic/, got none")
     if s.tls is not None:
         out += _tls_pairs(s.tls, s.mode)

@@ -74,6 +74,7 @@ def test_acl_example_enforces_roles(tmp_path: Path) -> None:
             assert delivered(uav1, keys.report_key("uav-01"), b"r1")
             assert not delivered(uav1, keys.report_key("uav-02"), b"spoof")  # uav-01 is bound to its own keys
             assert delivered(uav2, keys.report_key("uav-02"), b"r2")
+            assert not delivered(uav2, keys.report_key("uav-01"), b"spoof")  # nor uav-02 to its own
             assert not delivered(uav2, keys.alert_key("fake"), b"alert")  # drones cannot raise alerts
             sub.undeclare()
         with pytest.raises(zenoh.ZError):
