@@ -96,8 +96,9 @@ def test_operator_page_in_a_browser(procs, tmp_path, image_folder):
                  10.0, "the page to show the acknowledgement")
 
         # a person's picture on demand: click a person on the map, the crop arrives from its drone
-        person = wait_for(lambda: driver.find_elements(By.CSS_SELECTOR, "path[data-person]"), 30.0, "a person on the map")[0]
-        driver.execute_script("arguments[0].dispatchEvent(new MouseEvent('click', {bubbles: true}))", person)
+        click = "const el = document.querySelector('path[data-person]'); if (!el) return null; " \
+                "el.dispatchEvent(new MouseEvent('click', {bubbles: true})); return el.getAttribute('data-person');"
+        wait_for(lambda: driver.execute_script(click), 30.0, "a person on the map to click")
         img = driver.find_element(By.ID, "crop")
         wait_for(lambda: img.get_attribute("data-bytes"), 30.0,
                  f"the crop to arrive ({driver.find_element(By.ID, 'crop-info').text!r})")

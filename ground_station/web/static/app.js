@@ -325,8 +325,8 @@ function render(state) {
   renderAlerts(state.alerts);
   document.getElementById("counts").textContent = `${state.uavs.length} UAVs · ${state.people.length} people`;
   if (!fitted) {
-    const pts = state.uavs.filter((u) => u.lat_deg !== null).map((u) => [u.lat_deg, u.lon_deg]);
-    if (pts.length) { map.fitBounds(L.latLngBounds(pts).pad(0.6), { maxZoom: 19 }); fitted = true; }
+    const pts = fleetPoints(state, false);
+    if (pts.length) { map.fitBounds(L.latLngBounds(pts).pad(0.3), { maxZoom: 21 }); fitted = true; }
   }
   firstState = false;
   updates++;
@@ -334,11 +334,21 @@ function render(state) {
   document.body.dataset.stateMs = String(state.now_ms);
 }
 
+// the UAVs with their footprints (and the people): what "fit fleet" shows
+function fleetPoints(state, withPeople) {
+  const pts = [];
+  for (const u of state.uavs) {
+    if (u.lat_deg !== null) pts.push([u.lat_deg, u.lon_deg]);
+    if (u.footprint) pts.push(...u.footprint);
+  }
+  if (withPeople) for (const p of state.people) if (p.lat_deg !== null) pts.push([p.lat_deg, p.lon_deg]);
+  return pts;
+}
+
 document.getElementById("fit").addEventListener("click", () => {
   if (!lastState) return;
-  const pts = lastState.uavs.filter((u) => u.lat_deg !== null).map((u) => [u.lat_deg, u.lon_deg])
-    .concat(lastState.people.filter((p) => p.lat_deg !== null).map((p) => [p.lat_deg, p.lon_deg]));
-  if (pts.length) map.fitBounds(L.latLngBounds(pts).pad(0.2), { maxZoom: 19 });
+  const pts = fleetPoints(lastState, true);
+  if (pts.length) map.fitBounds(L.latLngBounds(pts).pad(0.1), { maxZoom: 21 });
 });
 
 const legend = document.getElementById("legend");
