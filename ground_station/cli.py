@@ -146,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.http is not None or args.basemap is not None or args.basemap_bounds is not None:
             from ground_station.web import start_web
 
-            web = start_web(args.http, args.basemap, args.basemap_bounds)
+            web = start_web(args.http, args.basemap, args.basemap_bounds, zones)
         store = Store(args.db)
     except ConfigError as exc:
         if web is not None:

@@ -7,7 +7,7 @@ from pathlib import Path
 from common.errors import ConfigError
 
 
-def start_web(http: str | None, basemap: Path | None, basemap_bounds: str | None):
+def start_web(http: str | None, basemap: Path | None, basemap_bounds: str | None, zones=()):
     """The page's server for the ground station's flags, listening; ConfigError (one line) on a
     bad flag, an unreadable base map or an address that cannot be bound."""
     from ground_station.web.basemap import load_basemap, parse_bounds
@@ -19,4 +19,4 @@ def start_web(http: str | None, basemap: Path | None, basemap_bounds: str | None
     if basemap_bounds is not None and basemap is None:
         raise ConfigError("expected --basemap FILE with --basemap-bounds, got no --basemap")
     bm = None if basemap is None else load_basemap(basemap, None if basemap_bounds is None else parse_bounds(basemap_bounds))
-    return WebServer(host, port, basemap=bm).start()
+    return WebServer(host, port, basemap=bm, zones=zones).start()

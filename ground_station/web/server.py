@@ -9,7 +9,7 @@ Routes:
 | route | what |
 |---|---|
 | ``GET /`` | the page (static/index.html; assets under ``/static/``, Leaflet vendored) |
-| ``GET /api/state`` | JSON: ``uavs``, ``people``, ``alerts`` (+ ``now_ms``, ``ground_station``) |
+| ``GET /api/state`` | JSON: ``uavs``, ``people``, ``alerts`` (+ ``now_ms``, ``ground_station``, ``zones``) |
 | ``GET /api/events`` | server-sent events: the same JSON each time the loop publishes (every tick) |
 | ``POST /api/alerts/<id>/ack`` | acknowledge an alert (stored in SQLite, published on ``fleet/alerts/<id>/ack``) |
 | ``GET /api/crop/<uav>/<track>`` | a JPEG crop of one tracked person, asked of that UAV (``fleet/<uav>/crop``) |
@@ -66,8 +66,9 @@ class WebServer:
 
     def __init__(self, host: str, port: int, *, basemap: Basemap | None = None,
                  query: Callable[[str, str, float], tuple[bytes | None, str | None]] | None = None,
-                 submit: Callable[[Callable], None] | None = None, station: str = "ground-station"):
+                 submit: Callable[[Callable], None] | None = None, station: str = "ground-station", zones=()):
         self.host, self.port = host, port
+        self.zones = [{"name": z.name, "polygon": [list(v) for v in z.polygon]} for z in zones]  # the alert rules' zones
         self.basemap = basemap
         self.query = query
         self.submit = submit
@@ -184,6 +185,7 @@ class WebServer:
 
     def _update(self, snap, alerts, acks, router_link, extra) -> None:
         self.state = self.page.build(snap, alerts, acks, router_link, {"station": self.station, **extra})
+        self.state["zones"] = self.zones
         self.state_text = json.dumps(self.state, separators=(",", ":"))
         self.publishes += 1
         for q in self._clients:

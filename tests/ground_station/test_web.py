@@ -321,3 +321,15 @@ def test_basemap_mbtiles_served(tmp_path) -> None:
     (tmp_path / "bad.mbtiles").write_bytes(b"not sqlite at all, just text" * 10)
     with pytest.raises(ConfigError, match="expected an MBTiles file"):
         load_basemap(tmp_path / "bad.mbtiles")
+
+
+def test_zones_in_the_state(tmp_path) -> None:
+    from ground_station.alerts import Zone
+
+    zone = Zone("river", ((35.0, 139.0), (35.001, 139.0), (35.001, 139.001)))
+    gs = GroundStation(QueueLink(), Store(tmp_path / "gs.db"), FleetState(), AlertEngine([]), clock_ms=Clock(T0_MS))
+    gs.tick()
+    with WebServer("127.0.0.1", 0, zones=[zone]) as web:
+        web.publish_from(gs)
+        state = wait_state(web, lambda s: "zones" in s)
+    assert state["zones"] == [{"name": "river", "polygon": [[35.0, 139.0], [35.001, 139.0], [35.001, 139.001]]}]

@@ -313,8 +313,19 @@ function renderAlerts(alerts) {
 
 // ---------------------------------------------------------------- the state stream
 
+const zoneLayers = new Map(); // name -> polygon
+function renderZones(zones) {
+  for (const z of zones || []) {
+    if (zoneLayers.has(z.name)) continue;
+    const poly = L.polygon(z.polygon, { color: "#d68910", weight: 2, dashArray: "6 4", fillOpacity: 0.08, interactive: false }).addTo(map);
+    poly.bindTooltip(`zone ${esc(z.name)}`, { permanent: true, direction: "center", className: "zone-label" });
+    zoneLayers.set(z.name, poly);
+  }
+}
+
 function render(state) {
   lastState = state;
+  renderZones(state.zones);
   window.fleetState = state;
   const link = state.ground_station.router_link;
   const badge = document.getElementById("gs-link");
