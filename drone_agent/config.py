@@ -43,6 +43,7 @@ class AgentConfig:
     fixed_mount: bool = False  # camera fixed to the airframe (vehicle roll/pitch turn it); else a gimbal
     mavlink: str | None = None  # pymavlink connection string, e.g. /dev/ttyACM0 or udpin:127.0.0.1:14550
     baud: int = 57600
+    mavlink_tolerance_s: float = 0.5  # nearest MAVLink sample this close to a frame's capture, if no interpolation
     status_period_s: float = 1.0
     duration_s: float | None = None  # None: run until stopped
     loop: bool = False  # video files and folders start over at their end
@@ -73,6 +74,8 @@ class AgentConfig:
                 raise ConfigError(f"expected tiles as (cols, rows), got {self.tiles!r}")
             Tiling(*self.tiles, overlap=self.tile_overlap)
         _positive("baud", self.baud, integer=True)
+        if not 0.0 <= _finite("mavlink_tolerance_s", self.mavlink_tolerance_s) <= 60.0:
+            raise ConfigError(f"expected mavlink_tolerance_s in [0, 60], got {self.mavlink_tolerance_s!r}")
         for name in ("duration_s", "source_fps"):
             if getattr(self, name) is not None:
                 _positive(name, getattr(self, name))

@@ -8,8 +8,11 @@
 Perception runs on the newest frame of the source; each frame that the rate limit lets through
 becomes one Report (common/report.py) on ``fleet/<uav>/report``, with every person's ground
 position (box bottom-centre through common.geo.geolocate_pixels) when a pose is known. The pose,
-in order of preference: MAVLink (``Telemetry.pose_at`` the frame's capture stamp, with a GPS
-fix), the synthetic scene's own camera pose, the static ``--lat/--lon/--alt-agl`` pose. A Status
+with ``--mavlink`` from MAVLink only (``Telemetry.pose_near``: interpolated at the frame's capture
+stamp, or the nearest samples within ``--mavlink-tolerance``, with a GPS fix; otherwise the
+report has no positions and the status line says how many), without it the synthetic scene's
+own camera pose, then the static ``--lat/--lon/--alt-agl`` pose. Reports carry the run's
+``boot`` id; those the router does not take wait in the outbox (drone_agent/outbox.py). A Status
 goes out every ``--status-period`` seconds (and one summary line to the log). SIGTERM / Ctrl-C
 stop it cleanly (exit 0); ``--duration`` bounds the run.
 
@@ -42,6 +45,7 @@ from common.cli import (
     ensure_file,
     fail,
     finite_float,
+    non_negative_float,
     number_in,
     positive_float,
     positive_int,
@@ -86,14 +90,18 @@ class PoseFix:
 
 
 def resolve_pose(frame: Frame, config: AgentConfig, mount: CameraMount, telemetry=None) -> PoseFix | None:
-    """The best pose of a frame: MAVLink with a GPS fix, then the scene's, then the static one."""
+    """The pose of a frame. With MAVLink, from MAVLink only: interpolated at the capture stamp,
+    or its nearest samples within ``config.mavlink_tolerance_s``, with a GPS fix; else None (no
+    positions in the report, rather than another source's). Without: the scene's, then the static one."""
     w, h = frame.frame_wh
     if telemetry is not None:
-        vehicle = telemetry.pose_at(frame.stamp_s)
+        near = getattr(telemetry, "pose_near", None)
+        vehicle = near(frame.stamp_s, config.mavlink_tolerance_s) if near else telemetry.pose_at(frame.stamp_s)
         if vehicle is not None and vehicle.gps_fix:
             camera = camera_pose_from_vehicle(vehicle, mount, w, h)
             return PoseFix(camera, vehicle.lat_deg, vehicle.lon_deg, vehicle.lat_deg, vehicle.lon_deg,
                            vehicle.alt_agl_m, vehicle.yaw_deg % 360.0, "mavlink")
+        return None
     if frame.pose is not None:
         g = frame.pose
         lat, lon = en_to_latlon(g.origin_lat_deg, g.origin_lon_deg, np.array([[g.camera.east_m, g.camera.north_m]]))
@@ -233,6 +241,7 @@ class _Counters:
     people: int = 0  # in the last processed frame
     infer_ms_sum: float = 0.0
     frames_since_status: int = 0
+    no_mavlink_pose: int = 0  # reports without positions: no MAVLink pose with a fix near the capture
 
 
 def run_agent(config: AgentConfig, stop: threading.Event, *, node=None, clock: Callable[[], float] = time.time) -> int:
@@ -301,6 +310,7 @@ def run_agent(config: AgentConfig, stop: threading.Event, *, node=None, clock: C
                 ring.add(frame.image, dets.xyxy, dets.track, round(frame.stamp_s * 1000))
                 if limiter.allow(time.monotonic()):
                     last_fix = resolve_pose(frame, config, mount, telemetry)
+                    c.no_mavlink_pose += telemetry is not None and last_fix is None
                     report = build_report(config.uav_id, seq, frame.stamp_s, frame.frame_wh, dets, last_fix, boot=boot)
                     payload = encode_report(report)
                     seq += 1
@@ -341,6 +351,9 @@ def _status(config, node, source: FrameSource, telemetry, c: _Counters, fix: Pos
     if telemetry is not None:
         t = telemetry.status()
         mav = f", mavlink {'ok' if t.get('link_ok') else 'LOST'} fix {bool(t.get('gps_fix'))}"
+        if c.no_mavlink_pose:
+            mav += (f", {c.no_mavlink_pose} report(s) without positions (no MAVLink pose with a fix within "
+                    f"{config.mavlink_tolerance_s:g} s of the capture)")
     link_ok = node.link_ok()
     k = node.counters()
     status = Status(uav=config.uav_id, seq=seq, stamp_ms=int(clock() * 1000), fps=min(fps, 10_000.0),
@@ -403,6 +416,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--mavlink", default=d["mavlink"], metavar="CONN",
                         help="flight controller, e.g. /dev/ttyACM0 or udpin:127.0.0.1:14550")
     parser.add_argument("--baud", type=positive_int, default=d["baud"], help="serial baud rate")
+    parser.add_argument("--mavlink-tolerance", dest="mavlink_tolerance_s", type=non_negative_float,
+                        default=d["mavlink_tolerance_s"], metavar="S",
+                        help="with --mavlink: a frame that cannot be interpolated takes the nearest MAVLink samples "
+                             "within S seconds; else its report has no positions (positions come from MAVLink only)")
     parser.add_argument("--duration", dest="duration_s", type=positive_float, default=d["duration_s"], metavar="S",
                         help="stop after S seconds; none given: run until stopped")
     parser.add_argument("--loop", action="store_true", default=d["loop"],

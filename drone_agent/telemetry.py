@@ -129,6 +129,15 @@ class _Ring:
         return a, b, (stamp_s - a[0]) / span if span > 0 else 0.0
 
 
+def _nearest(items, stamp_s: float, tolerance_s: float) -> tuple | None:
+    """The sample of a time-ordered ring nearest to stamp_s, if within tolerance_s."""
+    if not items:
+        return None
+    i = bisect.bisect_left(items, stamp_s, key=lambda s: s[0])
+    best = min((items[j] for j in (i - 1, i) if 0 <= j < len(items)), key=lambda s: abs(s[0] - stamp_s))
+    return best if abs(best[0] - stamp_s) <= tolerance_s else None
+
+
 def _make_pose(stamp_s: float, position: tuple, att: tuple[tuple, tuple, float]) -> VehiclePose:
     """VehiclePose of (lat, lon, alt_agl, fix, sats) and an attitude bracket (before, after, weight)."""
     lat, lon, alt, fix, sats = position
@@ -398,6 +407,20 @@ class Telemetry:
             position = (a[1] + w * (b[1] - a[1]), a[2] + w * _wrap180(b[2] - a[2]), a[3] + w * (b[3] - a[3]),
                         a[6] and b[6], (a if w < 0.5 else b)[7])
         return _make_pose(stamp_s, position, att)
+
+    def pose_near(self, stamp_s: float, tolerance_s: float) -> VehiclePose | None:
+        """``pose_at(stamp_s)``, else the nearest position and attitude samples if both lie within
+        ``tolerance_s`` of stamp_s (a sparse log's GPS at a few Hz), else None: never a pose
+        from anywhere but MAVLink."""
+        pose = self.pose_at(stamp_s)
+        if pose is not None or not tolerance_s > 0:
+            return pose
+        with self._lock:
+            pos = _nearest(self._positions.items, stamp_s, tolerance_s)
+            att = _nearest(self._attitudes.items, stamp_s, tolerance_s)
+        if pos is None or att is None:
+            return None
+        return _make_pose(pos[0], (pos[1], pos[2], pos[3], pos[6], pos[7]), (att, att, 0.0))
 
     def latest(self) -> VehiclePose | None:
         """The pose at the newest position sample (None before the first one)."""

@@ -143,8 +143,8 @@ NO_FIX = VehiclePose(100.0, 0.0, 0.0, 33.0, 0.0, 0.0, 270.0, False, 0)
         (None, None, False, None),  # nothing known
         (None, None, True, "static"),
         (None, SCENE, True, "scene"),
-        (FakeTelemetry(None), SCENE, False, "scene"),  # no MAVLink pose yet
-        (FakeTelemetry(NO_FIX), None, True, "static"),  # MAVLink without GPS fix
+        (FakeTelemetry(None), SCENE, False, None),  # no MAVLink pose: no position, not the scene's
+        (FakeTelemetry(NO_FIX), None, True, None),  # MAVLink without GPS fix: not the static one either
         (FakeTelemetry(VEHICLE), SCENE, True, "mavlink"),
     ],
 )

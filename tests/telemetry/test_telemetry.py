@@ -282,6 +282,12 @@ def test_interpolation_wrap_extrapolation_and_gaps(udp_telemetry):
         _feed(tel, veh, clock, 105.0, veh.position, -35.0, 149.0, 20.0)
         assert tel.pose_at(103.0) is None                         # inside a 4.8 s gap: unknown
         assert tel.pose_at(105.0) is not None
+        # the nearest samples within a tolerance, else nothing (never a pose from elsewhere)
+        assert tel.pose_near(103.0, 0.5) is None and tel.pose_near(103.0, 0.0) is None
+        near = tel.pose_near(104.6, 0.5)
+        assert (near.stamp_s, near.lat_deg, near.alt_agl_m) == (105.0, -35.0, 20.0)
+        assert tel.pose_near(100.45, 0.3).stamp_s == 100.2 and tel.pose_near(100.45, 0.1) is None
+        assert tel.pose_near(100.1, 0.0).stamp_s == 100.1         # interpolated when it can be
     finally:
         veh.close()
 
