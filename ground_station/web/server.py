@@ -169,7 +169,9 @@ class WebServer:
 
     def publish_from(self, gs) -> None:
         """``publish`` a ``GroundStation``'s current state (its snapshot, recent alerts, acks, link)."""
-        self.publish(gs.snapshot, gs.recent_alerts, gs.acks, router_link(getattr(self, "_link", None)))
+        snap = gs.snapshot
+        self.publish(snap, gs.recent_alerts, gs.acks, router_link(self._link, snap),
+                     {"router_link_since_ms": getattr(snap, "router_link_since_ms", None)})
 
     def publish(self, snap: FleetSnapshot, alerts: Sequence[Alert], acks: Mapping[str, AlertAck], router_link: str,
                 extra: Mapping | None = None) -> None:

@@ -36,16 +36,15 @@ def action_name(index: int | None, names: Sequence[str]) -> str | None:
     return names[index] if index is not None and 0 <= index < len(names) else None
 
 
-def router_link(link) -> str:
+def router_link(link, snap: FleetSnapshot | None = None) -> str:
     """The ground station's own router link as the page shows it: "ok", "down" or "waiting"
-    (no router answered yet). The one place that reads it from the link: a link that exposes
-    ``router_link_state`` (a string) is shown as it says, else ``is_open`` / ``link_ok``."""
-    state = getattr(link, "router_link_state", None)
-    if isinstance(state, str):
-        return state
+    (no router answered yet). The one place that decides it: the ground station's own view in
+    its snapshot (``router_link``, as its rules see it) once the session is open, else the link."""
     if not getattr(link, "is_open", True):
         return "waiting"
-    ok = getattr(link, "link_ok", None)
+    ok = getattr(snap, "router_link", None)
+    if ok is None:
+        ok = getattr(link, "link_ok", None)
     return "ok" if ok or ok is None else "down"
 
 

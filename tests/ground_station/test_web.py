@@ -118,13 +118,13 @@ def test_exports_geojson_and_kml(tmp_path) -> None:
 
 
 def test_router_link_state() -> None:
-    class L:
-        def __init__(self, **kw):
-            self.__dict__.update(kw)
+    from types import SimpleNamespace as NS
 
-    assert [router_link(L(is_open=False, link_ok=False)), router_link(L(is_open=True, link_ok=False)),
-            router_link(L(is_open=True, link_ok=True)), router_link(L(router_link_state="degraded")), router_link(None)] == \
-        ["waiting", "down", "ok", "degraded", "ok"]
+    assert [router_link(NS(is_open=False, link_ok=False)), router_link(NS(is_open=True, link_ok=False)),
+            router_link(NS(is_open=True, link_ok=True)), router_link(None),
+            router_link(NS(is_open=True, link_ok=True), NS(router_link=False)),  # the ground station's own view wins
+            router_link(NS(is_open=True, link_ok=False), NS(router_link=True)),
+            router_link(NS(is_open=False), NS(router_link=True))] == ["waiting", "down", "ok", "ok", "down", "ok", "waiting"]
 
 
 # ----------------------------------------------------------------------------- acks
