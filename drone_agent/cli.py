@@ -30,6 +30,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "detect": ("drone_agent.detect", "run perception on a video / folder / image / camera, write annotated frames"),
     "run": ("drone_agent.run", "the on-board agent: perception + reports over Zenoh"),
     "export": ("drone_agent.training.export", "export a checkpoint to ONNX"),
+    "bench": ("drone_agent.onboard.bench", "time the on-board pipeline beside other detectors' ONNX graphs"),
     "quantize": ("drone_agent.training.quantize_cli", "a copy of a checkpoint whose detector network runs in int8"),
 }
 
