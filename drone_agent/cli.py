@@ -45,7 +45,7 @@ _USAGE_ERRORS = (ConfigError, DataSetError, LabelFormatError, SourceError, KeyEx
 
 
 # what the training side needs beyond the on-board install: pip install ".[train]" (scripts/setup.sh adds it)
-TRAINING_EXTRAS = ("pycocotools", "matplotlib", "onnx")
+TRAINING_EXTRAS = ("torch", "tqdm", "pycocotools", "matplotlib", "onnx")
 
 
 def build_parser(command: str | None) -> argparse.ArgumentParser:

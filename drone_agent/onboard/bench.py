@@ -12,7 +12,7 @@ so machine load weighs on all alike. After ``--warmup`` untimed rounds, medians 
 
 JSON: {"pipeline_ms_median", "compare": {file name: median ms}, "ratio": {file name: pipeline /
 compare}, "cpu", "threads", "stages": {stage: median ms}, "network": "int8" | "float",
-"model", "input_wh", "frame_wh", "rounds", "people_mean", "onnxruntime", "provider"}.
+"model", "input_wh", "frame_wh", "rounds", "people_mean", "report_bytes_mean", "onnxruntime", "provider"}.
 """
 
 from __future__ import annotations
@@ -103,7 +103,7 @@ def run_bench(args) -> dict:
                 feed[inp] = np.pad(x, ((0, 0), (0, 0), (0, wh[1] - x.shape[2]), (0, wh[0] - x.shape[3])))
     pipe_ms, comp_ms = [], {n: [] for n in compares}
     stages: dict[str, list[float]] = {}
-    people = []
+    people, sizes = [], []
     total = args.warmup + args.rounds
     for r in range(total):
         k = r % len(frames)
@@ -120,6 +120,7 @@ def run_bench(args) -> dict:
         if timed:
             pipe_ms.append((t2 - t0) * 1000.0)
             people.append(len(dets))
+            sizes.append(len(payload))
             for stage, ms in {**getattr(per, "stages_ms", {}), "report": (t2 - t1) * 1000.0}.items():
                 stages.setdefault(stage, []).append(ms)
         for name, (sess, _, _) in compares.items():
@@ -144,6 +145,7 @@ def run_bench(args) -> dict:
         "rounds": args.rounds,
         "pipeline_ms_p90": round(float(np.percentile(pipe_ms, 90)), 2),
         "people_mean": round(float(np.mean(people)), 2),
+        "report_bytes_mean": round(float(np.mean(sizes)), 1),
         "onnxruntime": ort.__version__,
         "provider": provider,
     }

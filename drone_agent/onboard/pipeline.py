@@ -36,7 +36,7 @@ from drone_agent.perception.types import Detections, FrameActions
 
 log = logging.getLogger(__name__)
 
-CHOOSE_FORWARDS = 3  # timed forwards of each network at start-up (after one warm-up each)
+CHOOSE_FORWARDS = 2  # timed forwards of each network at start-up (after one warm-up each)
 
 
 def prepare_input(frame_bgr: np.ndarray, input_wh: tuple[int, int]) -> tuple[np.ndarray, tuple[float, float]]:
@@ -65,31 +65,54 @@ def cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
-def _median_ms(sess, feeds: dict, n: int) -> float:
-    sess.run(None, feeds)  # warm-up
-    times = []
-    for _ in range(n):
-        t0 = time.perf_counter()
-        sess.run(None, feeds)
-        times.append((time.perf_counter() - t0) * 1000.0)
-    return float(np.median(times))
+def cpu_flags() -> set[str]:
+    """The CPU's feature flags (x86 "flags", ARM "Features" of /proc/cpuinfo); empty where unknown."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.lower().startswith(("flags", "features")):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+INT8_DOT_FLAGS = {"avx512_vnni", "avx_vnni", "amx_int8", "asimddp"}  # int8 dot-product instructions (x86 VNNI / AMX, ARM dotprod)
+
+
+def int8_can_win(flags: set[str]) -> bool:
+    """False where the CPU is known to lack int8 dot-product instructions: there the int8 network is no
+    faster than the float one (measured on an AMD EPYC without VNNI: 51 against 49 ms), so it is not timed."""
+    return not flags or bool(flags & INT8_DOT_FLAGS)
+
+
+def _forward_ms(sess, feeds: dict) -> float:
+    t0 = time.perf_counter()
+    sess.run(None, feeds)
+    return (time.perf_counter() - t0) * 1000.0
 
 
 def choose_network(model: ModelFile, threads: int, provider: str, input_wh: tuple[int, int], int8: bool):
-    """(detector session, "int8" | "float"): the int8 graph where asked for, present, and faster here."""
-    float_sess = sessions.session(model.graphs["detector"], threads, provider)
+    """(detector session, "int8" | "float"): the int8 graph where asked for, present, and faster here:
+    by the instruction set (no int8 dot products: float), else by timing both, interleaved. Logged once."""
     if not int8 or "detector_int8" not in model.graphs:
-        return float_sess, "float"
+        return sessions.session(model.graphs["detector"], threads, provider), "float"
     if provider != "cpu":
         log.info("detector network: float (int8 is chosen on the CPU provider only)")
-        return float_sess, "float"
+        return sessions.session(model.graphs["detector"], threads, provider), "float"
+    if not int8_can_win(cpu_flags()):
+        log.info("detector network: float (%s has no int8 dot-product instructions: int8 would be no faster)", cpu_name())
+        return sessions.session(model.graphs["detector"], threads, provider), "float"
+    float_sess = sessions.session(model.graphs["detector"], threads, provider)
     int8_sess = sessions.session(model.graphs["detector_int8"], threads, provider)
     w, h = input_wh
     feeds = {"image": np.zeros((1, 3, pad_to(h), pad_to(w)), np.float32)}
+    _forward_ms(float_sess, feeds)  # warm-up: the first forward allocates
+    _forward_ms(int8_sess, feeds)
     t_float, t_int8 = [], []
     for _ in range(CHOOSE_FORWARDS):  # interleaved: a busy machine slows both alike
-        t_float.append(_median_ms(float_sess, feeds, 1))
-        t_int8.append(_median_ms(int8_sess, feeds, 1))
+        t_float.append(_forward_ms(float_sess, feeds))
+        t_int8.append(_forward_ms(int8_sess, feeds))
     f, q = float(np.median(t_float)), float(np.median(t_int8))
     pick = "int8" if q < f else "float"
     log.info("detector network: %s (int8 %.0f ms, float %.0f ms at %dx%d on %s, %d threads)", pick, q, f, w, h, cpu_name(), threads)

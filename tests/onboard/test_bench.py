@@ -1,0 +1,27 @@
+"""`drone-agent bench`: the on-board pipeline and a compare graph, interleaved, in the JSON keys the issue names."""
+
+from __future__ import annotations
+
+import json
+
+from drone_agent import cli
+from tests.onboard.test_yolo import yolo_graph
+
+
+def test_bench_writes_pipeline_compare_cpu_and_stages(tmp_path, capsys):
+    graph = yolo_graph(tmp_path / "tiny.onnx")
+    out = tmp_path / "b.json"
+    assert cli.main(["bench", "--json", str(out), "--threads", "1", "--rounds", "3", "--warmup", "1", "--frames", "2",
+                     "--compare", str(graph)]) == 0
+    res = json.loads(out.read_text())
+    assert res["pipeline_ms_median"] > 0 and set(res["compare"]) == {"tiny.onnx"} and res["compare"]["tiny.onnx"] > 0
+    assert res["ratio"]["tiny.onnx"] > 0 and res["cpu"] and res["compare_input_wh"] == {"tiny.onnx": [96, 64]}
+    assert {"prepare", "detector", "boxes", "refiner", "activity", "report"} <= set(res["stages"])
+    assert sum(res["stages"].values()) <= res["pipeline_ms_median"] * 3  # stages are parts of the pipeline
+    assert res["people_mean"] > 0 and res["report_bytes_mean"] > 0
+    assert "pipeline" in capsys.readouterr().out
+
+
+def test_bench_refuses_a_missing_compare_graph(tmp_path, capsys):
+    assert cli.main(["bench", "--json", str(tmp_path / "b.json"), "--compare", str(tmp_path / "none.onnx")]) == 2
+    assert "compare graph" in capsys.readouterr().err
