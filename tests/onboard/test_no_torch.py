@@ -77,7 +77,7 @@ AGENT = textwrap.dedent("""
 
 
 def test_agent_without_torch_reports_soon(tmp_path):
-    proc = subprocess.run([sys.executable, "-c", AGENT, "8"], cwd=ROOT, env=_env(tmp_path), capture_output=True, text=True,
+    proc = subprocess.run([sys.executable, "-c", AGENT, "4"], cwd=ROOT, env=_env(tmp_path), capture_output=True, text=True,
                           timeout=240)
     assert proc.returncode == 0, proc.stderr[-2000:]
     reports, people, first_s, bad = proc.stdout.split()
