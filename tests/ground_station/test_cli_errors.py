@@ -65,6 +65,13 @@ GS_CASES = [
     (["--db", "{db}", "--roster", "{bad_zone}"], "expected one UAV id a line in roster '{bad_zone}', got '[]]' on line 1"),
     (["--db", "{db}", "--max-uavs", "-1"], "argument --max-uavs: expected an integer >= 0, got -1"),
     (["--db", "{db}", "--clock-skew-s", "0"], "argument --clock-skew-s: expected a number > 0, got 0"),
+    (["--db", "{db}", "--http", "8080"], "expected --http HOST:PORT (e.g. 127.0.0.1:8080), got '8080'"),
+    (["--db", "{db}", "--http", "127.0.0.1:70000"], "expected --http HOST:PORT (e.g. 127.0.0.1:8080), got '127.0.0.1:70000'"),
+    (["--db", "{db}", "--http", "192.0.2.1:8080"], "cannot listen on 192.0.2.1:8080 (--http)"),
+    (["--db", "{db}", "--basemap", "{file}"], "expected --http HOST:PORT with --basemap / --basemap-bounds, got no --http"),
+    (["--db", "{db}", "--http", "127.0.0.1:0", "--basemap", "{tmp}/none.mbtiles"], "expected a base map file (--basemap), got '{tmp}/none.mbtiles' (missing)"),
+    (["--db", "{db}", "--http", "127.0.0.1:0", "--basemap-bounds", "1,2,3,4"], "expected --basemap FILE with --basemap-bounds"),
+    (["--db", "{db}", "--http", "127.0.0.1:0", "--basemap", "{file}"], "expected a base map .mbtiles or image"),
 ]
 
 
@@ -105,6 +112,8 @@ def test_endpoint_and_tail_faults_are_one_line(argv, expected, paths, capsys) ->
     (["--threads", "0"], "argument --threads: expected an integer >= 1, got 0"),
     (["--perception-factory", "nonsense"], "argument --perception-factory: expected MODULE:NAME"),
     (["--out", "{file}/runs"], "expected a writable output folder (--out), got {file}/runs/fleet-sim: {file} is a file"),
+    (["--out", "{tmp}", "--http", "localhost"], "expected --http HOST:PORT (e.g. 127.0.0.1:8080), got 'localhost'"),
+    (["--out", "{tmp}", "--silent-at", "0"], "argument --silent-at: expected a number > 0, got 0"),
 ])
 def test_fleet_sim_faults_are_one_line(argv, expected, paths, capsys) -> None:
     rc, out, err = run(fleet_sim.main, [a.format(**paths) for a in argv], capsys)
