@@ -33,6 +33,9 @@ def _uav_state(u: UavView) -> str:
     return {True: "up", False: "LOST", None: "?"}[u.alive]
 
 
+STATUS_FRESH_MS = 3000  # a UAV's 1 Hz status older than this is not shown as its health now
+
+
 def render(snapshot: FleetSnapshot, stats: dict, alerts: Sequence[Alert], max_people: int = 12) -> list[str]:
     now = snapshot.now_ms
     lines = [
@@ -47,7 +50,8 @@ def render(snapshot: FleetSnapshot, stats: dict, alerts: Sequence[Alert], max_pe
     ]
     for u in snapshot.uavs:
         pos = f"{u.lat_deg:.6f},{u.lon_deg:.6f}" if u.lat_deg is not None else "-"
-        st = u.status
+        # health only from a fresh status: a UAV that stopped or went silent shows no "last fps" as now
+        st = u.status if u.alive is not False and u.status_rx_ms is not None and now - u.status_rx_ms <= STATUS_FRESH_MS else None
         lines.append(
             f"{u.uav:<16} {_uav_state(u):<5} {_age(now, u.last_report_rx_ms):>6} {u.report_hz:>6.1f} "
             f"{(f'{st.fps:.1f}' if st else '-'):>5} {(u.latency_ms if u.latency_ms is not None else '-'):>6} "

@@ -63,3 +63,15 @@ def test_tty_view_rate_limited() -> None:
     view.update(snapshot(), {}, [])
     view.update(snapshot(), {}, [])
     assert out.getvalue().count("\x1b[2J") == 1
+
+
+def test_health_only_from_a_fresh_status() -> None:
+    fleet = FleetState()
+    fleet.apply_report(report("u1", seq=0), T0_MS)
+    fleet.apply_status(status("u1"), T0_MS)  # fps 5.0, camera ok
+    fleet.set_alive("u1", True, T0_MS)
+    row = lambda snap: next(line for line in render(snap, {}, []) if line.startswith("u1 "))  # noqa: E731
+    assert " 5.0 " in row(fleet.snapshot(T0_MS + 1000)) and " ok" in row(fleet.snapshot(T0_MS + 1000))
+    assert " 5.0 " not in row(fleet.snapshot(T0_MS + 10_000))  # the status is 10 s old
+    fleet.set_alive("u1", False, T0_MS + 1500)  # stopped: no last fps shown as now
+    assert " 5.0 " not in row(fleet.snapshot(T0_MS + 2000)) and " ok" not in row(fleet.snapshot(T0_MS + 2000))
