@@ -61,10 +61,10 @@ AGENT = textwrap.dedent("""
 
     class Node(FakeNode):
         first_s = None
-        def put_report(self, payload):
+        def put_report(self, payload, *args, **kwargs):
             if Node.first_s is None:
                 Node.first_s = time.monotonic() - t_start
-            return super().put_report(payload)
+            return super().put_report(payload, *args, **kwargs)
 
     node = Node()
     config = AgentConfig(uav_id="d1", source="synthetic:2", zenoh=ZenohSettings(connect=("tcp/127.0.0.1:7447",)),
