@@ -39,7 +39,9 @@ Status v1 (11 fields)::
 optionally followed by three more (14 fields): ``boot: uint32 | nil`` (as in the report),
 ``backlog: uint | nil`` (reports waiting in the agent's store-and-forward queue) and
 ``matched: bool | nil`` (whether any subscriber matched the agent's reports when it was sent;
-False: the reports go to the queue, not to the router).
+False: the reports go to the queue, not to the router), and after those optionally a 15th,
+``battery_pct: uint 0-100 | nil`` (the flight controller's battery remaining, from MAVLink
+SYS_STATUS).
 
 Alert v1 (10 fields)::
 
@@ -137,6 +139,7 @@ class Status:
     boot: int | None = None  # the three optional fields: all None -> the 11-field form
     backlog: int | None = None  # reports waiting in the store-and-forward queue
     matched: bool | None = None  # a subscriber matched the reports when this was sent
+    battery_pct: int | None = None  # MAVLink's battery remaining, 0-100 (a 15th field; None: not sent)
 
 
 @dataclass(frozen=True, slots=True)
@@ -309,10 +312,12 @@ def encode_status(status: Status) -> bytes:
     if not 0.0 <= fps <= 10_000.0:
         raise ReportEncodeError(f"expected fps in [0, 10000], got {fps}")
     tail = []
-    if (status.boot, status.backlog, status.matched) != (None, None, None):
+    if (status.boot, status.backlog, status.matched, status.battery_pct) != (None, None, None, None):
         tail = [None if status.boot is None else _int(status.boot, "boot", 0, MAX_BOOT),
                 None if status.backlog is None else _int(status.backlog, "backlog", 0, MAX_UINT),
                 None if status.matched is None else _bool(status.matched, "matched")]
+    if status.battery_pct is not None:
+        tail.append(_int(status.battery_pct, "battery_pct", 0, 100))
     return msgpack.packb(
         [
             STATUS_VERSION,
@@ -522,8 +527,8 @@ def decode_report(data: bytes) -> Report:
 
 def decode_status(data: bytes) -> Status:
     """A fully valid Status from wire bytes, else ReportDecodeError."""
-    m = _unpack(data, "status", STATUS_VERSION, (11, 14))
-    extended = len(m) == 14
+    m = _unpack(data, "status", STATUS_VERSION, (11, 14, 15))
+    extended = len(m) >= 14
     return Status(
         uav=_wire_id(validate_uav_id, m[1]),
         seq=_wire_int(m[2], "seq", 0, MAX_UINT),
@@ -538,6 +543,7 @@ def decode_status(data: bytes) -> Status:
         boot=_wire_opt_int(m[11], "boot", 0, MAX_BOOT) if extended else None,
         backlog=_wire_opt_int(m[12], "backlog", 0, MAX_UINT) if extended else None,
         matched=(None if m[13] is None else _wire_bool(m[13], "matched")) if extended else None,
+        battery_pct=_wire_int(m[14], "battery_pct", 0, 100) if len(m) == 15 else None,
     )
 
 

@@ -348,8 +348,10 @@ def _status(config, node, source: FrameSource, telemetry, c: _Counters, fix: Pos
     c.infer_ms_sum = 0.0
     gps_fix = fix is not None
     mav = ""
+    battery_pct = None
     if telemetry is not None:
         t = telemetry.status()
+        battery_pct = t.get("battery_pct")
         mav = f", mavlink {'ok' if t.get('link_ok') else 'LOST'} fix {bool(t.get('gps_fix'))}"
         if c.no_mavlink_pose:
             mav += (f", {c.no_mavlink_pose} report(s) without positions (no MAVLink pose with a fix within "
@@ -359,7 +361,7 @@ def _status(config, node, source: FrameSource, telemetry, c: _Counters, fix: Pos
     status = Status(uav=config.uav_id, seq=seq, stamp_ms=int(clock() * 1000), fps=min(fps, 10_000.0),
                     frames_dropped=src.frames_dropped, camera_ok=src.ok, gps_fix=gps_fix, link_ok=link_ok,
                     model_id=model_id, queue_depth=source.queue_depth, boot=boot, backlog=k.backlog,
-                    matched=k.matched)
+                    matched=k.matched, battery_pct=battery_pct)
     node.put_status(encode_status(status))
     log.info("%s: %.1f fps, %.0f ms/frame, %d people, reports %d (sent %d, offline-dropped %d, limited %d), "
              "frames dropped %d, camera %s, pose %s, link %s%s, outbox %d (forwarded %d, fell off %d)%s", config.uav_id,

@@ -45,6 +45,7 @@ FlightPath = Callable[[float], tuple[float, float, float, float, float, float]]
 MSG_GLOBAL_POSITION_INT = 33
 MSG_ATTITUDE = 30
 MSG_GPS_RAW_INT = 24
+MSG_SYS_STATUS = 1  # sent once a second with the heartbeat: the battery
 MSG_HEARTBEAT = 0
 CMD_SET_MESSAGE_INTERVAL = 511
 # REQUEST_DATA_STREAM group -> messages of it that this simulator sends (ArduPilot's grouping)
@@ -131,7 +132,7 @@ class SimFlightController:
                  origin_lat_deg: float = -35.3632, origin_lon_deg: float = 149.1652, alt_agl_m: float = 30.0,
                  rate_hz: float = 10.0, heartbeat_hz: float = 1.0, system_id: int = 1, component_id: int = 1, no_fix_s: float = 0.0,
                  link_drops: tuple[tuple[float, float], ...] = (), satellites: int = 12,
-                 clock: Callable[[], float] = time.time) -> None:
+                 battery_drain_pct_per_min: float = 1.0, clock: Callable[[], float] = time.time) -> None:
         if rate_hz <= 0 or heartbeat_hz <= 0:
             raise TelemetryError(f"expected rate_hz > 0 and heartbeat_hz > 0, got {rate_hz}, {heartbeat_hz}")
         self._heartbeat_s = 1.0 / heartbeat_hz
@@ -143,6 +144,7 @@ class SimFlightController:
         self._no_fix_s = no_fix_s
         self._link_drops = tuple(link_drops)
         self._satellites = satellites
+        self._battery_drain = battery_drain_pct_per_min  # from 100 % at t = 0, down to 0
         self._clock = clock
         # msg id -> interval in s (None = off); HEARTBEAT keeps heartbeat_hz
         self._intervals: dict[int, float | None] = {m: self._tick_s for m in (MSG_GLOBAL_POSITION_INT, MSG_ATTITUDE, MSG_GPS_RAW_INT)}
@@ -229,6 +231,10 @@ class SimFlightController:
         if self._due(MSG_HEARTBEAT, now, self._heartbeat_s):
             mav.heartbeat_send(2, 3, 1 | 128 | 16, 4, 4)  # QUADROTOR, ARDUPILOTMEGA, custom+armed+guided, GUIDED, ACTIVE
             self._count("HEARTBEAT")
+        if self._due(MSG_SYS_STATUS, now, self._heartbeat_s):
+            remaining = max(0, min(100, round(100 - self._battery_drain * t_s / 60)))
+            mav.sys_status_send(0, 0, 0, 200, round(11100 + 16 * remaining), 1500, remaining, 0, 0, 0, 0, 0, 0)
+            self._count("SYS_STATUS")
         send_pos = self._due(MSG_GLOBAL_POSITION_INT, now, self._intervals[MSG_GLOBAL_POSITION_INT])
         send_att = self._due(MSG_ATTITUDE, now, self._intervals[MSG_ATTITUDE])
         send_gps = self._due(MSG_GPS_RAW_INT, now, self._intervals[MSG_GPS_RAW_INT])

@@ -53,6 +53,7 @@ STREAMED_MSG_IDS = (MSG_GLOBAL_POSITION_INT, MSG_ATTITUDE, MSG_GPS_RAW_INT)
 CMD_SET_MESSAGE_INTERVAL = 511
 # REQUEST_DATA_STREAM groups carrying those messages on ArduPilot: POSITION, EXTRA1, EXTENDED_STATUS
 DATA_STREAM_IDS = (6, 10, 2)
+BATTERY_FRESH_S = 10.0  # a SYS_STATUS battery reading older than this is not reported
 
 _EARTH_RADIUS_M = 6371008.8
 _NET_PREFIXES = ("udpin:", "udpout:", "udp:", "tcp:", "tcpin:")
@@ -178,6 +179,7 @@ class Telemetry:
         self._last_heartbeat_s: float | None = None
         self._link_was_ok = False
         self._gps: tuple[float, int, int] | None = None  # (stamp, fix_type, satellites)
+        self._battery: tuple[float, int] | None = None  # (stamp, percent remaining) from SYS_STATUS
         self._acks = 0  # accepted SET_MESSAGE_INTERVAL acknowledgements since the last (re)start of requests
         self._request_tries = 0
         self._last_request_s = -math.inf
@@ -365,6 +367,9 @@ class Telemetry:
                 return
             with self._lock:
                 self._attitudes.append((now, _wrap180(vals[0]), _wrap180(vals[1]), vals[2] % 360.0))
+        elif mtype == "SYS_STATUS":  # battery_remaining: percent, -1 when the vehicle does not know
+            if 0 <= msg.battery_remaining <= 100:
+                self._battery = (now, int(msg.battery_remaining))
         elif mtype == "GPS_RAW_INT":
             sats = msg.satellites_visible if msg.satellites_visible != 255 else 0
             self._gps = (now, msg.fix_type, sats)
@@ -438,7 +443,8 @@ class Telemetry:
 
     def status(self) -> dict:
         """link_ok, gps_fix, satellites, msgs_per_s, messages, rejected, ignored, link_losses,
-        vehicle_sysid, streams_acked, stream_requests, last_heartbeat_age_s, local_port, eof."""
+        vehicle_sysid, streams_acked, stream_requests, last_heartbeat_age_s, local_port, eof, battery_pct
+        (percent from the last SYS_STATUS within BATTERY_FRESH_S, else None)."""
         now = self._clock()
         with self._lock:
             snaps = list(self._rate_snaps)
@@ -457,6 +463,7 @@ class Telemetry:
         return {
             "link_ok": self._link_ok(now),
             "gps_fix": bool(newest[6]) if newest else False,
+            "battery_pct": self._battery[1] if self._battery and now - self._battery[0] <= BATTERY_FRESH_S else None,
             "satellites": self._gps[2] if self._gps else 0,
             "msgs_per_s": rate,
             "messages": total,

@@ -313,7 +313,7 @@ def test_alert_encode_errors(a: Alert, expected: str) -> None:
     "data, decode, expected",
     [
         (b"", decode_status, "undecodable"),
-        (encode_report(report(0)), decode_status, "of 11 or 14 fields"),
+        (encode_report(report(0)), decode_status, "of 11 or 14 or 15 fields"),
         (encode_status(status()), decode_report, "of 12 or 13 fields"),
         (encode_status(status()), decode_alert, "of 10 fields"),
         (msgpack.packb([1, "a", "t", None, 0, "m", None, None, None, {"k": float("nan")}]), decode_alert, "finite"),
@@ -377,3 +377,21 @@ def test_status_extended_decode_errors(tail, expected: str) -> None:
     fields = msgpack.unpackb(encode_status(status()), raw=False)
     with pytest.raises(ReportDecodeError, match=expected):
         decode_status(msgpack.packb([*fields, *tail], use_bin_type=True))
+
+
+@pytest.mark.parametrize("kw, n_fields", [(dict(battery_pct=87), 15), (dict(boot=3, battery_pct=0), 15), (dict(battery_pct=100), 15),
+                                          (dict(battery_pct=None, boot=3), 14)])
+def test_status_battery_round_trip(kw, n_fields) -> None:
+    s = status(**kw)
+    data = encode_status(s)
+    assert len(msgpack.unpackb(data, raw=False)) == n_fields
+    assert decode_status(data) == s
+
+
+@pytest.mark.parametrize("value, expected", [(101, "battery_pct in"), (-1, "battery_pct in"), (None, "battery_pct as int"), ("x", "battery_pct as int")])
+def test_status_battery_decode_errors(value, expected: str) -> None:
+    fields = msgpack.unpackb(encode_status(status(boot=1)), raw=False)
+    with pytest.raises(ReportDecodeError, match=expected):
+        decode_status(msgpack.packb([*fields, value], use_bin_type=True))
+    with pytest.raises(ReportEncodeError):
+        encode_status(status(battery_pct=101))

@@ -333,3 +333,15 @@ def test_zones_in_the_state(tmp_path) -> None:
         web.publish_from(gs)
         state = wait_state(web, lambda s: "zones" in s)
     assert state["zones"] == [{"name": "river", "polygon": [[35.0, 139.0], [35.001, 139.0], [35.001, 139.001]]}]
+
+
+def test_battery_shown_when_the_status_carries_it() -> None:
+    from dataclasses import replace
+
+    fleet = FleetState()
+    fleet.apply_report(report(seq=0), T0_MS)
+    page = PageState()
+    assert page.build(fleet.snapshot(T0_MS), [], {}, "ok")["uavs"][0]["battery_pct"] is None  # no status yet
+    fleet.apply_status(replace(status(), battery_pct=64), T0_MS)
+    assert page.build(fleet.snapshot(T0_MS + 500), [], {}, "ok")["uavs"][0]["battery_pct"] == 64
+    assert page.build(fleet.snapshot(T0_MS + 10_000), [], {}, "ok")["uavs"][0]["battery_pct"] is None  # stale

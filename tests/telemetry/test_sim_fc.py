@@ -84,6 +84,7 @@ def test_sim_to_telemetry_no_fix_start_rates_link_drop():
         assert not first.gps_fix and (first.lat_deg, first.lon_deg) == (0.0, 0.0)
         wait_for(lambda: tel.latest().gps_fix, 3, "GPS fix")
         wait_for(lambda: tel.status()["streams_acked"], 3, "stream acks")
+        wait_for(lambda: tel.status()["battery_pct"] == 100, 3, "the battery from SYS_STATUS")  # drains 1 %/min
         assert sim.requested_intervals_us == {33: 200000, 30: 200000, 24: 200000}
         wait_for(lambda: tel.status()["link_losses"] == 1, 4, "link drop")
         assert tel.pose_at(time.time()) is None        # the drop: nothing recent to say
