@@ -23,6 +23,7 @@ answered by one small thread of this module (no work in Zenoh callbacks).
 
 from __future__ import annotations
 
+import collections
 import logging
 import threading
 import time
@@ -38,6 +39,7 @@ from drone_agent.outbox import Outbox
 log = logging.getLogger(__name__)
 
 OPEN_ATTEMPT_MS = 1000  # one zenoh.open attempt; the agent retries until the router is up or it stops
+RESEND_S = 1.0  # reports sent this shortly before a link or subscriber went are sent again
 
 
 @dataclass(frozen=True, slots=True)
@@ -53,6 +55,7 @@ class LinkCounters:
     backlog: int = 0  # reports waiting in the outbox
     forwarded: int = 0  # reports sent from the outbox
     outbox_dropped: int = 0  # reports that fell off the outbox's bound
+    resent: int = 0  # reports sent again because the link or the subscriber went just after
 
 
 class AgentNode:
@@ -96,6 +99,8 @@ class AgentNode:
         self._matching_listener = None
         self._said_unmatched = False
         self._forwarder: threading.Thread | None = None
+        self._recent: collections.deque = collections.deque(maxlen=512)  # (monotonic s, stamp_ms, payload) sent live
+        self._resent = 0
 
     def open(self) -> AgentNode:
         """Start connecting (ConfigError at once if the settings are invalid)."""
@@ -128,8 +133,13 @@ class AgentNode:
     def _forward(self) -> None:
         """Send the outbox, oldest first, at its catch-up rate while the link is up and matched."""
         period_s = 1.0 / self.outbox.config.catchup_hz
+        was_matched = False
         while not self._stop.wait(period_s):
-            if not len(self.outbox) or not self._matched:
+            matched = self._matched
+            if was_matched and not matched:
+                self._requeue_recent("no subscriber matches any more")
+            was_matched = matched
+            if not len(self.outbox) or not matched:
                 continue
             item = self.outbox.oldest()
             if item is None:
@@ -137,6 +147,7 @@ class AgentNode:
             handle, payload = item
             if self._put("_report_pub", payload):
                 self.outbox.done(handle)
+                self._sent(time.time_ns() // 1_000_000, payload)  # (its age bound starts again)
 
     def wait_open(self, timeout_s: float) -> bool:
         """Wait until the session is open (a router answered once); False on timeout."""
@@ -196,9 +207,31 @@ class AgentNode:
                     log.info("router link back (reconnect %d)", self._reconnects)
                 self._ever_linked = True
             elif not ok and self._link_ok:
-                log.warning("router link lost; reports are dropped until it is back")
+                log.warning("router link lost; reports wait in the outbox until it is back")
+            lost = not ok and self._link_ok
             self._link_ok = ok
+        if lost:
+            self._requeue_recent("the router link went")
         return ok
+
+    def _sent(self, stamp_ms: int, payload: bytes) -> None:
+        with self._lock:
+            self._recent.append((time.monotonic(), stamp_ms, payload))
+
+    def _requeue_recent(self, why: str) -> None:
+        """Put what was sent in the last RESEND_S back in the outbox: a link that dies takes the
+        reports still on their way with it, unseen by the sender (the ground station keeps each
+        (uav, boot, seq) once, so a copy that did arrive is only counted as a duplicate)."""
+        cutoff = time.monotonic() - RESEND_S
+        with self._lock:
+            again = [(st, p) for t, st, p in self._recent if t >= cutoff]
+            self._recent.clear()
+        for stamp_ms, payload in again:
+            self.outbox.put(stamp_ms, payload)
+        if again:
+            with self._lock:
+                self._resent += len(again)
+            log.info("%s: the last %d report(s) sent go again from the outbox", why, len(again))
 
     def _put(self, which: str, payload: bytes) -> bool:
         if self.link_ok():
@@ -215,9 +248,12 @@ class AgentNode:
     def put_report(self, payload: bytes, stamp_ms: int | None = None) -> bool:
         """Put an encoded report; False when it went to the outbox instead (no router connected,
         or no subscriber matched). ``stamp_ms``: its capture stamp (the outbox's age bound)."""
+        stamp_ms = time.time_ns() // 1_000_000 if stamp_ms is None else stamp_ms
         sent = self.matched() and self._put("_report_pub", payload)
-        if not sent:
-            self.outbox.put(time.time_ns() // 1_000_000 if stamp_ms is None else stamp_ms, payload)
+        if sent:
+            self._sent(stamp_ms, payload)
+        else:
+            self.outbox.put(stamp_ms, payload)
         with self._lock:
             if sent:
                 self._reports_sent += 1
@@ -276,7 +312,7 @@ class AgentNode:
         with self._lock:
             return LinkCounters(self._link_ok, self._reports_sent, self._statuses_sent, self._dropped_offline,
                                 self._queries_answered, self._reconnects, self._open_attempts, self._matched,
-                                len(self.outbox), self.outbox.sent, self.outbox.dropped)
+                                len(self.outbox), self.outbox.sent, self.outbox.dropped, self._resent)
 
     def _serve_queries(self) -> None:
         key = keys.latest_key(self.uav_id)

@@ -41,6 +41,7 @@ ROUTER_OUTAGE = "router_outage"
 UAV_REFUSED = "uav_refused"
 LINK_GRACE_MS = 3000  # after the router link is back: time for liveliness and reports to come again
 OUTAGE_AFTER_MS = 2000  # a router link down this long is an outage (not a start-up or a blink)
+LOST_CONFIRM_MS = 1500  # with a known router link: liveliness gone this long (the link is looked at every 0.5 s)
 
 
 def _link_quiet(state: FleetSnapshot, now_ms: int) -> bool:
@@ -213,11 +214,15 @@ class UavLostRule(Rule):
     def conditions(self, state: FleetSnapshot, now_ms: int) -> dict[str, dict]:
         if _link_quiet(state, now_ms):  # it is the router that went, not the drones
             return {k: {} for k in self._active}  # what was lost before stays so, raised once
+        # a router that just went takes every token with it a moment before the link is seen down
+        confirm = 0 if state.router_link is None else LOST_CONFIRM_MS
         return {
             f"lost:{u.uav}": dict(uav=u.uav, message=f"UAV {u.uav} lost (liveliness gone)",
                                   lat_deg=u.lat_deg, lon_deg=u.lon_deg,
                                   extra={"last_seq": u.seq, "last_report_rx_ms": u.last_report_rx_ms})
-            for u in state.uavs if u.alive is False
+            for u in state.uavs
+            if u.alive is False and (f"lost:{u.uav}" in self._active or u.alive_changed_ms is None
+                                     or now_ms - u.alive_changed_ms >= confirm)
         }
 
 

@@ -222,3 +222,22 @@ def test_router_outage_is_one_alert_and_no_uav_is_lost_meanwhile() -> None:
     fleet.apply_report(report("zz", seq=0), T0_MS + 30_000)  # over the cap of 3
     fleet.apply_report(report("zy", seq=0), T0_MS + 30_000)
     assert run(30) == [(UAV_REFUSED, None)] and run(31) == []
+
+
+def test_a_uav_is_lost_only_once_its_liveliness_stays_gone_with_the_link_up() -> None:
+    from dataclasses import replace
+
+    from ground_station.alerts import LOST_CONFIRM_MS
+
+    fleet = FleetState()
+    fleet.set_alive("a", True, T0_MS)
+    fleet.set_alive("a", False, T0_MS + 1000)
+    rule = UavLostRule()
+
+    def run(t_ms: int) -> list:
+        snap = replace(fleet.snapshot(T0_MS + t_ms), router_link=True, router_link_since_ms=T0_MS - 60_000)
+        return [a.uav for a in rule.trigger(snap, T0_MS + t_ms)]
+
+    assert run(1000 + LOST_CONFIRM_MS - 1) == []  # the token went a moment before a dying router is seen down
+    assert run(1000 + LOST_CONFIRM_MS) == ["a"]
+    assert run(1000 + LOST_CONFIRM_MS + 500) == []
