@@ -121,19 +121,22 @@ class Tally:
         c["accepted"] += 1
 
 
+def _fuzz_one(kind: str, n: int, rng_seed: int, tally: Tally):
+    @seed(rng_seed)
+    @settings(max_examples=n, database=None, deadline=None, derandomize=False, suppress_health_check=list(HealthCheck))
+    @given(payloads(kind))
+    def one(data: bytes) -> None:
+        tally.check(kind, data)
+
+    return one
+
+
 def run(cases: int, rng_seed: int) -> dict:
     tally = Tally()
     t0 = time.perf_counter()
     per_kind = max(1, cases // len(DECODE))
     for kind in DECODE:
-        @seed(rng_seed)
-        @settings(max_examples=per_kind, database=None, deadline=None, derandomize=False,
-                  suppress_health_check=list(HealthCheck))
-        @given(payloads(kind))
-        def one(data: bytes, kind: str = kind) -> None:
-            tally.check(kind, data)
-
-        one()
+        _fuzz_one(kind, per_kind, rng_seed, tally)()
     seconds = time.perf_counter() - t0
     total = {k: sum(c[k] for c in tally.counts.values()) for k in ("cases", "accepted", "rejected", "crashed")}
     return {"total": total, "by_decoder": tally.counts, "first_crash": tally.first_crash, "seconds": round(seconds, 1),
