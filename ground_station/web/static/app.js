@@ -67,6 +67,7 @@ function drawGrid() {
 map.on("moveend zoomend", drawGrid);
 
 fetch("/api/basemap").then((r) => r.json()).then((info) => {
+  if (info.kind !== "grid") gridLabel.style.display = "none";
   if (info.kind === "image") {
     L.imageOverlay(info.url, info.bounds, { attribution: "base map: local file" }).addTo(map);
     map.fitBounds(info.bounds);
