@@ -121,7 +121,7 @@ class WebServer:
         try:
             if isinstance(self.basemap, TilesBasemap):
                 self._tiles_db = sqlite3.connect(f"file:{self.basemap.path}?mode=ro", uri=True, check_same_thread=False)
-            self._runner = web.AppRunner(self.app(), access_log=None, handle_signals=False)
+            self._runner = web.AppRunner(self.app(), access_log=None, handle_signals=False, shutdown_timeout=2.0)
             await self._runner.setup()
             site = web.TCPSite(self._runner, self.host, self.port, reuse_address=True)
             await site.start()
@@ -136,7 +136,9 @@ class WebServer:
             return
         self._ready.set()
         await self._stopped.wait()
-        for q in list(self._clients):
+        for q in list(self._clients):  # each open event stream ends after what it has
+            if q.full():
+                q.get_nowait()
             q.put_nowait(None)
         await self._runner.cleanup()
         if self._tiles_db is not None:

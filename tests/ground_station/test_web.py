@@ -345,3 +345,18 @@ def test_battery_shown_when_the_status_carries_it() -> None:
     fleet.apply_status(replace(status(), battery_pct=64), T0_MS)
     assert page.build(fleet.snapshot(T0_MS + 500), [], {}, "ok")["uavs"][0]["battery_pct"] == 64
     assert page.build(fleet.snapshot(T0_MS + 10_000), [], {}, "ok")["uavs"][0]["battery_pct"] is None  # stale
+
+
+def test_close_ends_open_event_streams_promptly() -> None:
+    import time
+
+    web = WebServer("127.0.0.1", 0).start()
+    streams = [urllib.request.urlopen(web.url + "api/events", timeout=10) for _ in range(2)]
+    for r in streams:
+        assert r.readline().startswith(b"data: ")  # each got the state at once
+    t0 = time.monotonic()
+    web.close()
+    assert time.monotonic() - t0 < 5.0
+    for r in streams:
+        assert r.read() in (b"", b"\n")  # the stream ended
+        r.close()
