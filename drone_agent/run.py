@@ -386,7 +386,8 @@ def add_arguments(parser) -> None:
     set_examples(parser, EXAMPLES)
     parser.add_argument("--uav-id", dest="uav_id", required=True, help="this drone's id: [a-z0-9_-], 1-32 characters")
     parser.add_argument("--source", required=True,
-                        help="camera index (0), stream URL, video file, image folder or synthetic:SEED")
+                        help="camera index (0), stream URL, video file, image folder, synthetic:SEED, or "
+                             "synthetic:SEED:VIEW (view VIEW of a world shared by several drones)")
     add_zenoh_arguments(parser)
     parser.add_argument("--weights", default=d["weights"],
                         help="model: an on-board model file (drone-agent export) or a torch checkpoint (.pt, needs the "
