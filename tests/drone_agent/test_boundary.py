@@ -15,7 +15,8 @@ ROOT = Path(__file__).resolve().parents[2]
 ON_BOARD = ["drone_agent/run.py", "drone_agent/detect.py", "drone_agent/annotate.py", "drone_agent/node.py",
             "drone_agent/sources.py", "drone_agent/telemetry.py", "drone_agent/config.py", "drone_agent/cli.py",
             "drone_agent/inference.py",
-            *sorted(str(p.relative_to(ROOT)) for p in (ROOT / "drone_agent" / "perception").glob("*.py"))]
+            *sorted(str(p.relative_to(ROOT)) for p in (ROOT / "drone_agent" / "perception").glob("*.py")),
+            *sorted(str(p.relative_to(ROOT)) for p in (ROOT / "drone_agent" / "onboard").glob("*.py"))]
 TRAINING_LIBRARIES = ("matplotlib", "pycocotools", "onnx")
 
 
@@ -42,10 +43,10 @@ def test_run_and_detect_load_the_model_without_importing_training_code():
         "from drone_agent.cli import build_parser\n"
         "build_parser('run'); build_parser('detect')\n"
         "import drone_agent.run, drone_agent.detect\n"
-        "from drone_agent.perception.pipeline import Perception\n"
-        "p = Perception.load(None, threads=1)\n"
+        "from drone_agent.run import load_perception_factory\n"
+        "p = load_perception_factory(None)(None, threads=1)\n"
         "p(np.zeros((96, 128, 3), np.uint8))\n"
-        "bad = sorted(m for m in sys.modules if m.startswith('drone_agent.training') or m.split('.')[0] in %r)\n"
+        "bad = sorted(m for m in sys.modules if m.startswith('drone_agent.training') or m.split('.')[0] in %r + ('torch',))\n"
         "print(' '.join(bad))\n" % (TRAINING_LIBRARIES,)
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
