@@ -23,7 +23,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from common.errors import ConfigError
 from drone_agent.perception.box_ops import ios_matrix, iou_matrix
@@ -104,6 +103,8 @@ class Tracker:
         held = np.zeros(n, dtype=bool)  # matched to a confirmed track
         if n and self._tracks:
             iou = iou_matrix(np.stack([t.predicted() for t in self._tracks]), boxes)
+            from scipy.optimize import linear_sum_assignment  # here: importing scipy.optimize takes a second or two at start-up
+
             for t, d in zip(*linear_sum_assignment(-iou)):
                 if iou[t, d] < self.config.iou_gate:
                     continue
