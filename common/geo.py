@@ -451,3 +451,31 @@ def geolocate_pixels(pose: CameraPose, origin_lat_deg: float, origin_lon_deg: fl
     lat, lon = en_to_latlon(origin_lat_deg, origin_lon_deg, en)
     err = ground_uncertainty_m(pose, uv, alt_sigma_m, att_sigma_deg, heading_sigma_deg, pos_sigma_m, max_range_m)
     return lat, lon, err
+
+
+def footprint_offsets(pose: CameraPose, heading_deg: float, max_range_m: float | None = None) -> np.ndarray | None:
+    """The camera's ground footprint as 4 corners (top-left, top-right, bottom-right, bottom-left
+    of the frame), each (forward, right) metres from the point below the camera in the frame of
+    ``heading_deg`` (so a receiver can place it at any later position and heading). A corner whose
+    ray misses the ground or lands beyond ``max_range_m`` (default 4 x altitude) is pulled along
+    the frame's diagonal towards the centre until it lands; None if the centre does not."""
+    if not (pose.alt_m > 0 and math.isfinite(pose.alt_m)):
+        return None
+    max_range_m = 4.0 * pose.alt_m if max_range_m is None else max_range_m
+    w, h = pose.width, pose.height
+    centre = np.array([w / 2, h / 2])
+    corners = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float64)
+    fracs = np.linspace(1.0, 0.0, 11)  # from the corner to the centre
+    out = np.full((4, 2), np.nan)
+    for i, c in enumerate(corners):
+        uv = centre + fracs[:, None] * (c - centre)
+        en = ground_points(pose, uv, max_range_m)
+        hit = np.flatnonzero(np.isfinite(en[:, 0]))
+        if len(hit) == 0:
+            return None
+        out[i] = en[hit[0]]
+    d = out - np.array([pose.east_m, pose.north_m])
+    yaw = math.radians(heading_deg)
+    fwd = d[:, 0] * math.sin(yaw) + d[:, 1] * math.cos(yaw)
+    right = d[:, 0] * math.cos(yaw) - d[:, 1] * math.sin(yaw)
+    return np.stack([fwd, right], axis=1)

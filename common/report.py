@@ -41,7 +41,9 @@ optionally followed by three more (14 fields): ``boot: uint32 | nil`` (as in the
 ``matched: bool | nil`` (whether any subscriber matched the agent's reports when it was sent;
 False: the reports go to the queue, not to the router), and after those optionally a 15th,
 ``battery_pct: uint 0-100 | nil`` (the flight controller's battery remaining, from MAVLink
-SYS_STATUS).
+SYS_STATUS) and a 16th, ``footprint_dm: [8 x int16] | nil``: the camera's ground footprint,
+corners top-left, top-right, bottom-right, bottom-left of the frame, each (forward, right) in
+decimetres from the point below the camera in the frame of the report's heading.
 
 Alert v1 (10 fields)::
 
@@ -140,6 +142,7 @@ class Status:
     backlog: int | None = None  # reports waiting in the store-and-forward queue
     matched: bool | None = None  # a subscriber matched the reports when this was sent
     battery_pct: int | None = None  # MAVLink's battery remaining, 0-100 (a 15th field; None: not sent)
+    footprint_m: tuple[tuple[float, float], ...] | None = None  # 4 (forward, right) corners, 0.1 m (a 16th field)
 
 
 @dataclass(frozen=True, slots=True)
@@ -312,12 +315,17 @@ def encode_status(status: Status) -> bytes:
     if not 0.0 <= fps <= 10_000.0:
         raise ReportEncodeError(f"expected fps in [0, 10000], got {fps}")
     tail = []
-    if (status.boot, status.backlog, status.matched, status.battery_pct) != (None, None, None, None):
+    if (status.boot, status.backlog, status.matched, status.battery_pct, status.footprint_m) != (None,) * 5:
         tail = [None if status.boot is None else _int(status.boot, "boot", 0, MAX_BOOT),
                 None if status.backlog is None else _int(status.backlog, "backlog", 0, MAX_UINT),
                 None if status.matched is None else _bool(status.matched, "matched")]
-    if status.battery_pct is not None:
-        tail.append(_int(status.battery_pct, "battery_pct", 0, 100))
+    if status.battery_pct is not None or status.footprint_m is not None:
+        tail.append(None if status.battery_pct is None else _int(status.battery_pct, "battery_pct", 0, 100))
+    if status.footprint_m is not None:
+        corners = status.footprint_m
+        if not (isinstance(corners, (tuple, list)) and len(corners) == 4 and all(len(c) == 2 for c in corners)):
+            raise ReportEncodeError(f"expected footprint_m as 4 (forward, right) pairs, got {corners!r:.80}")
+        tail.append([_int(round(_float(v, "footprint_m") * 10), "footprint_dm", -32767, 32767) for c in corners for v in c])
     return msgpack.packb(
         [
             STATUS_VERSION,
@@ -527,7 +535,7 @@ def decode_report(data: bytes) -> Report:
 
 def decode_status(data: bytes) -> Status:
     """A fully valid Status from wire bytes, else ReportDecodeError."""
-    m = _unpack(data, "status", STATUS_VERSION, (11, 14, 15))
+    m = _unpack(data, "status", STATUS_VERSION, (11, 14, 15, 16))
     extended = len(m) >= 14
     return Status(
         uav=_wire_id(validate_uav_id, m[1]),
@@ -543,8 +551,18 @@ def decode_status(data: bytes) -> Status:
         boot=_wire_opt_int(m[11], "boot", 0, MAX_BOOT) if extended else None,
         backlog=_wire_opt_int(m[12], "backlog", 0, MAX_UINT) if extended else None,
         matched=(None if m[13] is None else _wire_bool(m[13], "matched")) if extended else None,
-        battery_pct=_wire_int(m[14], "battery_pct", 0, 100) if len(m) == 15 else None,
+        battery_pct=_wire_opt_int(m[14], "battery_pct", 0, 100) if len(m) >= 15 else None,
+        footprint_m=_wire_footprint(m[15]) if len(m) == 16 else None,
     )
+
+
+def _wire_footprint(value: Any) -> tuple[tuple[float, float], ...] | None:
+    if value is None:
+        return None
+    if type(value) is not list or len(value) != 8:
+        raise ReportDecodeError(f"expected footprint_dm as 8 ints or nil, got {value!r:.80}")
+    v = [_wire_int(x, "footprint_dm", -32767, 32767) / 10.0 for x in value]
+    return tuple((v[i], v[i + 1]) for i in range(0, 8, 2))
 
 
 def decode_alert(data: bytes) -> Alert:

@@ -53,7 +53,15 @@ from common.cli import (
     unit_interval,
 )
 from common.errors import ConfigError, FleetError, GeoError, SourceError, TelemetryError, WeightsError
-from common.geo import CameraMount, CameraPose, camera_pose_from_vehicle, en_to_latlon, feet_pixels, geolocate_pixels
+from common.geo import (
+    CameraMount,
+    CameraPose,
+    camera_pose_from_vehicle,
+    en_to_latlon,
+    feet_pixels,
+    footprint_offsets,
+    geolocate_pixels,
+)
 from common.report import MAX_TRACK, PersonReport, Report, Status, clip_xyxy, encode_report, encode_status
 from common.zenoh_config import add_zenoh_arguments, settings_from_args
 from drone_agent import inference
@@ -112,6 +120,17 @@ def resolve_pose(frame: Frame, config: AgentConfig, mount: CameraMount, telemetr
         return PoseFix(camera, config.lat_deg, config.lon_deg, config.lat_deg, config.lon_deg,
                        camera.alt_m, camera.heading_deg, "static")
     return None
+
+
+def _footprint(fix: PoseFix | None) -> tuple[tuple[float, float], ...] | None:
+    """The camera's ground footprint for the status: 4 (forward, right) corners in metres from
+    below the camera, in the frame of the report's heading (clipped to +-3.2 km); None without a pose."""
+    if fix is None:
+        return None
+    fr = footprint_offsets(fix.camera, fix.heading_deg)
+    if fr is None:
+        return None
+    return tuple((max(-3276.0, min(3276.0, float(f))), max(-3276.0, min(3276.0, float(r)))) for f, r in fr)
 
 
 def _finite_or_none(value: float) -> float | None:
@@ -361,7 +380,7 @@ def _status(config, node, source: FrameSource, telemetry, c: _Counters, fix: Pos
     status = Status(uav=config.uav_id, seq=seq, stamp_ms=int(clock() * 1000), fps=min(fps, 10_000.0),
                     frames_dropped=src.frames_dropped, camera_ok=src.ok, gps_fix=gps_fix, link_ok=link_ok,
                     model_id=model_id, queue_depth=source.queue_depth, boot=boot, backlog=k.backlog,
-                    matched=k.matched, battery_pct=battery_pct)
+                    matched=k.matched, battery_pct=battery_pct, footprint_m=_footprint(fix))
     node.put_status(encode_status(status))
     log.info("%s: %.1f fps, %.0f ms/frame, %d people, reports %d (sent %d, offline-dropped %d, limited %d), "
              "frames dropped %d, camera %s, pose %s, link %s%s, outbox %d (forwarded %d, fell off %d)%s", config.uav_id,

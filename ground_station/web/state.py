@@ -6,9 +6,11 @@ acknowledgements into the JSON of ``/api/state`` (keys ``uavs``, ``people``, ``a
 ``geojson`` and ``kml`` export the people and alerts of such a state.
 
 Conventions: positions as ``lat_deg`` / ``lon_deg`` (WGS84), headings in degrees clockwise from
-north, times in ms since the epoch. The camera footprint is a nominal one: a nadir camera of
-``FOOTPRINT_HFOV_DEG`` horizontal field of view at the UAV's altitude, turned to its heading,
-with a 16:9 frame (the report carries no camera attitude).
+north, times in ms since the epoch. The camera footprint is the one the UAV's status gives (its
+camera's frame corners on the ground, as (forward, right) offsets placed at the newest report's
+position and heading); without one, a nominal one: a nadir camera of ``FOOTPRINT_HFOV_DEG``
+horizontal field of view at the UAV's altitude, turned to its heading, with a 16:9 frame
+(``footprint_nominal`` says which).
 """
 
 from __future__ import annotations
@@ -48,6 +50,15 @@ def router_link(link, snap: FleetSnapshot | None = None) -> str:
     return "ok" if ok or ok is None else "down"
 
 
+def place_footprint(lat_deg: float, lon_deg: float, heading_deg: float | None,
+                    corners_fr: Sequence[tuple[float, float]]) -> list[list[float]]:
+    """(forward, right) corner offsets in metres -> [lat, lon] corners around a position and heading."""
+    yaw = math.radians(heading_deg or 0.0)
+    en = [(f * math.sin(yaw) + r * math.cos(yaw), f * math.cos(yaw) - r * math.sin(yaw)) for f, r in corners_fr]
+    lat, lon = en_to_latlon(lat_deg, lon_deg, np.array(en, np.float64))
+    return [[round(float(a), 7), round(float(b), 7)] for a, b in zip(lat, lon)]
+
+
 def footprint(lat_deg: float, lon_deg: float, alt_m: float | None, heading_deg: float | None,
               aspect: float = DEFAULT_ASPECT, hfov_deg: float = FOOTPRINT_HFOV_DEG) -> list[list[float]] | None:
     """The nominal ground footprint as 4 [lat, lon] corners (front-left, front-right, back-right,
@@ -56,13 +67,7 @@ def footprint(lat_deg: float, lon_deg: float, alt_m: float | None, heading_deg: 
         return None
     half_w = alt_m * math.tan(math.radians(hfov_deg) / 2)
     half_h = half_w * aspect
-    yaw = math.radians(heading_deg or 0.0)
-    fwd = (math.sin(yaw), math.cos(yaw))  # east, north
-    right = (math.cos(yaw), -math.sin(yaw))
-    corners = [(f * half_h * fwd[0] + r * half_w * right[0], f * half_h * fwd[1] + r * half_w * right[1])
-               for f, r in ((1, -1), (1, 1), (-1, 1), (-1, -1))]
-    lat, lon = en_to_latlon(lat_deg, lon_deg, np.array(corners, np.float64))
-    return [[round(float(a), 7), round(float(b), 7)] for a, b in zip(lat, lon)]
+    return place_footprint(lat_deg, lon_deg, heading_deg, [(f * half_h, r * half_w) for f, r in ((1, -1), (1, 1), (-1, 1), (-1, -1))])
 
 
 def _uav_json(u: UavView, now_ms: int, trail: Iterable[tuple[float, float]], aspect: float) -> dict:
@@ -90,9 +95,19 @@ def _uav_json(u: UavView, now_ms: int, trail: Iterable[tuple[float, float]], asp
         "camera_ok": s.camera_ok if status_fresh and state != "lost" else None,
         "battery_pct": getattr(s, "battery_pct", None) if status_fresh else None,
         "model_id": s.model_id if s is not None else None,
-        "footprint": footprint(u.lat_deg, u.lon_deg, u.alt_m, u.heading_deg, aspect) if located else None,
+        **_footprint_json(u, s if status_fresh else None, located, aspect),
         "trail": [[a, b] for a, b in trail],
     }
+
+
+def _footprint_json(u: UavView, status, located: bool, aspect: float) -> dict:
+    if not located:
+        return {"footprint": None, "footprint_nominal": None}
+    corners = getattr(status, "footprint_m", None)
+    if corners is not None:
+        return {"footprint": place_footprint(u.lat_deg, u.lon_deg, u.heading_deg, corners), "footprint_nominal": False}
+    fp = footprint(u.lat_deg, u.lon_deg, u.alt_m, u.heading_deg, aspect)
+    return {"footprint": fp, "footprint_nominal": None if fp is None else True}
 
 
 def _person_json(p: PersonView, now_ms: int) -> dict:

@@ -313,7 +313,7 @@ def test_alert_encode_errors(a: Alert, expected: str) -> None:
     "data, decode, expected",
     [
         (b"", decode_status, "undecodable"),
-        (encode_report(report(0)), decode_status, "of 11 or 14 or 15 fields"),
+        (encode_report(report(0)), decode_status, "of 11 or 14 or 15 or 16 fields"),
         (encode_status(status()), decode_report, "of 12 or 13 fields"),
         (encode_status(status()), decode_alert, "of 10 fields"),
         (msgpack.packb([1, "a", "t", None, 0, "m", None, None, None, {"k": float("nan")}]), decode_alert, "finite"),
@@ -388,10 +388,27 @@ def test_status_battery_round_trip(kw, n_fields) -> None:
     assert decode_status(data) == s
 
 
-@pytest.mark.parametrize("value, expected", [(101, "battery_pct in"), (-1, "battery_pct in"), (None, "battery_pct as int"), ("x", "battery_pct as int")])
+@pytest.mark.parametrize("value, expected", [(101, "battery_pct in"), (-1, "battery_pct in"), ("x", "battery_pct as int")])
 def test_status_battery_decode_errors(value, expected: str) -> None:
     fields = msgpack.unpackb(encode_status(status(boot=1)), raw=False)
     with pytest.raises(ReportDecodeError, match=expected):
         decode_status(msgpack.packb([*fields, value], use_bin_type=True))
     with pytest.raises(ReportEncodeError):
         encode_status(status(battery_pct=101))
+
+
+def test_status_footprint_round_trip_and_errors() -> None:
+    corners = ((12.3, -20.0), (12.3, 20.0), (-8.5, 14.2), (-8.5, -14.2))
+    for kw in (dict(footprint_m=corners), dict(footprint_m=corners, battery_pct=50, boot=9)):
+        data = encode_status(status(**kw))
+        assert len(msgpack.unpackb(data, raw=False)) == 16
+        assert decode_status(data) == status(**kw)
+    for bad in (((1, 2),), ((1, 2, 3),) * 4, ((float("nan"), 0),) * 4, ((4000.0, 0),) * 4):
+        with pytest.raises(ReportEncodeError):
+            encode_status(status(footprint_m=bad))
+    fields = msgpack.unpackb(encode_status(status(boot=1)), raw=False)
+    for tail, expected in (([None, [1] * 7], "footprint_dm as 8 ints"), ([None, "x"], "footprint_dm as 8 ints"),
+                           ([None, [40000] * 8], "footprint_dm in")):
+        with pytest.raises(ReportDecodeError, match=expected):
+            decode_status(msgpack.packb([*fields, *tail], use_bin_type=True))
+    assert decode_status(msgpack.packb([*fields, None, None], use_bin_type=True)).footprint_m is None

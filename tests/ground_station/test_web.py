@@ -360,3 +360,21 @@ def test_close_ends_open_event_streams_promptly() -> None:
     for r in streams:
         assert r.read() in (b"", b"\n")  # the stream ended
         r.close()
+
+
+def test_footprint_from_the_status_placed_at_the_newest_report() -> None:
+    from dataclasses import replace
+
+    from common.geo import latlon_to_en
+
+    fleet = FleetState()
+    fleet.apply_report(report(seq=0, heading_deg=90.0), T0_MS)  # facing east
+    page = PageState()
+    u = page.build(fleet.snapshot(T0_MS), [], {}, "ok")["uavs"][0]
+    assert u["footprint_nominal"] is True and len(u["footprint"]) == 4
+    corners = ((30.0, -10.0), (30.0, 10.0), (5.0, 6.0), (5.0, -6.0))  # an oblique camera's trapezoid ahead
+    fleet.apply_status(replace(status(), footprint_m=corners), T0_MS)
+    u = page.build(fleet.snapshot(T0_MS + 200), [], {}, "ok")["uavs"][0]
+    assert u["footprint_nominal"] is False
+    en = latlon_to_en(35.0, 139.0, np.array([c[0] for c in u["footprint"]]), np.array([c[1] for c in u["footprint"]]))
+    np.testing.assert_allclose(en, [[30.0, 10.0], [30.0, -10.0], [5.0, -6.0], [5.0, 6.0]], atol=0.01)  # forward = east
