@@ -134,9 +134,10 @@ def _fuzz_one(kind: str, n: int, rng_seed: int, tally: Tally):
 def run(cases: int, rng_seed: int) -> dict:
     tally = Tally()
     t0 = time.perf_counter()
-    per_kind = max(1, cases // len(DECODE))
-    for kind in DECODE:
-        _fuzz_one(kind, per_kind, rng_seed, tally)()
+    for i, kind in enumerate(DECODE):  # the cases split over the decoders, the remainder to the first
+        n = cases // len(DECODE) + (cases % len(DECODE) if i == 0 else 0)
+        if n:
+            _fuzz_one(kind, n, rng_seed, tally)()
     seconds = time.perf_counter() - t0
     total = {k: sum(c[k] for c in tally.counts.values()) for k in ("cases", "accepted", "rejected", "crashed")}
     return {"total": total, "by_decoder": tally.counts, "first_crash": tally.first_crash, "seconds": round(seconds, 1),

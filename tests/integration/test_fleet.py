@@ -131,7 +131,9 @@ def test_agent_survives_router_restart(procs, tmp_path, image_folder):
     port = int(endpoint.rsplit(":", 1)[1])
     agent = folder_agent(procs, "uav-7", endpoint, image_folder)
 
-    def seqs_within(timeout_s: float) -> list[int]:
+    def seqs_within(timeout_s: float, above: int = -1) -> list[int]:
+        """The first 3 seqs above ``above`` (the outbox sends again what the last subscriber may
+        have missed as it left: those come too, and are not counted here)."""
         with zenoh.open(client_config(endpoint)) as session:
             sub = session.declare_subscriber(keys.report_key("uav-7"))
             got: list[int] = []
@@ -141,18 +143,20 @@ def test_agent_survives_router_restart(procs, tmp_path, image_folder):
                 if sample is None:
                     time.sleep(0.05)
                     continue
-                got.append(decode_report(sample.payload.to_bytes()).seq)
+                seq = decode_report(sample.payload.to_bytes()).seq
+                if seq > above:
+                    got.append(seq)
             return got
 
     first = seqs_within(20.0)
     assert len(first) == 3
     assert router.stop() == 0
-    # the agent keeps processing while the router is down: its reports are dropped and counted
+    # the agent keeps processing while the router is down: its reports wait in its outbox, counted
     wait_for(lambda: re.search(r"offline-dropped [1-9]", procs.log("uav-7")), 10.0, "reports dropped while offline")
     assert agent.alive()
     procs.router(port)  # the same port: the agent reconnects by itself
-    again = seqs_within(20.0)
-    assert len(again) == 3 and min(again) > max(first)
+    again = seqs_within(20.0, above=max(first))
+    assert len(again) == 3
     assert agent.alive()
     assert "router link back" in procs.log("uav-7")
     assert agent.stop() == 0  # SIGTERM: clean exit

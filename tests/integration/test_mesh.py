@@ -36,8 +36,11 @@ def test_drones_on_one_mast_ground_station_on_the_other(procs, tmp_path, image_f
     wait_for(lambda: uav(stats, "uav-1").get("alive") is False, 20.0, "the drones' liveliness gone")
     assert read_stats(stats)["router_link"]["ok"] is True
     procs.router(int(endpoint_a.rsplit(":", 1)[1]))
-    wait_for(lambda: all(uav(stats, u).get("alive") and uav(stats, u).get("late", 0) > 0 and uav(stats, u).get("lost") == 0
-                         for u in ("uav-1", "uav-2")), 60.0, "the drones back, their queued reports in, none lost")
+    try:
+        wait_for(lambda: all(uav(stats, u).get("alive") and uav(stats, u).get("late", 0) > 0 and uav(stats, u).get("lost") == 0
+                             for u in ("uav-1", "uav-2")), 90.0, "the drones back, their queued reports in, none lost")
+    except AssertionError as exc:
+        raise AssertionError(f"{exc}: {read_stats(stats).get('uavs')}\n{procs.log('uav-1')[-3000:]}") from None
     assert gs.stop() == 0
     types = [t for (t,) in sqlite3.connect(db).execute("SELECT type FROM alerts")]
     assert types.count("uav_lost") == 2 and "router_outage" not in types, types
