@@ -814,6 +814,43 @@ def at_network_scale(collected: Collected) -> tuple[GroundTruth, Predictions]:
             Predictions(pred.image, pred.xyxy * s[pred.image, None], pred.conf, pred.track, None, None))
 
 
+def centre_ap(gt: GroundTruth, pred: Predictions) -> APResult:
+    """Person AP where a detection finds a person when its box centre lies inside that person's
+    box, whatever the two boxes' sizes: a figure of finding people that a set's box convention
+    (such as loose boxes that take in the shadow) does not decide. Detections are taken by
+    descending score; each claims the unclaimed truth whose centre is nearest its own among
+    those whose boxes hold it; each truth is found once. Ignore regions are left out."""
+    keep = ~gt.crowd
+    g_img, g_box = gt.image[keep], gt.xyxy[keep]
+    order = np.argsort(-pred.conf, kind="stable")
+    claimed = np.zeros(len(g_box), bool)
+    hit = np.zeros(len(order), bool)
+    by_image = {int(i): np.flatnonzero(g_img == i) for i in np.unique(g_img)}
+    for r, k in enumerate(order):
+        idx = by_image.get(int(pred.image[k]))
+        if idx is None:
+            continue
+        cx, cy = (pred.xyxy[k, 0] + pred.xyxy[k, 2]) / 2, (pred.xyxy[k, 1] + pred.xyxy[k, 3]) / 2
+        b = g_box[idx]
+        ok = (~claimed[idx]) & (b[:, 0] <= cx) & (cx <= b[:, 2]) & (b[:, 1] <= cy) & (cy <= b[:, 3])
+        if ok.any():
+            cand = idx[ok]
+            d2 = ((g_box[cand, 0] + g_box[cand, 2]) / 2 - cx) ** 2 + ((g_box[cand, 1] + g_box[cand, 3]) / 2 - cy) ** 2
+            claimed[cand[int(np.argmin(d2))]] = True
+            hit[r] = True
+    n_gt = int(len(g_box))
+    tp = np.cumsum(hit)
+    recall = tp / max(n_gt, 1)
+    precision = tp / np.arange(1, len(hit) + 1)
+    p101 = np.zeros(len(RECALL_THRESHOLDS))
+    if len(hit):  # COCO's interpolation: precision made non-increasing, read at the 101 recall thresholds
+        envelope = np.maximum.accumulate(precision[::-1])[::-1]
+        at = np.searchsorted(recall, RECALL_THRESHOLDS, side="left")
+        reached = at < len(hit)
+        p101[reached] = envelope[at[reached]]
+    return APResult(float(p101.mean()) if n_gt else None, p101, n_gt, int(hit.sum()), int((~hit).sum()))
+
+
 def score_detections(gt: GroundTruth, pred: Predictions) -> dict:
     """Person detection only: per COCO_DETECTION key its AP and AP by height band
     (``<key>_small`` ...), ``<key>_recall`` (the share of people some detection finds at that IoU,
@@ -827,6 +864,10 @@ def score_detections(gt: GroundTruth, pred: Predictions) -> dict:
         out.update({f"{key}_{band}": det[band].ap for band in HEIGHT_BANDS_PX})
         out[f"{key}_recall"] = det["all"].tp / det["all"].n_gt if det["all"].n_gt else None
         curves["det" if iou == IOU_THRESHOLD else f"det{round(100 * iou)}"] = {k: r.precision_101.tolist() for k, r in det.items()}
+    centre = centre_ap(gt, pred)
+    out["det_ap_centre"] = centre.ap
+    out["det_ap_centre_recall"] = centre.tp / centre.n_gt if centre.n_gt else None
+    curves["det_centre"] = {"all": centre.precision_101.tolist()}
     out["n_gt"] = {"all": det["all"].n_gt, **{band: det[band].n_gt for band in HEIGHT_BANDS_PX}}
     out["n_pred"] = int(len(pred.conf))
     out["pr_curves"] = curves
@@ -841,6 +882,7 @@ def folder_results_of(collected: Collected, model_id: str, data_path, people: in
     metrics = score_detections(gt, pred)
     ms = np.asarray(collected.ms, np.float64)
     heads = [k for key in COCO_DETECTION for k in (key, *(f"{key}_{b}" for b in HEIGHT_BANDS_PX), f"{key}_recall")]
+    heads += ["det_ap_centre", "det_ap_centre_recall"]
     return {
         "model": model_id,
         "data": {"path": str(data_path), "format": "coco"},

@@ -190,6 +190,8 @@ def format_folder_tables(results: dict) -> str:
         f"{model:<{w}}  {cells[0]}  {cells[1]}   {ms}",
         f"people found at any score: {_pct(results['det_ap30_recall'], 0)} % at IoU 0.3, "
         f"{_pct(results['det_ap50_recall'], 0)} % at IoU 0.5",
+        f"centre-hit AP (a detection's centre inside the person's box, any box size): {_pct(results['det_ap_centre'], 0)} %, "
+        f"people found {_pct(results['det_ap_centre_recall'], 0)} %",
     ]
     if results.get("bootstrap"):
         b = results["bootstrap"]

@@ -11,6 +11,7 @@ from matplotlib.figure import Figure
 _GROUPS: tuple[tuple[str, str], ...] = (
     ("det30", "Person detection, IoU 0.3"),
     ("det", "Person detection, IoU 0.5"),
+    ("det_centre", "Person detection, centre inside the person's box"),
     ("primary", "Primary actions, IoU 0.5"),
     ("secondary", "Secondary actions, IoU 0.5"),
 )
@@ -33,6 +34,7 @@ def save_pr_curves(results: dict, out_dir, stem: str) -> list[Path]:
     ap_of = {
         "det": {"all": results["det_ap50"], **{b: results[f"det_ap50_{b}"] for b in bands}},
         "det30": {"all": results.get("det_ap30"), **{b: results.get(f"det_ap30_{b}") for b in bands}},
+        "det_centre": {"all": results.get("det_ap_centre")},
         "primary": results.get("primary_ap") or {},
         "secondary": results.get("secondary_ap") or {},
     }

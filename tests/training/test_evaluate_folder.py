@@ -27,7 +27,7 @@ CATEGORY = 7  # the person category's id in coco.json (written with the predicti
 KEYS = {
     "model", "data", "frames", "people", "det_ap30", "det_ap30_small", "det_ap30_medium", "det_ap30_large",
     "det_ap50", "det_ap50_small", "det_ap50_medium", "det_ap50_large", "bootstrap", "ms_mean", "ms_median",
-    "n_gt", "n_pred", "pr_curves", "inference", "weights", "network",
+    "n_gt", "n_pred", "pr_curves", "inference", "weights", "network", "det_ap_centre", "det_ap_centre_recall",
 }
 
 
@@ -82,7 +82,8 @@ def test_a_perfect_detector_scores_one_and_the_bands_are_network_pixels(folder, 
     res = json.loads(out.read_text())
     assert KEYS <= res.keys()
     assert res["frames"] == 3 and res["people"] == 9 and res["data"] == {"path": str(root), "format": "coco"}
-    for key in ("det_ap30", "det_ap50", "det_ap30_small", "det_ap30_medium", "det_ap30_large", "det_ap50_large"):
+    for key in ("det_ap30", "det_ap50", "det_ap30_small", "det_ap30_medium", "det_ap30_large", "det_ap50_large",
+                "det_ap_centre", "det_ap_centre_recall"):
         assert res[key] == pytest.approx(1.0), key
     assert res["n_gt"] == {"all": 9, "small": 3, "medium": 3, "large": 3}  # 20 / 40 / 80 px at scale 0.5
     assert res["bootstrap"]["resamples"] == 50 and res["bootstrap"]["det_ap30"] == [1.0, 1.0]
@@ -94,6 +95,7 @@ def test_a_perfect_detector_scores_one_and_the_bands_are_network_pixels(folder, 
     text = capsys.readouterr().out
     assert "AP30" in text and "AP50" in text and "100.0" in text and "not scored" in text
     assert (tmp_path / "r_pr_det30.png").is_file() and (tmp_path / "r_pr_det.png").is_file()
+    assert (tmp_path / "r_pr_det_centre.png").is_file() and "centre-hit AP" in text
 
 
 def _pycocotools_ap50(coco_json: Path, results: list[dict]) -> float:
@@ -240,3 +242,31 @@ def test_pictures_of_an_okutama_set_are_named_by_video_and_frame(tmp_path, monke
     res = json.loads((tmp_path / "r.json").read_text())
     assert "det_ap30" not in res and res["videos"] == 2  # the Okutama results, as before
     assert f"pictures: 34 frames in {pics}" in capsys.readouterr().out
+
+
+def _centre(gt_boxes, dets):
+    from drone_agent.training.evaluate import GroundTruth, Predictions, centre_ap
+
+    gt = GroundTruth.build([0, 1], [i for i, _ in gt_boxes], [b for _, b in gt_boxes])
+    pred = Predictions(np.array([i for i, _, _ in dets]), np.array([b for _, b, _ in dets], float).reshape(-1, 4),
+                       np.array([s for _, _, s in dets], float), np.full(len(dets), -1), None, None)
+    return centre_ap(gt, pred)
+
+
+def test_centre_hit_ap_counts_small_boxes_inside_loose_truths_as_found():
+    loose = [(0, (0, 0, 40, 80)), (0, (100, 0, 140, 80)), (1, (0, 0, 40, 80))]
+    tiny = [(0, (18, 38, 22, 42), 0.9), (0, (118, 38, 122, 42), 0.8), (1, (18, 38, 22, 42), 0.7)]
+    r = _centre(loose, tiny)
+    assert r.ap == pytest.approx(1.0) and (r.tp, r.fp, r.n_gt) == (3, 0, 3)
+
+
+def test_centre_hit_ap_finds_each_truth_once_and_ranks_by_score():
+    truths = [(0, (0, 0, 40, 80)), (1, (0, 0, 40, 80))]
+    dets = [(0, (200, 200, 210, 210), 0.95),  # nobody there: a false positive ranked first
+            (0, (15, 35, 25, 45), 0.9), (0, (16, 36, 24, 44), 0.85),  # the second one finds nobody new
+            (1, (10, 10, 20, 20), 0.5)]
+    r = _centre(truths, dets)
+    assert (r.tp, r.fp) == (2, 2)
+    # precision is 1/2 at recall 0.5 and 2/4 at recall 1 (the envelope after the first false positive)
+    assert r.ap == pytest.approx(0.5)
+    assert _centre(truths, []).ap == 0.0
