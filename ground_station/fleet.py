@@ -366,7 +366,8 @@ class FusionHook:
         self._started_ms: int | None = None
         self._fused: list[PersonView] = []
         self.background = background
-        self.close_wait_s = 0.5
+        self.close_wait_s = 0.2
+        self._stopped = False  # no new run (the ground station is stopping)
         self._pending: _Run | None = None
 
     def __call__(self, people: Sequence[PersonView], now_ms: int) -> list[PersonView]:
@@ -377,7 +378,7 @@ class FusionHook:
                 self._fused = result
             self.runs += 1
         due = self._started_ms is None or not 0 <= now_ms - self._started_ms < self.every_ms
-        if due and self._pending is None:
+        if due and self._pending is None and not self._stopped:
             self._started_ms = now_ms
             if not self.background:
                 self._fused = self._fuse(people, now_ms)
@@ -386,7 +387,12 @@ class FusionHook:
                 self._pending = _Run(self._fuse, tuple(people), now_ms)
         return unlocated + self._fused
 
+    def stop_runs(self) -> None:
+        """Start no new run: what is returned from now on is the last finished one."""
+        self._stopped = True
+
     def close(self) -> None:
+        self._stopped = True
         if self._pending is not None:
             self._pending.thread.join(self.close_wait_s)
 

@@ -574,6 +574,9 @@ class GroundStation:
                 if now >= next_stats:
                     self.write_stats()
                     next_stats = now + self.config.stats_every_ms / 1000
+        stop_runs = getattr(self.fusion, "stop_runs", None)
+        if stop_runs is not None:  # no fusion run started now would be looked at
+            stop_runs()
         drain_end = time.monotonic() + STOP_DRAIN_S  # what already arrived is still stored (bounded in time)
         while time.monotonic() < drain_end:
             if (msg := self.link.get(0)) is None:
