@@ -423,7 +423,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--drones", type=drone_count, default=3, metavar="N", help=f"number of simulated drones, 1 to {MAX_DRONES}")
     p.add_argument("--duration", type=positive_float, default=60.0, metavar="S", help="seconds to run")
     p.add_argument("--seed", type=non_negative_int, default=0, metavar="N", help="scene seed of the first drone; drone i flies seed + i")
-    p.add_argument("--weights", metavar="FILE.pt", help="model weights for every agent; not given: the shipped ones")
+    p.add_argument("--weights", metavar="FILE",
+                   help="model for every agent (a .onnx.zip model file or a .pt checkpoint); not given: the shipped model file")
     p.add_argument("--no-mavlink", action="store_true", help="no simulated flight controllers: agents use the scene pose")
     # a test hook passed to every agent (e.g. tests.doubles:FakePerception): no real model
     p.add_argument("--perception-factory", metavar="MODULE:NAME", type=factory_spec, help=argparse.SUPPRESS)

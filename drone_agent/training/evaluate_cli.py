@@ -88,7 +88,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     ])
     parser.add_argument("--data", required=True, type=Path, default=argparse.SUPPRESS, metavar="DIR",
                         help=f"data set directory: Okutama-Action layout, or a COCO folder (DIR/{COCO_FILE})")
-    parser.add_argument("--weights", type=Path, default=None, help="checkpoint (None: the shipped weights)")
+    parser.add_argument("--weights", type=Path, default=None,
+                        help="on-board model file (.onnx.zip) or torch checkpoint (.pt); none given: the shipped model file")
     parser.add_argument("--split", default=None, choices=("train", "test", "all"),
                         help=f"videos to evaluate (default: {DEFAULT_SPLIT}), Okutama layout only")
     parser.add_argument("--json", required=True, type=Path, default=argparse.SUPPRESS, metavar="FILE", help="results JSON to write")
