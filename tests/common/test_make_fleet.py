@@ -162,7 +162,7 @@ def test_the_commands_run_with_the_kit(kits, tmp_path) -> None:
             start("-m", "ground_station.cli", "--config", str(kit / "gs-1.json5"), "--connect", endpoint,
                   "--db", str(tmp_path / "gs.db"), "--stats-json", str(stats), "--json-log")
             wait(lambda: read_stats(stats).get("link_ok") is True, "the ground station's link")
-            forged = agent("uav-2.json5", 10)
+            forged = agent("uav-2.json5", 7)
             _out, err = forged.communicate(timeout=60)
             assert forged.returncode == 0, err[-2000:]
             sent = re.search(r"stopped after \d+ frames, \d+ reports \((\d+) sent", err)
