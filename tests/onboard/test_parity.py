@@ -78,3 +78,14 @@ def test_a_corrupt_model_file_is_one_clear_error(tmp_path):
         load(str(bad))
     with pytest.raises(WeightsError, match="missing path"):
         load(str(tmp_path / "none.onnx.zip"))
+
+
+def test_a_provider_this_onnxruntime_lacks_is_one_clear_error():
+    import onnxruntime as ort
+
+    from common.errors import ConfigError
+
+    if "CUDAExecutionProvider" in ort.get_available_providers():
+        pytest.skip("this onnxruntime has CUDA")
+    with pytest.raises(ConfigError, match="expected onnxruntime with CUDAExecutionProvider for --provider cuda"):
+        load(None, provider="cuda")
