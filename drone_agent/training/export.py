@@ -176,7 +176,8 @@ def add_arguments(p) -> None:
                    help="FILE.onnx.zip: the on-board model file (every graph + settings); FILE.onnx: the detector network "
                         "alone, with its sidecar FILE.onnx.json (and FILE.refiner.onnx for a box refiner)")
     p.add_argument("--size", type=size_arg, default=None, metavar="WxH",
-                   help="network input size, rounded up to multiples of 32; none given: the checkpoint's (e.g. 960x544)")
+                   help="network input size, rounded up to multiples of 32 (for a model file: its default input, which "
+                        "run / detect --input-size can change); none given: the checkpoint's (e.g. 960x544)")
     p.add_argument("--opset", type=opset_arg, default=17, help="ONNX opset")
     p.add_argument("--no-check", action="store_true", help="skip the onnxruntime comparison (.onnx only)")
     p.add_argument("--no-int8", action="store_true", help="model file without the int8 detector network")
@@ -210,11 +211,8 @@ def main(args) -> int:
 
 
 def _main_model(args, out: Path) -> int:
-    if args.size is not None:
-        return fail(PROG, f"expected no --size for a model file (its graphs take any input size; run / detect take "
-                          f"--input-size), got {args.size}", EXIT_USAGE)
     try:
-        info = export_model(args.weights, out, int8=not args.no_int8)
+        info = export_model(args.weights, out, int8=not args.no_int8, input_wh=args.size)
     except ExportCheckError as exc:
         return fail(PROG, exc, EXIT_RUNTIME)
     except WeightsError as exc:

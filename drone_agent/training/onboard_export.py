@@ -162,8 +162,10 @@ def quantize_detector(graph: bytes, calibration: list[np.ndarray]) -> bytes:
         return dst.read_bytes()
 
 
-def export_model(weights: str | Path | None, out: Path, int8: bool = True, calibration_frames: int = CALIBRATION_FRAMES) -> dict:
-    """Write the model file of a checkpoint (None: the shipped one); returns its settings."""
+def export_model(weights: str | Path | None, out: Path, int8: bool = True, calibration_frames: int = CALIBRATION_FRAMES,
+                 input_wh: tuple[int, int] | None = None) -> dict:
+    """Write the model file of a checkpoint (None: the shipped one); returns its settings. ``input_wh``: the
+    model file's default input size (multiples of 32) in place of the checkpoint's (the graphs take any)."""
     t0 = time.time()
     ckpt, path = read_checkpoint(weights)
     cfg = ckpt["config"]
@@ -174,7 +176,7 @@ def export_model(weights: str | Path | None, out: Path, int8: bool = True, calib
     load_state(model, det_state, str(path))
     model = fuse_conv_bn(model.eval())
     post = PostConfig.from_checkpoint_config(cfg)
-    w, h = tuple(cfg.get("input_wh", DEFAULT_INPUT_WH))
+    w, h = tuple(cfg.get("input_wh", DEFAULT_INPUT_WH)) if input_wh is None else tuple(int(v) for v in input_wh)
     stride = int(model.config.stride)
     gen = torch.Generator().manual_seed(0)
     diffs: dict[str, float] = {}
