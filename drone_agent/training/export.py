@@ -1,6 +1,6 @@
 """`drone-agent export`: a checkpoint -> the on-board model file, or its detector network alone as ONNX.
 
-    drone-agent export --weights W.pt --out model.onnx.zip [--no-int8]
+    drone-agent export --weights W.pt --out model.onnx.zip [--size 960x544] [--no-int8]
     drone-agent export --weights W.pt --out model.onnx [--size 960x544] [--no-check]
 
 ``--out *.onnx.zip`` writes the on-board model file (training/onboard_export.py,
