@@ -50,3 +50,24 @@ def test_router_kills_lose_no_report_and_make_one_alert_each(procs, tmp_path, im
     assert late >= 10
     types = [t for (t,) in con.execute("SELECT type FROM alerts")]
     assert types.count("router_outage") == KILLS and "uav_lost" not in types and "uav_stale" not in types, types
+
+
+def test_a_ground_station_restart_loses_no_report(procs, tmp_path, image_folder):
+    """While the ground station is away no subscriber matches: the drone keeps its reports and
+    sends them to the restarted one, which counts lost across its restart from its store."""
+    _, endpoint = procs.router()
+    db, stats = tmp_path / "gs.db", tmp_path / "stats.json"
+    gs = procs.ground_station(endpoint, db, stats, "--stale-s", "60", "--tick-ms", "100")
+    agent = procs.agent("uav-6", endpoint, str(image_folder), "--loop", "--source-fps", "10", "--max-rate", "5",
+                        "--catchup-rate", "50", "--perception-factory", FAKE, *STATIC_POSE)
+    wait_for(lambda: uav_stats(stats, "uav-6").get("reports", 0) >= 10, 60.0, "reports at the ground station")
+    assert gs.stop() == 0
+    stats.unlink()
+    time.sleep(DOWN_S)
+    procs.ground_station(endpoint, db, stats, "--stale-s", "60", "--tick-ms", "100", name="ground-station-2")
+    wait_for(lambda: uav_stats(stats, "uav-6").get("late", 0) >= 10 and uav_stats(stats, "uav-6").get("lost") == 0,
+             60.0, "the reports of the restart to arrive, none lost")
+    assert agent.stop() == 0
+    rows, distinct, span = sqlite3.connect(db).execute(
+        "SELECT COUNT(*), COUNT(DISTINCT seq), MAX(seq) - MIN(seq) + 1 FROM reports WHERE uav = 'uav-6'").fetchone()
+    assert rows == distinct == span
