@@ -39,7 +39,7 @@ from drone_agent.outbox import Outbox
 log = logging.getLogger(__name__)
 
 OPEN_ATTEMPT_MS = 1000  # one zenoh.open attempt; the agent retries until the router is up or it stops
-RESEND_S = 1.0  # reports sent this shortly before a link or subscriber went are sent again
+RESEND_MARGIN_S = 1.0  # reports sent within the link's lease + this before it went are sent again
 
 
 @dataclass(frozen=True, slots=True)
@@ -99,7 +99,8 @@ class AgentNode:
         self._matching_listener = None
         self._said_unmatched = False
         self._forwarder: threading.Thread | None = None
-        self._recent: collections.deque = collections.deque(maxlen=512)  # (monotonic s, stamp_ms, payload) sent live
+        self._recent: collections.deque = collections.deque(maxlen=4096)  # (monotonic s, stamp_ms, payload) sent live
+        self._resend_s = (settings.lease_ms or 10_000) / 1000.0 + RESEND_MARGIN_S
         self._resent = 0
 
     def open(self) -> AgentNode:
@@ -215,14 +216,18 @@ class AgentNode:
         return ok
 
     def _sent(self, stamp_ms: int, payload: bytes) -> None:
+        now = time.monotonic()
         with self._lock:
-            self._recent.append((time.monotonic(), stamp_ms, payload))
+            self._recent.append((now, stamp_ms, payload))
+            while self._recent and self._recent[0][0] < now - self._resend_s:
+                self._recent.popleft()
 
     def _requeue_recent(self, why: str) -> None:
-        """Put what was sent in the last RESEND_S back in the outbox: a link that dies takes the
-        reports still on their way with it, unseen by the sender (the ground station keeps each
-        (uav, boot, seq) once, so a copy that did arrive is only counted as a duplicate)."""
-        cutoff = time.monotonic() - RESEND_S
+        """Put what was sent in the last lease + RESEND_MARGIN_S back in the outbox: a link that
+        dies takes the reports still on their way with it, unseen by the sender, and a link that
+        falls silent (a radio drop) is only known gone once its lease ran out (the ground station
+        keeps each (uav, boot, seq) once, so a copy that did arrive is only counted a duplicate)."""
+        cutoff = time.monotonic() - self._resend_s
         with self._lock:
             again = [(st, p) for t, st, p in self._recent if t >= cutoff]
             self._recent.clear()
