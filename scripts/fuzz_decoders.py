@@ -51,12 +51,13 @@ VALID = {
 DECODE = {"report": decode_report, "status": decode_status, "alert": decode_alert}
 ENCODE = {"report": encode_report, "status": encode_status, "alert": encode_alert}
 
-scalars = st.one_of(st.none(), st.booleans(), st.integers(min_value=-(2**64), max_value=2**64 - 1), st.floats(),
+# no subnormal floats: a process whose CPU flushes denormals to zero (torch training sets it) cannot draw them
+scalars = st.one_of(st.none(), st.booleans(), st.integers(min_value=-(2**64), max_value=2**64 - 1), st.floats(allow_subnormal=False),
                     st.text(max_size=40), st.binary(max_size=80))
 values = st.recursive(scalars, lambda inner: st.one_of(st.lists(inner, max_size=4),
                                                        st.dictionaries(st.text(max_size=8), inner, max_size=4)),
                       max_leaves=4)
-near = st.one_of(st.integers(min_value=-2, max_value=2**33), st.booleans(), st.none(), st.floats(-200, 200),
+near = st.one_of(st.integers(min_value=-2, max_value=2**33), st.booleans(), st.none(), st.floats(-200, 200, allow_subnormal=False),
                  st.text(alphabet="abc-_19", min_size=1, max_size=33), st.binary(max_size=60))  # near the bounds
 
 
