@@ -17,7 +17,6 @@ from __future__ import annotations
 import logging
 import platform
 import time
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -30,7 +29,7 @@ from drone_agent.perception.egomotion import GlobalShift
 from drone_agent.perception.frames import check_frame, network_size, pad_to
 from drone_agent.perception.postprocess import PostConfig, RuntimeConfig
 from drone_agent.perception.proposals import rescore, split_proposals
-from drone_agent.perception.tiling import EDGE_CELLS, Tiling, check_input_wh, merge_tiles, tile_windows
+from drone_agent.perception.tiling import RawDetections, Tiling, check_input_wh, merged_tiles, tile_windows
 from drone_agent.perception.tracking import Tracker, TrackUpdate
 from drone_agent.perception.types import Detections, FrameActions
 
@@ -119,23 +118,6 @@ def choose_network(model: ModelFile, threads: int, provider: str, input_wh: tupl
     return (int8_sess if pick == "int8" else float_sess), pick
 
 
-@dataclass(frozen=True)
-class RawDetections:
-    """The detector stage's output (as perception/pipeline.py's): boxes in map cells, F_t per tile."""
-
-    boxes_map: np.ndarray
-    scores: np.ndarray
-    features: np.ndarray  # (T, C, h, w)
-    stride: int
-    scale_xy: tuple[float, float]
-    frame_wh: tuple[int, int]
-    tile: np.ndarray | None = None
-    tile_origin: np.ndarray | None = None
-
-    def to_frame(self) -> np.ndarray:
-        return map_boxes_to_frame(self.boxes_map, self.stride, self.scale_xy, self.frame_wh)
-
-
 class OnnxPerception:
     """A model file's pipeline; ``__call__(frame_bgr) -> Detections``, ``reset()`` between videos.
     ``stages_ms`` holds the last frame's time per stage."""
@@ -215,17 +197,7 @@ class OnnxPerception:
         h, w = frame_bgr.shape[:2]
         windows = tile_windows((w, h), self.tiling)
         parts = [self._detect_whole(frame_bgr[y0:y1, x0:x1]) for x0, y0, x1, y1 in windows]
-        sx, sy = parts[0].scale_xy
-        boxes = np.concatenate([p.to_frame().astype(np.float64) + np.array([x0, y0, x0, y0], np.float64)
-                                for p, (x0, y0, _, _) in zip(parts, windows)])
-        scores = np.concatenate([np.asarray(p.scores, np.float32).reshape(-1) for p in parts])
-        tile = np.repeat(np.arange(len(parts), dtype=np.int64), [len(p.scores) for p in parts])
-        margin_px = EDGE_CELLS * self.stride / min(sx, sy)
-        keep = merge_tiles(boxes, scores, tile, windows, (w, h), margin_px, self.tiling.nms_iou)
-        boxes_map = (boxes[keep] * np.array([sx, sy, sx, sy]) / self.stride).astype(np.float32)
-        origin = windows[:, :2].astype(np.float64) * np.array([sx, sy])
-        return RawDetections(boxes_map, scores[keep], np.concatenate([p.features for p in parts]), self.stride, (sx, sy),
-                             (w, h), tile[keep], origin)
+        return merged_tiles(parts, windows, (w, h), self.tiling.nms_iou, np.concatenate)
 
     def __call__(self, frame_bgr: np.ndarray) -> Detections:
         self.stages_ms = {}

@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import logging
 import warnings
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -53,7 +52,7 @@ from drone_agent.perception.poinet import POINet, POINetConfig
 from drone_agent.perception.postprocess import PostConfig
 from drone_agent.perception.quantize import TupleOutputs, load_int8
 from drone_agent.perception.refine import second_look
-from drone_agent.perception.tiling import EDGE_CELLS, Tiling, check_input_wh, merge_tiles, tile_windows
+from drone_agent.perception.tiling import RawDetections, Tiling, check_input_wh, merged_tiles, tile_windows
 from drone_agent.perception.types import Detections
 
 log = logging.getLogger(__name__)
@@ -133,28 +132,6 @@ def fuse_conv_bn(module: nn.Module) -> nn.Module:
                     child._modules[b] = nn.Identity()
         fuse_conv_bn(child)
     return module
-
-
-@dataclass(frozen=True)
-class RawDetections:
-    """Output of the detector stage, before mapping to frame pixels.
-
-    Tiled (``Tiling``): boxes are the merged ones of the whole frame, in map cells of the "canvas"
-    (the frame at the tiles' scale), ``features`` holds one F_t per tile, ``tile`` says which tile
-    found each box and ``tile_origin`` where each tile's input starts on the canvas (input pixels).
-    """
-
-    boxes_map: np.ndarray  # (N, 4) in map cells
-    scores: np.ndarray  # (N,)
-    features: Tensor  # F_t (T, C, h, w), T tiles (1 untiled; the dense baseline has one too: same backbone and neck)
-    stride: int
-    scale_xy: tuple[float, float]  # network pixels per frame pixel
-    frame_wh: tuple[int, int]
-    tile: np.ndarray | None = None  # (N,) int64 index into features; None: all 0
-    tile_origin: np.ndarray | None = None  # (T, 2) canvas input pixels of each tile's (0, 0); None: (0, 0)
-
-    def to_frame(self) -> np.ndarray:
-        return map_boxes_to_frame(self.boxes_map, self.stride, self.scale_xy, self.frame_wh)
 
 
 def split_state_dict(state_dict: dict, prefixes: tuple[str, ...], where: str) -> dict[str, dict]:
@@ -296,17 +273,7 @@ class Perception:
         h, w = frame_bgr.shape[:2]
         windows = tile_windows((w, h), self.tiling)
         parts = [self._detect_whole(frame_bgr[y0:y1, x0:x1]) for x0, y0, x1, y1 in windows]
-        sx, sy = parts[0].scale_xy  # one tile size: one scale
-        boxes = np.concatenate([p.to_frame().astype(np.float64) + np.array([x0, y0, x0, y0], np.float64)
-                                for p, (x0, y0, _, _) in zip(parts, windows)])
-        scores = np.concatenate([np.asarray(p.scores, np.float32).reshape(-1) for p in parts])
-        tile = np.repeat(np.arange(len(parts), dtype=np.int64), [len(p.scores) for p in parts])
-        margin_px = EDGE_CELLS * self.stride / min(sx, sy)
-        keep = merge_tiles(boxes, scores, tile, windows, (w, h), margin_px, self.tiling.nms_iou)
-        boxes_map = (boxes[keep] * np.array([sx, sy, sx, sy]) / self.stride).astype(np.float32)
-        origin = windows[:, :2].astype(np.float64) * np.array([sx, sy])
-        return RawDetections(boxes_map, scores[keep], torch.cat([p.features for p in parts]), self.stride, (sx, sy),
-                             (w, h), tile[keep], origin)
+        return merged_tiles(parts, windows, (w, h), self.tiling.nms_iou, torch.cat)
 
     def _detect_whole(self, frame_bgr: np.ndarray) -> RawDetections:
         x, scale_xy = self.prepare(frame_bgr)

@@ -24,12 +24,15 @@ pixels, frame pixels x that scale, which the tracker and ActivityNet of a joint 
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from common.errors import ConfigError
 from drone_agent.perception.box_ops import ioa_matrix, nms
+from drone_agent.perception.boxes import map_boxes_to_frame
 
 MAX_TILES_PER_SIDE = 8
 MAX_OVERLAP = 0.5
@@ -130,3 +133,44 @@ def merge_tiles(xyxy: np.ndarray, scores: np.ndarray, tile: np.ndarray, windows:
         alive[part[(inside & elsewhere).any(axis=0)]] = False
     rows = np.flatnonzero(alive)
     return rows[nms(b[rows], s[rows], nms_iou, groups=t[rows])]
+
+
+@dataclass(frozen=True)
+class RawDetections:
+    """Output of the detector stage, before mapping to frame pixels (the torch and the on-board
+    pipelines both).
+
+    Tiled (``Tiling``): boxes are the merged ones of the whole frame, in map cells of the "canvas"
+    (the frame at the tiles' scale), ``features`` holds one F_t per tile, ``tile`` says which tile
+    found each box and ``tile_origin`` where each tile's input starts on the canvas (input pixels).
+    """
+
+    boxes_map: np.ndarray  # (N, 4) in map cells
+    scores: np.ndarray  # (N,)
+    features: Any  # F_t (T, C, h, w), T tiles (1 untiled): a torch tensor or a numpy array
+    stride: int
+    scale_xy: tuple[float, float]  # network pixels per frame pixel
+    frame_wh: tuple[int, int]
+    tile: np.ndarray | None = None  # (N,) int64 index into features; None: all 0
+    tile_origin: np.ndarray | None = None  # (T, 2) canvas input pixels of each tile's (0, 0); None: (0, 0)
+
+    def to_frame(self) -> np.ndarray:
+        return map_boxes_to_frame(self.boxes_map, self.stride, self.scale_xy, self.frame_wh)
+
+
+def merged_tiles(parts: Sequence[RawDetections], windows: np.ndarray, frame_wh: tuple[int, int], nms_iou: float,
+                 concat: Callable[[list], Any]) -> RawDetections:
+    """The whole frame's detections from each tile's (``parts``, one per row of ``windows``, all at
+    one scale): boxes merged by ``merge_tiles``, the tiles' features joined by ``concat``."""
+    stride = parts[0].stride
+    sx, sy = parts[0].scale_xy  # one tile size: one scale
+    boxes = np.concatenate([p.to_frame().astype(np.float64) + np.array([x0, y0, x0, y0], np.float64)
+                            for p, (x0, y0, _, _) in zip(parts, windows)])
+    scores = np.concatenate([np.asarray(p.scores, np.float32).reshape(-1) for p in parts])
+    tile = np.repeat(np.arange(len(parts), dtype=np.int64), [len(p.scores) for p in parts])
+    margin_px = EDGE_CELLS * stride / min(sx, sy)
+    keep = merge_tiles(boxes, scores, tile, windows, frame_wh, margin_px, nms_iou)
+    boxes_map = (boxes[keep] * np.array([sx, sy, sx, sy]) / stride).astype(np.float32)
+    origin = windows[:, :2].astype(np.float64) * np.array([sx, sy])
+    return RawDetections(boxes_map, scores[keep], concat([p.features for p in parts]), stride, (sx, sy),
+                         frame_wh, tile[keep], origin)
