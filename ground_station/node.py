@@ -242,27 +242,21 @@ class FleetLink:
 
     def publish_alert(self, alert: Alert) -> bool:
         """Put ``alert`` on ``fleet/alerts/<id>``; False (logged) if there is no session yet or it refused it."""
-        session = self.session
-        if session is None or not self._opened.is_set():
-            log.warning("cannot publish alert %s: no router yet", alert.id)
-            return False
-        try:
-            session.put(keys.alert_key(alert.id), encode_alert(alert))
-        except self._zenoh.ZError as exc:
-            log.warning("cannot publish alert %s: %s", alert.id, exc)
-            return False
-        return True
+        return self._put(keys.alert_key(alert.id), encode_alert(alert), f"alert {alert.id}")
 
     def publish_ack(self, ack: AlertAck) -> bool:
         """Put ``ack`` on ``fleet/alerts/<id>/ack``; False (logged) without a session or if it was refused."""
+        return self._put(keys.alert_ack_key(ack.alert_id), encode_ack(ack), f"the acknowledgement of {ack.alert_id}")
+
+    def _put(self, key: str, payload: bytes, what: str) -> bool:
         session = self.session
         if session is None or not self._opened.is_set():
-            log.warning("cannot publish the acknowledgement of %s: no router yet", ack.alert_id)
+            log.warning("cannot publish %s: no router yet", what)
             return False
         try:
-            session.put(keys.alert_ack_key(ack.alert_id), encode_ack(ack))
+            session.put(key, payload)
         except self._zenoh.ZError as exc:
-            log.warning("cannot publish the acknowledgement of %s: %s", ack.alert_id, exc)
+            log.warning("cannot publish %s: %s", what, exc)
             return False
         return True
 
