@@ -167,7 +167,9 @@ class AgentNode:
         return session
 
     def _declare(self, s) -> None:
-        self._report_pub = s.declare_publisher(keys.report_key(self.uav_id), congestion_control=zenoh.CongestionControl.DROP)
+        # reports block rather than drop when a queue on their way is full (a loaded router, a catch-up
+        # burst): a dropped report would be sent, not requeued, and never arrive; statuses may drop
+        self._report_pub = s.declare_publisher(keys.report_key(self.uav_id), congestion_control=zenoh.CongestionControl.BLOCK)
         self._matching_listener = self._report_pub.declare_matching_listener(self._on_matching)
         self._status_pub = s.declare_publisher(keys.status_key(self.uav_id), congestion_control=zenoh.CongestionControl.DROP)
         self._token = s.liveliness().declare_token(keys.alive_key(self.uav_id))
