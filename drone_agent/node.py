@@ -191,9 +191,11 @@ class AgentNode:
         self.link_ok()
         log.info("zenoh client %s open, connect %s", session.zid(), list(self._settings.connect))
         if self._crop_queryable is not None:
-            self._crop_thread = threading.Thread(target=self._serve_crops, name=f"crops {self.uav_id}", daemon=True)
+            self._crop_thread = threading.Thread(
+                target=self._serve, args=(self._crop_queryable, keys.crop_key(self.uav_id), self._answer_crop, "_crops_answered", "crop"),
+                name=f"crops {self.uav_id}", daemon=True)
             self._crop_thread.start()
-        self._serve_queries()
+        self._serve(self._queryable, keys.latest_key(self.uav_id), self._answer_latest, "_queries_answered", "latest-report")
 
     def link_ok(self) -> bool:
         """Whether a router is connected now (refreshes the cached state; ~50 us)."""
@@ -293,53 +295,43 @@ class AgentNode:
         with self._lock:
             return self._crops_answered
 
-    def _serve_crops(self) -> None:
-        key = keys.crop_key(self.uav_id)
+    def _answer_crop(self, query) -> tuple[bytes | None, str | None]:
         try:
-            for query in self._crop_queryable:  # ends when the queryable is undeclared
+            data, why = self._crop_source(str(query.parameters))
+        except Exception as exc:  # noqa: BLE001 - the query gets the reason, the node goes on
+            return None, f"cannot cut the crop: {exc}"
+        return data, why or "no crop"
+
+    def _answer_latest(self, query) -> tuple[bytes | None, str | None]:
+        with self._lock:
+            latest = self._latest
+        return latest, f"expected a report of {self.uav_id}, got none yet"
+
+    def _serve(self, queryable, key: str, answer, counter: str, what: str) -> None:
+        """Answer each query of ``queryable`` with ``answer(query) -> (payload, why)`` (payload None:
+        an error reply saying why), counting the answers in ``self.<counter>``; ends when it is undeclared."""
+        try:
+            for query in queryable:
                 try:
-                    try:
-                        data, why = self._crop_source(str(query.parameters))
-                    except Exception as exc:  # noqa: BLE001 - the query gets the reason, the node goes on
-                        data, why = None, f"cannot cut the crop: {exc}"
+                    data, why = answer(query)
                     if data is None:
-                        query.reply_err(why or "no crop")
+                        query.reply_err(why)
                     else:
                         query.reply(key, data)
                         with self._lock:
-                            self._crops_answered += 1
+                            setattr(self, counter, getattr(self, counter) + 1)
                 except zenoh.ZError as exc:
-                    log.warning("cannot answer a crop query: %s", exc)
+                    log.warning("cannot answer a %s query: %s", what, exc)
                 finally:
                     query.drop()
         except zenoh.ZError as exc:
-            log.debug("crop queryable closed: %s", exc)
+            log.debug("%s queryable closed: %s", what, exc)
 
     def counters(self) -> LinkCounters:
         with self._lock:
             return LinkCounters(self._link_ok, self._reports_sent, self._statuses_sent, self._dropped_offline,
                                 self._queries_answered, self._reconnects, self._open_attempts, self._matched,
                                 len(self.outbox), self.outbox.sent, self.outbox.dropped, self._resent)
-
-    def _serve_queries(self) -> None:
-        key = keys.latest_key(self.uav_id)
-        try:
-            for query in self._queryable:  # ends when the queryable is undeclared
-                with self._lock:
-                    latest = self._latest
-                try:
-                    if latest is None:
-                        query.reply_err(f"expected a report of {self.uav_id}, got none yet")
-                    else:
-                        query.reply(key, latest)
-                        with self._lock:
-                            self._queries_answered += 1
-                except zenoh.ZError as exc:
-                    log.warning("cannot answer a latest-report query: %s", exc)
-                finally:
-                    query.drop()
-        except zenoh.ZError as exc:
-            log.debug("latest-report queryable closed: %s", exc)
 
     def close(self) -> None:
         """Undeclare everything and close the session (idempotent)."""
