@@ -3,6 +3,11 @@
 ``--provider cpu`` (default) runs everywhere; ``cuda`` and ``tensorrt`` need the GPU build of
 onnxruntime (``onnxruntime-gpu``, or NVIDIA's Jetson wheels) and fall back to the CPU for any op
 they do not take. Only the CPU provider is tested by this project.
+
+Intra-op threads do not spin while they wait for work. onnxruntime's default keeps them busy for a
+while after each run, and with several sessions in one process (detector, refiner, ActivityNet, a
+bench's compare graphs) on a small CPU those idle threads took the cores from the next session:
+on a 2-core machine, interleaved graphs each ran up to 2 times slower than alone.
 """
 
 from __future__ import annotations
@@ -39,4 +44,5 @@ def session(graph: bytes, threads: int = 1, provider: str = "cpu") -> ort.Infere
     opts.inter_op_num_threads = 1
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return ort.InferenceSession(graph, sess_options=opts, providers=check_provider(provider))

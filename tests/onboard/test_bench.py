@@ -25,3 +25,12 @@ def test_bench_writes_pipeline_compare_cpu_and_stages(tmp_path, capsys):
 def test_bench_refuses_a_missing_compare_graph(tmp_path, capsys):
     assert cli.main(["bench", "--json", str(tmp_path / "b.json"), "--compare", str(tmp_path / "none.onnx")]) == 2
     assert "compare graph" in capsys.readouterr().err
+
+
+def test_sessions_do_not_spin_while_idle(tmp_path):
+    """Idle intra-op threads that spin take the cores from the next session (the pipeline's graphs and the
+    bench's compare graphs share the CPU), so every session is built with spinning off."""
+    from drone_agent.onboard import sessions
+
+    sess = sessions.session(yolo_graph(tmp_path / "tiny.onnx").read_bytes(), threads=2)
+    assert sess.get_session_options().get_session_config_entry("session.intra_op.allow_spinning") == "0"
