@@ -821,16 +821,19 @@ def centre_ap(gt: GroundTruth, pred: Predictions) -> APResult:
     descending score; each claims the unclaimed truth whose centre is nearest its own among
     those whose boxes hold it; each truth is found once. Ignore regions are left out."""
     keep = ~gt.crowd
-    g_img, g_box = gt.image[keep], gt.xyxy[keep]
-    order = np.argsort(-pred.conf, kind="stable")
+    return _centre_ap(gt.image[keep], gt.xyxy[keep], pred.image, pred.xyxy, pred.conf)
+
+
+def _centre_ap(g_img: np.ndarray, g_box: np.ndarray, p_img: np.ndarray, p_box: np.ndarray, p_conf: np.ndarray) -> APResult:
+    order = np.argsort(-p_conf, kind="stable")
     claimed = np.zeros(len(g_box), bool)
     hit = np.zeros(len(order), bool)
     by_image = {int(i): np.flatnonzero(g_img == i) for i in np.unique(g_img)}
     for r, k in enumerate(order):
-        idx = by_image.get(int(pred.image[k]))
+        idx = by_image.get(int(p_img[k]))
         if idx is None:
             continue
-        cx, cy = (pred.xyxy[k, 0] + pred.xyxy[k, 2]) / 2, (pred.xyxy[k, 1] + pred.xyxy[k, 3]) / 2
+        cx, cy = (p_box[k, 0] + p_box[k, 2]) / 2, (p_box[k, 1] + p_box[k, 3]) / 2
         b = g_box[idx]
         ok = (~claimed[idx]) & (b[:, 0] <= cx) & (cx <= b[:, 2]) & (b[:, 1] <= cy) & (cy <= b[:, 3])
         if ok.any():
@@ -849,6 +852,26 @@ def centre_ap(gt: GroundTruth, pred: Predictions) -> APResult:
         reached = at < len(hit)
         p101[reached] = envelope[at[reached]]
     return APResult(float(p101.mean()) if n_gt else None, p101, n_gt, int(hit.sum()), int((~hit).sum()))
+
+
+def _centre_ap_draws(gt: GroundTruth, pred: Predictions, n: int, seed: int) -> list[float]:
+    """det_ap_centre over ``n`` resamples of the images with replacement (each drawn image a new one)."""
+    keep = ~gt.crowd
+    g_img, g_box = gt.image[keep], gt.xyxy[keep]
+    g_of = [np.flatnonzero(g_img == i) for i in range(gt.n_images)]
+    p_of = [np.flatnonzero(pred.image == i) for i in range(gt.n_images)]
+    rng = np.random.default_rng(seed)
+    values = []
+    for _ in range(n):
+        pick = rng.integers(0, gt.n_images, gt.n_images)
+        gi = np.concatenate([g_of[i] for i in pick])
+        pi = np.concatenate([p_of[i] for i in pick])
+        g_new = np.concatenate([np.full(len(g_of[i]), k) for k, i in enumerate(pick)])
+        p_new = np.concatenate([np.full(len(p_of[i]), k) for k, i in enumerate(pick)])
+        ap = _centre_ap(g_new, g_box[gi], p_new, pred.xyxy[pi], pred.conf[pi]).ap
+        if ap is not None:
+            values.append(ap)
+    return values
 
 
 def score_detections(gt: GroundTruth, pred: Predictions) -> dict:
@@ -901,6 +924,8 @@ def folder_results_of(collected: Collected, model_id: str, data_path, people: in
 
 
 def folder_bootstrap(collected: Collected, n: int, seed: int = 0, level: float = 0.95) -> dict:
-    """95 % intervals of det_ap30 and det_ap50 over ``n`` resamples of the images."""
+    """95 % intervals of det_ap30, det_ap50 and det_ap_centre over ``n`` resamples of the images."""
     gt, pred = at_network_scale(collected)
-    return bootstrap_intervals(gt, pred, n, seed, level, detection=COCO_DETECTION, actions=False)
+    out = bootstrap_intervals(gt, pred, n, seed, level, detection=COCO_DETECTION, actions=False)
+    out["det_ap_centre"] = _interval(_centre_ap_draws(gt, pred, n, seed), level)
+    return out

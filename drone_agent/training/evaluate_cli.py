@@ -107,8 +107,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--bootstrap", type=resamples, default=None, metavar="N",
                         help="also give 95 %% intervals over N resamples (key \"bootstrap\"; 0: none): of det_ap50 / "
-                             "primary_map / secondary_map over the videos of an Okutama set, of det_ap30 / det_ap50 "
-                             f"over the images of a COCO folder (default: 0 for an Okutama set, {FOLDER_BOOTSTRAP} for a "
+                             "primary_map / secondary_map over the videos of an Okutama set, of det_ap30 / det_ap50 / "
+                             f"det_ap_centre over the images of a COCO folder (default: 0 for an Okutama set, {FOLDER_BOOTSTRAP} for a "
                              "COCO folder)")
     parser.add_argument("--pictures", type=Path, default=None, metavar="DIR",
                         help="also draw every evaluated frame with its truth and detections, and a contact sheet, "
@@ -196,7 +196,7 @@ def format_folder_tables(results: dict) -> str:
     ]
     if results.get("bootstrap"):
         b = results["bootstrap"]
-        spans = [f"{k} {100 * v[0]:.1f}-{100 * v[1]:.1f}" for k in COCO_DETECTION if (v := b.get(k)) is not None]
+        spans = [f"{k} {100 * v[0]:.1f}-{100 * v[1]:.1f}" for k in (*COCO_DETECTION, "det_ap_centre") if (v := b.get(k)) is not None]
         lines += [f"{100 * b['level']:.0f} % intervals over {b['resamples']} resamples of the images (%): " + ", ".join(spans)]
     lines += ["", "Actions and tracking: not scored (a COCO folder has no action labels and no videos)"]
     return "\n".join(lines)

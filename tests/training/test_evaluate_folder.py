@@ -87,6 +87,7 @@ def test_a_perfect_detector_scores_one_and_the_bands_are_network_pixels(folder, 
         assert res[key] == pytest.approx(1.0), key
     assert res["n_gt"] == {"all": 9, "small": 3, "medium": 3, "large": 3}  # 20 / 40 / 80 px at scale 0.5
     assert res["bootstrap"]["resamples"] == 50 and res["bootstrap"]["det_ap30"] == [1.0, 1.0]
+    assert res["bootstrap"]["det_ap_centre"] == [1.0, 1.0]
     assert "primary_map" not in res and "primary_ap" not in res  # no action labels, no action figures
     assert oracle.calls == 5  # every image once timed, the first of each size once more before it
     assert res["timed_frames"] == 3 and res["ms_mean"] >= 0
@@ -134,7 +135,7 @@ def test_a_coco_folder_gets_1000_image_resamples_unless_told(folder, tmp_path, m
     res = json.loads((tmp_path / "r.json").read_text())
     b = res["bootstrap"]
     assert res["frames"] == 2 and b["resamples"] == 1000 and b["level"] == 0.95
-    for key in ("det_ap30", "det_ap50"):
+    for key in ("det_ap30", "det_ap50", "det_ap_centre"):
         assert 0.0 <= b[key][0] <= res[key] <= b[key][1] <= 1.0
 
 
