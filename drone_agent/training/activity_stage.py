@@ -47,6 +47,7 @@ from drone_agent.training.joint import (
     _opt,
     joint_checkpoint,
     match_targets,
+    parse_wh,
     save_loss_curve,
     training_tracker,
 )
@@ -236,6 +237,11 @@ def train_activity(args) -> int:
     model.eval()
     net = model.activity
     input_wh = tuple(detector_config.get("input_wh", DEFAULT_INPUT_WH))
+    if getattr(args, "input_size", None):
+        input_wh = parse_wh(args.input_size)
+        if min(input_wh) < 32 or input_wh[0] % 32 or input_wh[1] % 32:
+            raise ConfigError(f"expected --input-size WxH in multiples of 32, got {args.input_size}")
+        detector_config["input_wh"] = list(input_wh)
     loss_cfg = JointLossConfig(lambda_w=args.lambda_w)
     length = int(args.clip_len)
     batch = int(_opt(args, "batch", 64))
@@ -253,7 +259,7 @@ def train_activity(args) -> int:
     cache_seed = args.seed if getattr(args, "cache_seed", None) is None else int(args.cache_seed)
     key = {"format": 4, "init_sha256": file_sha256(init_path), "chunk": int(args.chunk), "seed": cache_seed, "max_frames": max_frames,
            "crop_size": a.crop_size, "alpha_e": a.alpha_e, "sigma_scale": list(a.sigma_scale), "stride": a.stride,
-           "duplicate_ios": tracker.duplicate_ios}
+           "duplicate_ios": tracker.duplicate_ios, **({"input_wh": list(input_wh)} if getattr(args, "input_size", None) else {})}
     cache_path = Path(args.cache) if getattr(args, "cache", None) else None
     cache = cached(cache_path, {**key, "data": str(Path(args.data).resolve())}, lambda: build_cache(
         model, post, input_wh, dataset, int(args.chunk), loss_cfg, cache_seed, threads, max_frames, progress, tracker))

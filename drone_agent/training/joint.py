@@ -350,6 +350,9 @@ def add_joint_arguments(parser: argparse.ArgumentParser) -> None:
          help="joint: first fraction of the run (of the time budget, else of the steps) with POINet frozen (action-head warm-up)")
     _add(parser, "--chunk", type=int, default=24, help="activity: frames per video chunk of box sequences (a new tracker / jitter each)")
     _add(parser, "--max-frames", type=int, default=None, help="activity: use at most the first N frames of each video")
+    _add(parser, "--input-size", default=None, metavar="WxH",
+         help="activity: network input size of the detector runs that fill the crop cache, stored in --out as the "
+              "model's input (multiples of 32; default: --init's, else 960x544)")
     _add(parser, "--cache", default=None,
          help="activity: file of the crop cache (built and saved if missing, reused if built for the same detector / data / settings)")
     _add(parser, "--cache-seed", type=int, default=None,

@@ -146,7 +146,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     STAGE_OPTIONS["resume"] = ("detector", "joint", "activity")  # the activity stage says why it does not resume
     for dest in ("clip_step", "window", "train_bn", "frozen_frac", "max_clips"):
         STAGE_OPTIONS[dest] = ("joint",)
-    for dest in ("chunk", "cache", "cache_seed", "val_every", "weight_decay"):
+    for dest in ("chunk", "cache", "cache_seed", "val_every", "weight_decay", "input_size"):
         STAGE_OPTIONS[dest] = ("activity",)
     p.set_defaults(_defaults={a.dest: a.default for a in p._actions})
 

@@ -153,6 +153,28 @@ def test_activity_stage_from_the_command_line(tmp_path):
     assert meta["steps"] == 2 and meta["frames"] == 6 and meta["clip_len"] == 3
 
 
+def test_input_size_sets_the_cached_detector_runs_and_the_model_input(tmp_path, capsys):
+    from drone_agent.cli import main as cli_main
+    from drone_agent.perception.pipeline import read_checkpoint
+
+    _tiny_dataset(tmp_path / "d")
+    _tiny_detector_checkpoint(tmp_path / "det.pt")
+
+    def run(out: str, size: str) -> int:
+        return cli_main(["train", "--stage", "activity", "--data", str(tmp_path / "d"), "--out", str(tmp_path / out),
+                         "--init", str(tmp_path / "det.pt"), "--max-steps", "1", "--batch", "4", "--chunk", "4",
+                         "--max-frames", "6", "--clip-len", "3", "--hidden", "8", "--enc-channels", "4", "--threads", "1",
+                         "--no-progress", "--input-size", size])
+
+    assert run("a.pt", "64x32") == 0
+    assert read_checkpoint(tmp_path / "a.pt")[0]["config"]["input_wh"] == [64, 32]
+    assert run("b.pt", "60x32") == 2  # not multiples of 32: one line
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "multiples of 32" in err[0]
+    assert cli_main(["train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "c.pt"), "--input-size", "64x32"]) == 2
+    assert "--input-size" in capsys.readouterr().err  # an activity-stage option, refused by the detector stage
+
+
 def test_runs_with_another_seed_share_a_cache_through_cache_seed(tmp_path, capsys):
     from drone_agent.cli import main as cli_main
     from drone_agent.perception.pipeline import read_checkpoint
