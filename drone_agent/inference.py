@@ -34,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser, overlap: float = DEFAULT_OVER
     group = parser.add_argument_group("inference size and tiles")
     group.add_argument("--input-size", dest="input_wh", type=input_size, default=None, metavar="WxH",
                        help="network input size, multiples of 32, in place of the weights' own "
-                            "(a frame is resized to fit it, keeping its aspect); none given: the weights' (960x544)")
+                            "(a frame is resized to fit it, keeping its aspect); none given: the weights' (the shipped model: 768x448)")
     group.add_argument("--tiles", dest="tiles", type=tile_grid, default=None, metavar="COLSxROWS",
                        help="cut each frame into COLS x ROWS overlapping tiles, each resized to fit the input, and "
                             "merge their boxes (for frames much larger than the input, e.g. 2x2 for 4K); "

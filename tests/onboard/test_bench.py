@@ -16,7 +16,7 @@ def test_bench_writes_pipeline_compare_cpu_and_stages(tmp_path, capsys):
     res = json.loads(out.read_text())
     assert res["pipeline_ms_median"] > 0 and set(res["compare"]) == {"tiny.onnx"} and res["compare"]["tiny.onnx"] > 0
     assert res["ratio"]["tiny.onnx"] > 0 and res["cpu"] and res["compare_input_wh"] == {"tiny.onnx": [96, 64]}
-    assert {"prepare", "detector", "boxes", "refiner", "activity", "report"} <= set(res["stages"])
+    assert {"prepare", "detector", "boxes", "activity", "report"} <= set(res["stages"])  # the shipped model has no refiner
     assert sum(res["stages"].values()) <= res["pipeline_ms_median"] * 3  # stages are parts of the pipeline
     assert res["people_mean"] > 0 and res["report_bytes_mean"] > 0
     assert "pipeline" in capsys.readouterr().out

@@ -14,7 +14,7 @@ def test_export_writes_a_model_file_that_loads(tmp_path, capsys):
     assert cli.main(["export", "--out", str(out), "--no-int8", "--size", "640x350"]) == 0  # default input 640 x 352
     assert "max |onnx - torch|" in capsys.readouterr().out
     model = read_model(out)
-    assert set(model.graphs) == {"detector", "refiner", "activity"} and model.settings["input_wh"] == [640, 352]
+    assert set(model.graphs) == {"detector", "activity"} and model.settings["input_wh"] == [640, 352]  # no refiner in it
     assert all(d <= 1e-3 for d in model.settings["export"]["max_abs_diff"].values())
     from drone_agent.data.synth import SceneStream
 
@@ -23,4 +23,18 @@ def test_export_writes_a_model_file_that_loads(tmp_path, capsys):
     assert mine.input_wh == (640, 352)
     a, b = mine(img), load(None, threads=1, int8=False, input_wh=(640, 352))(img)
     assert len(a) == len(b)
+    np.testing.assert_allclose(a.xyxy, b.xyxy, atol=1e-3)
+
+
+def test_a_model_with_a_box_refiner_exports_it_and_gives_the_torch_people(tmp_path, capsys):
+    from drone_agent.data.synth import SceneStream
+    from drone_agent.perception.pipeline import Perception
+
+    weights = "drone_agent/weights/poinet.pt"  # POINet + its two-box refiner
+    out = tmp_path / "pn.onnx.zip"
+    assert cli.main(["export", "--weights", weights, "--out", str(out), "--no-int8"]) == 0
+    assert set(read_model(out).graphs) == {"detector", "refiner"}
+    img = SceneStream(11).advance_to(1.0).image
+    a, b = load(str(out), threads=1)(img), Perception.load(weights, threads=1, int8=False)(img)
+    assert len(a) == len(b) > 0
     np.testing.assert_allclose(a.xyxy, b.xyxy, atol=1e-3)

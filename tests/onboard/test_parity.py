@@ -33,7 +33,7 @@ def test_shipped_model_file_is_the_export_of_the_shipped_weights():
     model = read_model(DEFAULT_MODEL)
     assert model.settings["source"]["sha256"] == file_sha256(DEFAULT_WEIGHTS), \
         "drone_agent/weights/default.onnx.zip is stale: drone-agent export --out drone_agent/weights/default.onnx.zip"
-    assert model.settings["kind"] == "joint" and {"detector", "detector_int8", "refiner", "activity"} <= set(model.graphs)
+    assert model.settings["kind"] == "joint" and {"detector", "detector_int8", "activity"} <= set(model.graphs)
 
 
 def test_frame_by_frame_the_same_people(pipelines):
