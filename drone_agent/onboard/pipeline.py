@@ -26,7 +26,7 @@ from drone_agent.onboard.model_file import ModelFile
 from drone_agent.perception.box_ops import nms
 from drone_agent.perception.boxes import generate_boxes, map_boxes_to_frame
 from drone_agent.perception.egomotion import GlobalShift
-from drone_agent.perception.frames import check_frame, network_size, pad_to
+from drone_agent.perception.frames import check_frame, network_size, pad_to, resize_to
 from drone_agent.perception.postprocess import PostConfig, RuntimeConfig
 from drone_agent.perception.proposals import rescore, split_proposals
 from drone_agent.perception.tiling import RawDetections, Tiling, check_input_wh, merged_tiles, tile_windows
@@ -44,8 +44,7 @@ def prepare_input(frame_bgr: np.ndarray, input_wh: tuple[int, int]) -> tuple[np.
     check_frame(frame_bgr)
     h, w = frame_bgr.shape[:2]
     (rw, rh), scale = network_size((w, h), input_wh)
-    img = frame_bgr if (rw, rh) == (w, h) else cv2.resize(
-        frame_bgr, (rw, rh), interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
+    img = resize_to(frame_bgr, (rw, rh), scale)
     if (pad_to(rh), pad_to(rw)) != (rh, rw):
         img = cv2.copyMakeBorder(img, 0, pad_to(rh) - rh, 0, pad_to(rw) - rw, cv2.BORDER_CONSTANT, value=0)
     x = cv2.dnn.blobFromImage(img, 1.0 / 255.0, swapRB=True)  # (1, 3, H, W) float32 RGB

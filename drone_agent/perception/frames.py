@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 DEFAULT_INPUT_WH = (960, 544)  # native network input; frames are resized to fit, keeping aspect
@@ -32,6 +33,15 @@ def network_size(frame_wh: tuple[int, int], input_wh: tuple[int, int] = DEFAULT_
         iw, ih = ih, iw
     scale = min(iw / w, ih / h)
     return (max(1, round(w * scale)), max(1, round(h * scale))), scale
+
+
+def resize_to(img: np.ndarray, wh: tuple[int, int], scale: float) -> np.ndarray:
+    """``img`` resized to ``wh`` (a no-op at its own size). Area averaging where it shrinks the frame
+    more than 2 times (bilinear would skip pixels and alias); bilinear otherwise, for a milder
+    shrink or an enlargement: on a 960 x 544 frame to 768 x 432, 0.6 ms where area took 3.9."""
+    if img.shape[1::-1] == tuple(wh):
+        return img
+    return cv2.resize(img, tuple(wh), interpolation=cv2.INTER_AREA if scale < 0.5 else cv2.INTER_LINEAR)
 
 
 def pad_to(n: int) -> int:

@@ -47,7 +47,7 @@ from common.errors import WeightsError
 from drone_agent.perception.activity import ActivityConfig, ActivityNet, ActivityRuntime, GlobalShift
 from drone_agent.perception.boxes import BoxConfig, generate_boxes, map_boxes_to_frame
 from drone_agent.perception.dense import DenseBaseline, DenseBaselineConfig, decode_dense
-from drone_agent.perception.frames import DEFAULT_INPUT_WH, check_frame, file_sha256, network_size, pad_to
+from drone_agent.perception.frames import DEFAULT_INPUT_WH, check_frame, file_sha256, network_size, pad_to, resize_to
 from drone_agent.perception.poinet import POINet, POINetConfig
 from drone_agent.perception.postprocess import PostConfig
 from drone_agent.perception.quantize import TupleOutputs, load_int8
@@ -219,8 +219,7 @@ class Perception:
         check_frame(frame_bgr)
         h, w = frame_bgr.shape[:2]
         (rw, rh), scale = network_size((w, h), self.input_wh)
-        img = frame_bgr if (rw, rh) == (w, h) else cv2.resize(
-            frame_bgr, (rw, rh), interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
+        img = resize_to(frame_bgr, (rw, rh), scale)
         rgb = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
         if (pad_to(rh), pad_to(rw)) != (rh, rw):  # zeros below and right
             rgb = cv2.copyMakeBorder(rgb, 0, pad_to(rh) - rh, 0, pad_to(rw) - rw, cv2.BORDER_CONSTANT, value=0)

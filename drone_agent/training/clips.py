@@ -12,14 +12,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 import torch
 from torch import Tensor
 
 from common.errors import ConfigError, DataSetError
 from drone_agent.data.okutama import read_frame
-from drone_agent.perception.pipeline import network_size
+from drone_agent.perception.pipeline import network_size, resize_to
 
 
 @dataclass(frozen=True, slots=True)
@@ -158,8 +157,7 @@ class ClipDataset(torch.utils.data.Dataset):
             if f >= len(video.frame_paths):
                 raise DataSetError(f"expected frame {f} in video {video.name}, got {len(video.frame_paths)} frames")
             img = read_frame(video.frame_paths[f])
-            if s != 1.0 or img.shape[1::-1] != image_wh:
-                img = cv2.resize(img, image_wh, interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
+            img = resize_to(img, image_wh, s)
             ox, oy = int(origin[0]), int(origin[1])
             part = img[oy : oy + h, ox : ox + w, ::-1]  # BGR -> RGB
             images[k, : part.shape[0], : part.shape[1]] = part.astype(np.float32) / 255.0

@@ -274,7 +274,7 @@ def test_config_round_trip_and_bad_settings():
 
 
 def test_old_checkpoint_without_the_key_builds_mobilenetv2():
-    ckpt, path = read_checkpoint(None)  # the shipped default, or the same without the new keys
+    ckpt, path = read_checkpoint(Path(__file__).resolve().parents[2] / "drone_agent" / "weights" / "poinet.pt")  # a MobileNetV2 file
     cfg = {k: v for k, v in ckpt["config"].items() if k not in ("backbone", "max_stride")}
     kind, state = detector_part(ckpt, str(path))
     model = build_detector(kind, cfg)

@@ -318,3 +318,15 @@ def test_shipped_dense_joint_model_tracks_and_labels_people():
         det = per(frame)
     assert (det.track >= 0).sum() >= 10 and det.primary_p.shape == (len(det.xyxy), 5)
     np.testing.assert_allclose(det.primary_p.sum(1), 1.0, atol=1e-4)
+
+
+def test_frames_shrink_by_area_beyond_two_times_and_bilinearly_below():
+    import cv2
+
+    from drone_agent.perception.frames import resize_to
+
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 256, (544, 960, 3), dtype=np.uint8)
+    assert resize_to(img, (960, 544), 1.0) is img  # its own size: untouched
+    np.testing.assert_array_equal(resize_to(img, (768, 435), 0.8), cv2.resize(img, (768, 435), interpolation=cv2.INTER_LINEAR))
+    np.testing.assert_array_equal(resize_to(img, (320, 181), 1 / 3), cv2.resize(img, (320, 181), interpolation=cv2.INTER_AREA))
