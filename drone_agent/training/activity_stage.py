@@ -36,6 +36,7 @@ from common.errors import ConfigError
 from drone_agent.perception.activity import ActivityNet, GlobalShift
 from drone_agent.perception.pipeline import DEFAULT_INPUT_WH, Perception, file_sha256, network_size, read_checkpoint
 from drone_agent.perception.postprocess import PostConfig
+from drone_agent.perception.tiling import check_input_wh
 from drone_agent.perception.tracking import TrackerConfig
 from drone_agent.training.clips import FrameTruth
 from drone_agent.training.joint import (
@@ -47,7 +48,6 @@ from drone_agent.training.joint import (
     _opt,
     joint_checkpoint,
     match_targets,
-    parse_wh,
     save_loss_curve,
     training_tracker,
 )
@@ -236,12 +236,10 @@ def train_activity(args) -> int:
     model, detector_config = _build_model(args, init)
     model.eval()
     net = model.activity
+    size_given = getattr(args, "input_size", None) is not None
+    if size_given:  # the model's input from now on, its cache built at it
+        detector_config["input_wh"] = list(check_input_wh(args.input_size))
     input_wh = tuple(detector_config.get("input_wh", DEFAULT_INPUT_WH))
-    if getattr(args, "input_size", None):
-        input_wh = parse_wh(args.input_size)
-        if min(input_wh) < 32 or input_wh[0] % 32 or input_wh[1] % 32:
-            raise ConfigError(f"expected --input-size WxH in multiples of 32, got {args.input_size}")
-        detector_config["input_wh"] = list(input_wh)
     loss_cfg = JointLossConfig(lambda_w=args.lambda_w)
     length = int(args.clip_len)
     batch = int(_opt(args, "batch", 64))
@@ -259,7 +257,7 @@ def train_activity(args) -> int:
     cache_seed = args.seed if getattr(args, "cache_seed", None) is None else int(args.cache_seed)
     key = {"format": 4, "init_sha256": file_sha256(init_path), "chunk": int(args.chunk), "seed": cache_seed, "max_frames": max_frames,
            "crop_size": a.crop_size, "alpha_e": a.alpha_e, "sigma_scale": list(a.sigma_scale), "stride": a.stride,
-           "duplicate_ios": tracker.duplicate_ios, **({"input_wh": list(input_wh)} if getattr(args, "input_size", None) else {})}
+           "duplicate_ios": tracker.duplicate_ios, **({"input_wh": list(input_wh)} if size_given else {})}
     cache_path = Path(args.cache) if getattr(args, "cache", None) else None
     cache = cached(cache_path, {**key, "data": str(Path(args.data).resolve())}, lambda: build_cache(
         model, post, input_wh, dataset, int(args.chunk), loss_cfg, cache_seed, threads, max_frames, progress, tracker))

@@ -36,6 +36,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from common.errors import ConfigError, WeightsError
+from drone_agent.inference import input_size
 from drone_agent.perception.activity import ActivityConfig, ActivityNet, GlobalShift
 from drone_agent.perception.bnlstm import TrackStates
 from drone_agent.perception.box_ops import iou_matrix
@@ -350,7 +351,7 @@ def add_joint_arguments(parser: argparse.ArgumentParser) -> None:
          help="joint: first fraction of the run (of the time budget, else of the steps) with POINet frozen (action-head warm-up)")
     _add(parser, "--chunk", type=int, default=24, help="activity: frames per video chunk of box sequences (a new tracker / jitter each)")
     _add(parser, "--max-frames", type=int, default=None, help="activity: use at most the first N frames of each video")
-    _add(parser, "--input-size", default=None, metavar="WxH",
+    _add(parser, "--input-size", type=input_size, default=None, metavar="WxH",
          help="activity: network input size of the detector runs that fill the crop cache, stored in --out as the "
               "model's input (multiples of 32; default: --init's, else 960x544)")
     _add(parser, "--cache", default=None,
