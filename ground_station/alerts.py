@@ -2,8 +2,9 @@
 
 A rule names the conditions that hold in a ``FleetSnapshot`` (``conditions``: condition key ->
 the Alert to raise). ``trigger`` raises an alert only for a condition that was not already
-active (one alert per onset); a condition that stops holding is forgotten, so its next onset
-raises again. ``seed`` restores the active conditions after a restart (from the store), so a
+active (one alert per onset); a condition that has stopped holding for the rule's
+``end_after_ms`` is forgotten, so its next onset raises again (a person whose action or position
+flickers across the line for a moment is not raised again). ``seed`` restores the active conditions after a restart (from the store), so a
 condition that still holds is not raised twice (a seeded condition gets a grace period to be
 seen again before it counts as ended).
 
@@ -65,10 +66,12 @@ class Rule:
     type: str = ""
     prefix: str = ""
     seed_grace_ms: int = 5000  # a seeded condition is kept this long before it may end
+    end_after_ms: int = 0  # an active condition ends once it has failed this long
 
     def __init__(self) -> None:
         self._active: dict[str, str] = {}  # condition key -> id of the alert raised at its onset
         self._grace_until: dict[str, int] = {}  # seeded keys -> time before which they cannot end
+        self._failing_since: dict[str, int] = {}  # active keys that do not hold now -> since when
         self._ended: list[str] = []
 
     def conditions(self, state: FleetSnapshot, now_ms: int) -> dict[str, dict]:
@@ -77,10 +80,15 @@ class Rule:
 
     def trigger(self, state: FleetSnapshot, now_ms: int) -> list[Alert]:
         current = self.conditions(state, now_ms)
-        ended = [k for k in self._active if k not in current and self._grace_until.get(k, 0) <= now_ms]
+        for k in current:
+            self._failing_since.pop(k, None)
+        ended = [k for k in self._active if k not in current
+                 and now_ms - self._failing_since.setdefault(k, now_ms) >= self.end_after_ms
+                 and self._grace_until.get(k, 0) <= now_ms]
         for k in ended:
             del self._active[k]
             self._grace_until.pop(k, None)
+            self._failing_since.pop(k, None)
         self._ended += ended
         alerts = []
         for key, fields in current.items():
@@ -116,9 +124,13 @@ def _person_fields(p: PersonView, message: str, **extra) -> dict:
 
 
 class LyingRule(Rule):
-    """A person whose primary action has been Lying for at least ``lying_s`` (capture time)."""
+    """A person seen Lying for at least ``lying_s`` (capture time) by one of its drones (a fused
+    person's vote may swing between drones that disagree). Once raised it holds while the person
+    is seen lying, and ends when no drone has seen it lying for ``end_after_ms``: a report or two
+    that call a lying person sitting do not restart the clock and raise it again."""
 
     type, prefix = CASUALTY, "cas"
+    end_after_ms = 5000
 
     def __init__(self, lying_s: float = 30.0):
         super().__init__()
@@ -130,9 +142,10 @@ class LyingRule(Rule):
     def conditions(self, state: FleetSnapshot, now_ms: int) -> dict[str, dict]:
         out = {}
         for p in state.people:
-            if p.primary == LYING and p.primary_for_ms >= self.lying_ms:
-                s = p.primary_for_ms / 1000
-                out[f"lying:{p.key}"] = _person_fields(
+            key, held = f"lying:{p.key}", p.held_ms(LYING)
+            if held >= self.lying_ms or (key in self._active and p.says(LYING)):
+                s = held / 1000
+                out[key] = _person_fields(
                     p, f"possible casualty: person {p.key} {PRIMARY[LYING].lower()} for {s:.0f} s", lying_s=round(s, 1))
         return out
 
@@ -187,9 +200,10 @@ def load_zones(path: str | Path) -> tuple[Zone, ...]:
 
 
 class ZoneRule(Rule):
-    """A located person inside one of ``zones``."""
+    """A located person inside one of ``zones``; ends once outside (or unlocated) for ``end_after_ms``."""
 
     type, prefix = ZONE, "zon"
+    end_after_ms = 3000
 
     def __init__(self, zones: Sequence[Zone]):
         super().__init__()

@@ -54,11 +54,25 @@ class PersonView:
     primary_since_ms: int | None  # capture stamp since which `primary` holds (unknown frames don't break it)
     rx_ms: int  # receive time of the latest sighting
     sources: tuple[tuple[str, int], ...] = ()  # (uav, track) pairs behind this person
+    # a fused person: (primary, primary_since_ms, last_seen_ms) of each member track
+    member_actions: tuple[tuple[int | None, int | None, int], ...] = ()
 
     @property
     def primary_for_ms(self) -> int:
         """How long the current primary action has held, in capture time (0 if unknown)."""
         return 0 if self.primary_since_ms is None else self.last_seen_ms - self.primary_since_ms
+
+    def _spans(self) -> tuple[tuple[int | None, int | None, int], ...]:
+        return self.member_actions or ((self.primary, self.primary_since_ms, self.last_seen_ms),)
+
+    def says(self, primary: int) -> bool:
+        """True when the person, or one of a fused person's members, is seen doing ``primary`` now."""
+        return any(pr == primary for pr, _, _ in self._spans())
+
+    def held_ms(self, primary: int) -> int:
+        """How long ``primary`` has held in the longest-agreeing source (capture time; 0: none says
+        so): a fused person's members may disagree, and one drone's steady view is enough."""
+        return max((last - since for pr, since, last in self._spans() if pr == primary and since is not None), default=0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -415,5 +429,6 @@ class FusionHook:
                 pos_err_m=f.err_m, first_seen_ms=min(p.first_seen_ms for p in members),
                 last_seen_ms=max(p.last_seen_ms for p in members), primary_since_ms=min(agree) if agree else None,
                 rx_ms=max(p.rx_ms for p in members), sources=tuple((p.uav, p.track) for p in members),
+                member_actions=tuple((p.primary, p.primary_since_ms, p.last_seen_ms) for p in members),
             ))
         return out

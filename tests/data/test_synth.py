@@ -262,6 +262,35 @@ def test_a_ground_photo_becomes_the_ground_and_keeps_labels_exact():
     assert np.median(green) > 45 and np.median(cv2.cvtColor(plain.image, cv2.COLOR_BGR2HSV)[..., 0]) != np.median(green)
 
 
+def test_paved_ground_has_furniture_and_keeps_labels_exact():
+    from drone_agent.data.synth import _Terrain
+
+    a = SceneStream(4, (320, 192), paved=True).advance_to(1.0)
+    b = SceneStream(4, (320, 192), paved=True).advance_to(1.0)
+    plain = SceneStream(4, (320, 192)).advance_to(1.0)
+    assert np.array_equal(a.image, b.image) and a.labels == b.labels  # deterministic
+    assert not np.array_equal(a.image, plain.image)
+    assert a.pose == plain.pose and [lb.track_id for lb in a.labels] == [lb.track_id for lb in plain.labels]
+    assert [lb.xyxy for lb in a.labels] == [lb.xyxy for lb in plain.labels]  # same people, same boxes
+    kinds, furniture = set(), set()
+    for seed in range(6):
+        t = _Terrain(np.random.default_rng(seed), paved=True)
+        kinds |= set(np.unique(t.kind).tolist())
+        furniture |= set(t.objects.blobs[:, 5].astype(int).tolist())
+    assert 5 in kinds and 0 in kinds  # paving and lawns
+    assert {2, 4, 5, 6} <= furniture  # bins, tables and sunshades, benches, bikes
+
+
+def test_paved_fraction_of_procedural_videos(tmp_path):
+    photos = _photo_folder(tmp_path / "bg")
+    m = generate(tmp_path / "m", videos=20, frames=1, seed=2, size=(96, 64), show_progress=False,
+                 backgrounds=photos, procedural=0.5, paved=0.5)
+    paved = [e["paved"] for e in m["videos"]]
+    assert 0 < sum(paved) < sum(e["background"] is None for e in m["videos"])
+    assert all(e["background"] is None for e in m["videos"] if e["paved"])
+    assert m["parameters"]["paved"] == 0.5
+
+
 def test_held_out_places_carry_only_the_test_videos(tmp_path):
     photos = _photo_folder(tmp_path / "bg")
     manifest = generate(tmp_path / "s", videos=10, frames=1, seed=2, size=(96, 64), show_progress=False,
@@ -280,6 +309,7 @@ def test_held_out_places_carry_only_the_test_videos(tmp_path):
     (["--hold-out", "nowhere"], "expected --hold-out places among ['field', 'park'], got nowhere"),
     (["--hold-out", "field,park", "--split", "train"], "expected photos for the train videos, got none"),
     (["--procedural", "1.5"], "argument --procedural: expected"),
+    (["--paved", "-1"], "argument --paved: expected"),
 ])
 def test_synth_backgrounds_refuse_nonsense_in_one_line(tmp_path, capsys, extra, message):
     from drone_agent.cli import main as cli_main

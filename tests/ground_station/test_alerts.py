@@ -55,15 +55,50 @@ def test_lying_once_per_onset() -> None:
     rule = LyingRule(lying_s=5)
     fleet = FleetState(person_timeout_ms=60_000)
     raised = []
-    # lying 0-10 s, standing at 11 s, lying again from 12 s
-    for i, t in enumerate(range(0, 25)):
-        primary = 0 if t == 11 else LYING
+    # lying 0-10 s, standing 11-16 s (longer than the rule's end_after_ms), lying again from 17 s
+    for i, t in enumerate(range(0, 30)):
+        primary = 0 if 11 <= t <= 16 else LYING
         now = T0_MS + t * 1000
         fleet.apply_report(report(seq=i, stamp_ms=now, people=[person(4, primary=primary)]), now)
         raised += [(t, a.id) for a in rule.trigger(fleet.snapshot(now), now)]
-    assert [t for t, _ in raised] == [5, 17]
+    assert rule.end_after_ms == 5000
+    assert [t for t, _ in raised] == [5, 22]
     assert raised[0][1] != raised[1][1]
     assert rule.pop_ended() == ["lying:u1/4"] and rule.pop_ended() == []
+
+
+def test_lying_flicker_is_one_alert() -> None:
+    """A lying person that one report calls sitting, or two in a row, is one casualty, not three."""
+    rule = LyingRule(lying_s=5)
+    fleet = FleetState(person_timeout_ms=60_000)
+    raised = []
+    for i, t in enumerate(range(0, 40)):
+        primary = 3 if t in (12, 20, 21, 30) else LYING
+        now = T0_MS + t * 1000
+        fleet.apply_report(report(seq=i, stamp_ms=now, people=[person(4, primary=primary)]), now)
+        raised += [t for _ in rule.trigger(fleet.snapshot(now), now)]
+    assert raised == [5] and rule.pop_ended() == []
+
+
+def test_fused_person_lying_in_one_drone_is_one_alert() -> None:
+    """Two drones disagree (one sees lying, one sitting) so the fused vote swings; the casualty
+    holds on the steady drone's view and is raised once, with its duration."""
+    from ground_station.fleet import FusionHook
+    from ground_station.fusion import Fusion
+
+    fleet = FleetState(person_timeout_ms=60_000)
+    hook = FusionHook(Fusion(gate_m=3.0, window_ms=5000), every_ms=0)
+    rule = LyingRule(lying_s=5)
+    raised = []
+    for i, t in enumerate(range(0, 30)):
+        now = T0_MS + t * 1000
+        fleet.apply_report(report("a", seq=i, stamp_ms=now, people=[person(1, primary=LYING)]), now)
+        fleet.apply_report(report("b", seq=i, stamp_ms=now, people=[person(5, primary=3, lat_deg=35.00001)]), now)
+        snap = fleet.snapshot(now)
+        snap = snap.with_people(hook(snap.people, now))
+        raised += [(t, a.extra["person"], a.extra["lying_s"]) for a in rule.trigger(snap, now)]
+    assert len(raised) == 1 and raised[0][1] == "fused-1" and raised[0][2] >= 5
+    assert raised[0][0] == 5
 
 
 def test_lost_and_stale_rules() -> None:
