@@ -390,41 +390,44 @@ def perturbed_pose(pose: CameraPose, d_alt_m: float = 0.0, d_pitch_deg: float = 
                       out.hfov_deg, out.width, out.height, out.roll_deg)
 
 
-def _central_difference(plus: np.ndarray, minus: np.ndarray, centre: np.ndarray, step: float) -> np.ndarray:
-    """d(ground)/d(param) (N, 2); one-sided where a side misses the ground, inf where both do."""
-    d = (plus - minus) / (2.0 * step)
-    d = np.where(np.isfinite(d), d, (plus - centre) / step)
-    d = np.where(np.isfinite(d), d, (centre - minus) / step)
-    return np.where(np.isfinite(d), d, np.inf)
-
-
 def ground_uncertainty_m(pose: CameraPose, uv: np.ndarray, alt_sigma_m: float, att_sigma_deg: float,
                          heading_sigma_deg: float | None = None, pos_sigma_m: float = 0.0,
                          max_range_m: float = math.inf) -> np.ndarray:
     """1-sigma radial ground error (N,) in metres of the points hit through pixels uv.
 
-    Finite differences of the ground point with respect to the altitude and to small turns of
-    the camera about the horizontal axis across the heading (pitch), the horizontal axis along
-    it (roll, as a vehicle rolls) and the vertical (heading); each derivative times its sigma,
-    all combined in quadrature (independent errors), plus the vehicle's horizontal position
-    sigma. NaN where the nominal ray misses the ground, inf where the error is unbounded.
+    The derivatives of the ground point with respect to the altitude and to small turns of the
+    camera about the horizontal axis across the heading (pitch), the horizontal axis along it
+    (roll, as a vehicle rolls) and the vertical (heading), in closed form: the ground point is
+    p = c + t r for the ray r from the camera c, t = -c_z / r_z, and a turn by dθ about the unit
+    axis k moves the ray by k x r dθ, so dp = t (dr - r dr_z / r_z); a metre of altitude moves
+    it by -r / r_z. Each derivative times its sigma, all combined in quadrature (independent
+    errors), plus the vehicle's horizontal position sigma. NaN where the nominal ray misses the
+    ground or lands beyond max_range_m; huge (or inf) where a ray grazes the horizon.
     """
     heading_sigma_deg = att_sigma_deg if heading_sigma_deg is None else heading_sigma_deg
+    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
     centre = ground_points(pose, uv, max_range_m)
-    step_deg, step_alt = 0.01, max(1e-3, 1e-4 * pose.alt_m)
-    terms = []
-    for name, step, sigma in (("d_pitch_deg", step_deg, att_sigma_deg), ("d_roll_deg", step_deg, att_sigma_deg),
-                              ("d_heading_deg", step_deg, heading_sigma_deg), ("d_alt_m", step_alt, alt_sigma_m)):
-        if sigma > 0:
-            plus = ground_points(perturbed_pose(pose, **{name: step}), uv)
-            minus = ground_points(perturbed_pose(pose, **{name: -step}), uv)
-            terms.append(_central_difference(plus, minus, centre, step) * sigma)
-    var = np.full(len(centre), float(pos_sigma_m) ** 2)
-    for t in terms:
-        with np.errstate(invalid="ignore"):
-            var = var + np.sum(t * t, axis=1)
+    ok = np.isfinite(centre[:, 0])
+    var = np.full(len(uv), float(pos_sigma_m) ** 2)
+    if np.any(ok):
+        r = pixel_rays(pose, uv[ok])
+        rz = r[:, 2:3]
+        t = -pose.alt_m / rz
+        h = math.radians(pose.heading_deg)
+        v = np.zeros(len(r))
+        with np.errstate(over="ignore", invalid="ignore"):
+            for axis, sigma_deg in (((math.cos(h), -math.sin(h), 0.0), att_sigma_deg),
+                                    ((math.sin(h), math.cos(h), 0.0), att_sigma_deg), ((0.0, 0.0, 1.0), heading_sigma_deg)):
+                if sigma_deg > 0:
+                    dr = np.cross(np.asarray(axis), r)
+                    dp = t * (dr[:, :2] - r[:, :2] * dr[:, 2:3] / rz) * math.radians(sigma_deg)
+                    v += np.sum(dp * dp, axis=1)
+            if alt_sigma_m > 0:
+                dp = r[:, :2] / rz * alt_sigma_m
+                v += np.sum(dp * dp, axis=1)
+        var[ok] += v
     err = np.sqrt(var)
-    err[np.isnan(centre[:, 0])] = np.nan
+    err[~ok] = np.nan
     return err
 
 

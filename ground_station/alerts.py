@@ -4,9 +4,11 @@ A rule names the conditions that hold in a ``FleetSnapshot`` (``conditions``: co
 the Alert to raise). ``trigger`` raises an alert only for a condition that was not already
 active (one alert per onset); a condition that has stopped holding for the rule's
 ``end_after_ms`` is forgotten, so its next onset raises again (a person whose action or position
-flickers across the line for a moment is not raised again). ``seed`` restores the active conditions after a restart (from the store), so a
-condition that still holds is not raised twice (a seeded condition gets a grace period to be
-seen again before it counts as ended).
+flickers across the line for a moment is not raised again). A new condition within the rule's
+``merge_m`` of an active one of its kind is that one (the fused person behind it got a new id).
+``seed`` restores the active conditions after a restart (from the store), so a condition that
+still holds is not raised twice (a seeded condition gets a grace period to be seen again before
+it counts as ended).
 
 Rules: ``LyingRule`` (a person lying for N s: possible casualty), ``ZoneRule`` (a located person
 inside a polygon zone), ``UavLostRule`` (the UAV's liveliness token was deleted),
@@ -42,6 +44,7 @@ ROUTER_OUTAGE = "router_outage"
 UAV_REFUSED = "uav_refused"
 LINK_GRACE_MS = 3000  # after the router link is back: time for liveliness and reports to come again
 OUTAGE_AFTER_MS = 2000  # a router link down this long is an outage (not a start-up or a blink)
+_M_PER_DEG = 111_320.0  # metres per degree of latitude (and of longitude at the equator)
 LOST_CONFIRM_MS = 1500  # with a known router link: liveliness gone this long (the link is looked at every 0.5 s)
 
 
@@ -67,11 +70,16 @@ class Rule:
     prefix: str = ""
     seed_grace_ms: int = 5000  # a seeded condition is kept this long before it may end
     end_after_ms: int = 0  # an active condition ends once it has failed this long
+    # a new condition this close (m) to an active one of its kind (the key up to its last ":") is
+    # that one under a new name (the fused person's id changed): no new alert (0: off)
+    merge_m: float = 0.0
 
     def __init__(self) -> None:
         self._active: dict[str, str] = {}  # condition key -> id of the alert raised at its onset
         self._grace_until: dict[str, int] = {}  # seeded keys -> time before which they cannot end
         self._failing_since: dict[str, int] = {}  # active keys that do not hold now -> since when
+        self._where: dict[str, tuple[float, float]] = {}  # active keys -> last (lat_deg, lon_deg), for merge_m
+        self._origin: dict[str, str] = {}  # alert id -> the condition key it was raised for
         self._ended: list[str] = []
 
     def conditions(self, state: FleetSnapshot, now_ms: int) -> dict[str, dict]:
@@ -86,30 +94,51 @@ class Rule:
                  and now_ms - self._failing_since.setdefault(k, now_ms) >= self.end_after_ms
                  and self._grace_until.get(k, 0) <= now_ms]
         for k in ended:
-            del self._active[k]
-            self._grace_until.pop(k, None)
-            self._failing_since.pop(k, None)
-        self._ended += ended
+            aid = self._active.pop(k)
+            for d in (self._grace_until, self._failing_since, self._where):
+                d.pop(k, None)
+            if aid not in self._active.values():  # no twin carries the alert on
+                self._ended.append(self._origin.pop(aid, k))
         alerts = []
         for key, fields in current.items():
+            if key not in self._active and (twin := self._twin(key, fields)) is not None:
+                self._active[key] = self._active[twin]
+            if self.merge_m > 0 and fields.get("lat_deg") is not None and fields.get("lon_deg") is not None:
+                self._where[key] = (fields["lat_deg"], fields["lon_deg"])
             if key in self._active:
                 continue
             alert = Alert(id=alert_id(self.prefix, key, now_ms), type=self.type, stamp_ms=now_ms,
                           extra={"condition": key, **fields.pop("extra", {})}, **fields)
             self._active[key] = alert.id
+            self._origin[alert.id] = key
             alerts.append(alert)
         return alerts
+
+    def _twin(self, key: str, fields: dict) -> str | None:
+        """The active condition of the same kind within merge_m of this new one, if any."""
+        lat, lon = fields.get("lat_deg"), fields.get("lon_deg")
+        if self.merge_m <= 0 or lat is None or lon is None:
+            return None
+        kind = key.rpartition(":")[0]
+        for other, (lat2, lon2) in self._where.items():
+            if other.rpartition(":")[0] == kind and other in self._active:
+                north = (lat - lat2) * _M_PER_DEG
+                east = (lon - lon2) * _M_PER_DEG * math.cos(math.radians(lat))
+                if math.hypot(north, east) <= self.merge_m:
+                    return other
+        return None
 
     def seed(self, active: dict[str, str], now_ms: int) -> None:
         """Conditions already raised (condition key -> alert id), e.g. reloaded from the store
         after a restart. They are kept ``seed_grace_ms`` even if they do not hold yet (the state
         is rebuilt from scratch: a person must lie ``lying_s`` again before the rule sees it)."""
         self._active.update(active)
-        for k in active:
+        for k, aid in active.items():
             self._grace_until[k] = now_ms + self.seed_grace_ms
+            self._origin[aid] = k
 
     def pop_ended(self) -> list[str]:
-        """Condition keys that stopped holding since the last call."""
+        """Condition keys (as their alerts were raised for) that stopped holding since the last call."""
         ended, self._ended = self._ended, []
         return ended
 
@@ -131,6 +160,7 @@ class LyingRule(Rule):
 
     type, prefix = CASUALTY, "cas"
     end_after_ms = 5000
+    merge_m = 3.0
 
     def __init__(self, lying_s: float = 30.0):
         super().__init__()
@@ -204,6 +234,7 @@ class ZoneRule(Rule):
 
     type, prefix = ZONE, "zon"
     end_after_ms = 3000
+    merge_m = 3.0
 
     def __init__(self, zones: Sequence[Zone]):
         super().__init__()

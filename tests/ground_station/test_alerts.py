@@ -101,6 +101,33 @@ def test_fused_person_lying_in_one_drone_is_one_alert() -> None:
     assert raised[0][0] == 5
 
 
+def test_a_renamed_person_at_the_same_spot_is_the_same_alert() -> None:
+    """The fused person behind a casualty gets a new key (a new track, a new fused id) 1 m away:
+    no second alert; the alert ends, under its first key, once neither key holds."""
+    from dataclasses import replace
+
+    from ground_station.fleet import PersonView
+
+    rule = LyingRule(lying_s=5)
+    base = PersonView(key="fused-1", uav="u1", track=4, xyxy=(0, 0, 1, 1), primary=LYING, secondary=None, conf=0.9,
+                      lat_deg=35.0, lon_deg=139.0, pos_err_m=1.0, first_seen_ms=T0_MS, last_seen_ms=T0_MS + 10_000,
+                      primary_since_ms=T0_MS, rx_ms=T0_MS)
+    fleet = FleetState()
+    snap = fleet.snapshot(T0_MS)
+    renamed = replace(base, key="fused-21", lat_deg=35.000006, primary_since_ms=T0_MS + 2000)
+    far = replace(base, key="fused-9", lat_deg=35.0001)  # 11 m away: another casualty
+    now = T0_MS + 10_000
+    assert [a.extra["person"] for a in rule.trigger(snap.with_people([base]), now)] == ["fused-1"]
+    assert rule.trigger(snap.with_people([base, renamed]), now + 1000) == []
+    assert rule.trigger(snap.with_people([renamed]), now + 9000) == []  # fused-1 gone, its twin holds on
+    assert rule.pop_ended() == []
+    assert [a.extra["person"] for a in rule.trigger(snap.with_people([renamed, far]), now + 9500)] == ["fused-9"]
+    rule.trigger(snap.with_people([far]), now + 20_000)
+    assert rule.pop_ended() == []  # not yet: end_after_ms
+    rule.trigger(snap.with_people([far]), now + 25_000)
+    assert rule.pop_ended() == ["lying:fused-1"]
+
+
 def test_lost_and_stale_rules() -> None:
     fleet = FleetState()
     engine = AlertEngine([UavLostRule(), UavStaleRule(stale_s=10)])
