@@ -165,6 +165,12 @@ class AlertAck:
     alert_id: str
     stamp_ms: int  # when it was acknowledged, ms since the epoch
     by: str  # who acknowledged it (the ground station's name), 1-32 characters
+    # what the alert was about, so another ground station can acknowledge its own alert of the same
+    # event (its ids differ: each station raises its own): type ("" when not given), uav, position
+    type: str = ""
+    uav: str | None = None
+    lat_deg: float | None = None
+    lon_deg: float | None = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -596,14 +602,27 @@ def encode_ack(ack: AlertAck) -> bytes:
     by = _str(ack.by, "by", MAX_ACK_BY_LEN)
     if not by:
         raise ReportEncodeError("expected a non-empty 'by', got ''")
-    return msgpack.packb([ACK_VERSION, _id(validate_alert_id, ack.alert_id), _int(ack.stamp_ms, "stamp_ms", 0, MAX_UINT), by],
-                         use_bin_type=True)
+    fields = [ACK_VERSION, _id(validate_alert_id, ack.alert_id), _int(ack.stamp_ms, "stamp_ms", 0, MAX_UINT), by]
+    if ack.type:
+        lat, lon = _latlon_e7(ack.lat_deg, ack.lon_deg, "ack")
+        fields.append([_alert_type(ack.type, ReportEncodeError), None if ack.uav is None else _id(validate_uav_id, ack.uav),
+                       lat, lon])
+    return msgpack.packb(fields, use_bin_type=True)
 
 
 def decode_ack(data: bytes) -> AlertAck:
     """A fully valid AlertAck from wire bytes, else ReportDecodeError."""
-    m = _unpack(data, "alert ack", ACK_VERSION, 4)
+    m = _unpack(data, "alert ack", ACK_VERSION, (4, 5))
     by = _wire_str(m[3], "by", MAX_ACK_BY_LEN)
     if not by:
         raise ReportDecodeError("expected a non-empty 'by', got ''")
-    return AlertAck(alert_id=_wire_id(validate_alert_id, m[1]), stamp_ms=_wire_int(m[2], "stamp_ms", 0, MAX_UINT), by=by)
+    about: dict = {}
+    if len(m) == 5:
+        if type(m[4]) is not list or len(m[4]) != 4:
+            raise ReportDecodeError(f"expected the acknowledged alert as [type, uav, lat_e7, lon_e7], got {m[4]!r:.80}")
+        kind, uav, lat_e7, lon_e7 = m[4]
+        lat, lon = _wire_latlon(lat_e7, lon_e7, "ack")
+        about = dict(type=_alert_type(kind, ReportDecodeError), uav=None if uav is None else _wire_id(validate_uav_id, uav),
+                     lat_deg=lat, lon_deg=lon)
+    return AlertAck(alert_id=_wire_id(validate_alert_id, m[1]), stamp_ms=_wire_int(m[2], "stamp_ms", 0, MAX_UINT), by=by,
+                    **about)

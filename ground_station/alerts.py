@@ -33,7 +33,7 @@ from pathlib import Path
 
 from common.actions import PRIMARY
 from common.errors import ConfigError
-from common.report import Alert
+from common.report import Alert, AlertAck
 from ground_station.fleet import LYING, FleetSnapshot, PersonView
 
 CASUALTY = "possible_casualty"
@@ -56,6 +56,37 @@ def _link_quiet(state: FleetSnapshot, now_ms: int) -> bool:
         return True
     since = state.router_link_since_ms
     return since is not None and now_ms - since < LINK_GRACE_MS
+
+
+def ground_distance_m(lat_deg: float, lon_deg: float, lat2_deg: float, lon2_deg: float) -> float:
+    """Metres between two nearby points (equirectangular: fine within a few km)."""
+    north = (lat_deg - lat2_deg) * _M_PER_DEG
+    east = (lon_deg - lon2_deg) * _M_PER_DEG * math.cos(math.radians(lat_deg))
+    return math.hypot(north, east)
+
+
+ACK_MATCH_M = 10.0  # another station's acknowledged alert this close, same type: the same event
+
+
+def same_event(ack: AlertAck, candidates: Iterable[Alert]) -> Alert | None:
+    """This station's alert that another station's acknowledgement ``ack`` is about (alert ids
+    differ between stations: each raises its own), or None: of the same type, about the same UAV
+    (a UAV alert) or the nearest within ACK_MATCH_M (a person alert). Station-wide alerts
+    (router_outage, uav_refused) are each station's own and never match."""
+    if not ack.type:
+        return None
+    best, best_d = None, ACK_MATCH_M
+    for a in candidates:
+        if a.type != ack.type or a.id == ack.alert_id:
+            continue
+        if ack.lat_deg is not None and ack.lon_deg is not None:
+            if a.lat_deg is not None and a.lon_deg is not None:
+                d = ground_distance_m(ack.lat_deg, ack.lon_deg, a.lat_deg, a.lon_deg)
+                if d <= best_d:
+                    best, best_d = a, d
+        elif ack.uav is not None and a.uav == ack.uav and a.type in (UAV_LOST, UAV_STALE):
+            return a
+    return best
 
 
 def alert_id(prefix: str, condition: str, onset_ms: int) -> str:
@@ -122,9 +153,7 @@ class Rule:
         kind = key.rpartition(":")[0]
         for other, (lat2, lon2) in self._where.items():
             if other.rpartition(":")[0] == kind and other in self._active:
-                north = (lat - lat2) * _M_PER_DEG
-                east = (lon - lon2) * _M_PER_DEG * math.cos(math.radians(lat))
-                if math.hypot(north, east) <= self.merge_m:
+                if ground_distance_m(lat, lon, lat2, lon2) <= self.merge_m:
                     return other
         return None
 

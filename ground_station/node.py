@@ -41,7 +41,7 @@ from common import keys
 from common.errors import ConfigError, KeyExprError, ReportDecodeError
 from common.report import Alert, AlertAck, decode_ack, decode_report, decode_status, encode_ack, encode_alert
 from common.zenoh_config import CONNECT_RETRY_JSON5, open_until_router, zenoh_message
-from ground_station.alerts import AlertEngine
+from ground_station.alerts import AlertEngine, same_event
 from ground_station.fleet import FleetSnapshot, FleetState, PersonView
 from ground_station.store import Store
 
@@ -399,6 +399,7 @@ class GroundStation:
                                             f"got {ack.alert_id!r} in the payload")
                 if self.store.add_ack(ack):
                     self.acks[ack.alert_id] = ack
+                    self._ack_same_event(ack)
             else:
                 raise ReportDecodeError(f"expected a report, status, alive or ack message, got {msg.kind!r}")
         except (ReportDecodeError, KeyExprError) as exc:
@@ -435,14 +436,27 @@ class GroundStation:
         """Run ``call(self)`` in the loop's thread at its next tick (the store is the loop's alone)."""
         self.calls.put(call)
 
+    def _ack_same_event(self, ack: AlertAck) -> None:
+        """Another station's acknowledgement of an event this station raised under its own id
+        (``alerts.same_event``) acknowledges this station's alert too (stored, not published)."""
+        own = same_event(ack, [a for a in self.store.active_alerts() if a.id not in self.acks])
+        if own is not None:
+            mine = AlertAck(own.id, ack.stamp_ms, ack.by, own.type, own.uav, own.lat_deg, own.lon_deg)
+            self.store.add_ack(mine)
+            self.acks[own.id] = mine
+            log.info("alert %s acknowledged by %s (as its alert %s)", own.id, ack.by, ack.alert_id)
+
     def acknowledge(self, alert_id: str, by: str, now_ms: int | None = None) -> AlertAck | None:
-        """Acknowledge a stored alert: stored, then published on ``fleet/alerts/<id>/ack``; the
+        """Acknowledge a stored alert: stored, then published on ``fleet/alerts/<id>/ack`` with what
+        the alert was about (so other stations acknowledge their alert of the same event); the
         first acknowledgement stays. None if no alert ``alert_id`` is stored. Loop thread only."""
         if alert_id in self.acks:
             return self.acks[alert_id]
-        if not self.store.has_alert(alert_id):
+        alert = self.store.alert(alert_id)
+        if alert is None:
             return None
-        ack = AlertAck(alert_id, int(self.clock_ms()) if now_ms is None else now_ms, by)
+        ack = AlertAck(alert_id, int(self.clock_ms()) if now_ms is None else now_ms, by, alert.type, alert.uav,
+                       alert.lat_deg, alert.lon_deg)
         self.store.add_ack(ack)
         self.acks[alert_id] = ack
         publish = getattr(self.link, "publish_ack", None)

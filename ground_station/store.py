@@ -176,6 +176,10 @@ class Store:
         """Every stored acknowledgement by alert id."""
         return {row[0]: AlertAck(row[0], row[1], row[2]) for row in self.db.execute("SELECT alert_id, stamp_ms, by FROM alert_acks")}
 
+    def alert(self, alert_id: str) -> Alert | None:
+        row = self.db.execute("SELECT raw FROM alerts WHERE id = ?", (alert_id,)).fetchone()
+        return None if row is None else decode_alert(row[0])
+
     def has_alert(self, alert_id: str) -> bool:
         return self.db.execute("SELECT 1 FROM alerts WHERE id = ?", (alert_id,)).fetchone() is not None
 

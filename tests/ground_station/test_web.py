@@ -11,6 +11,7 @@ import urllib.request
 import xml.etree.ElementTree as ET
 
 import cv2
+import msgpack
 import numpy as np
 import pytest
 
@@ -137,6 +138,11 @@ def test_ack_wire_round_trip_and_rejections() -> None:
     for bad in (b"", b"\x94\x02\xa1a\x00\xa1b", b"\x94\x01\xa1a\x00\xa0"):
         with pytest.raises(ReportDecodeError):
             decode_ack(bad)
+    about = AlertAck("cas-0123456789ab", T0_MS, "station-a", "possible_casualty", "u1", 35.0000001, 139.0)
+    assert decode_ack(encode_ack(about)) == about
+    bad_about = msgpack.packb([1, "cas-0123456789ab", T0_MS, "station-a", ["possible_casualty", "u1", 1]])
+    with pytest.raises(ReportDecodeError, match="acknowledged alert"):
+        decode_ack(bad_about)
 
 
 def test_ack_stored_published_and_taken_from_others(tmp_path) -> None:
@@ -149,7 +155,8 @@ def test_ack_stored_published_and_taken_from_others(tmp_path) -> None:
     ack = gs.acknowledge(alert.id, "me")
     assert ack.alert_id == alert.id and link.acks == [ack]
     assert gs.acknowledge(alert.id, "again") == ack and len(link.acks) == 1  # the first stays
-    assert gs.store.acks() == {alert.id: ack}
+    bare = AlertAck(ack.alert_id, ack.stamp_ms, ack.by)  # the store keeps who and when
+    assert (ack.type, ack.lat_deg) == (alert.type, alert.lat_deg) and gs.store.acks() == {alert.id: bare}
     # another station's ack arrives on fleet/alerts/<id>/ack
     other = AlertAck("zon-aaaaaaaaaaaa", T0_MS, "station-b")
     gs.handle(Inbound("ack", keys.alert_ack_key(other.alert_id), encode_ack(other), T0_MS))
@@ -157,7 +164,24 @@ def test_ack_stored_published_and_taken_from_others(tmp_path) -> None:
     assert gs.acks[other.alert_id] == other and "zon-bbbbbbbbbbbb" not in gs.acks
     assert gs.stats()["malformed_total"] == 1
     gs.store.close()
-    assert Store(tmp_path / "gs.db").acks() == {alert.id: ack, other.alert_id: other}  # kept across a restart
+    assert Store(tmp_path / "gs.db").acks() == {alert.id: bare, other.alert_id: other}  # kept across a restart
+
+
+def test_another_stations_ack_of_the_same_event_acknowledges_ours(tmp_path) -> None:
+    """Each station raises its own alert id for one casualty; an operator's ack at station B (its
+    id, the casualty 3 m from where A placed it) acknowledges A's alert too; others do not."""
+    gs, _ = lying_gs(tmp_path)
+    (alert,) = gs.recent_alerts
+    far = AlertAck("cas-ffffffffffff", T0_MS + 10, "station-b", alert.type, "u2", alert.lat_deg + 0.002, alert.lon_deg)
+    lost = AlertAck("lost-eeeeeeeeeeee", T0_MS + 10, "station-b", "uav_lost", "u1")
+    bare = AlertAck("cas-dddddddddddd", T0_MS + 10, "station-b")  # from a station that does not say what it was
+    near = AlertAck("cas-cccccccccccc", T0_MS + 20, "station-b", alert.type, "u2", alert.lat_deg + 0.000027, alert.lon_deg)
+    for a in (far, lost, bare):
+        gs.handle(Inbound("ack", keys.alert_ack_key(a.alert_id), encode_ack(a), T0_MS))
+    assert alert.id not in gs.acks
+    gs.handle(Inbound("ack", keys.alert_ack_key(near.alert_id), encode_ack(near), T0_MS))
+    mine = gs.acks[alert.id]
+    assert (mine.by, mine.stamp_ms) == ("station-b", near.stamp_ms) and alert.id in gs.store.acks()
 
 
 # ----------------------------------------------------------------------------- the server
