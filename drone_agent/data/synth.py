@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -53,6 +53,9 @@ ALT_RANGE_M = (10.0, 60.0)
 PITCH_RANGE_DEG = (45.0, 90.0)
 HFOV_RANGE_DEG = (60.0, 85.0)
 MAX_PEOPLE = 12
+# clear air: extinction per metre of range (visibility of about 5-40 km) and a faint constant veil
+CLEAR_HAZE_PER_M = (0.0001, 0.0008)
+CLEAR_HAZE_FLOOR = (0.0, 0.04)
 LOST_VISIBLE_FRACTION = 0.5  # lost = 1 when less than this fraction of the box is inside the frame
 OCCLUDED_FRACTION = 0.25  # occluded = 1 when at least this fraction of the joints is under a canopy
 HIDDEN_FRACTION = 0.85  # ... and lost = 1 when (almost) all of it is
@@ -691,10 +694,13 @@ class SceneStream:
         visible_contrast: float | None = None,
         ground_photo: np.ndarray | None = None,
         paved: bool = False,
+        clear_air: bool = False,
     ):
         """``ground_photo``: a BGR aerial photo of terrain without people to use as the ground (None:
         procedural ground). ``paved``: procedural paved ground (plazas, paths, street furniture) in place
-        of fields when no photo is given. ``visible_contrast``: also measure each person's visible extent (``SynthFrame.visible``): the box
+        of fields when no photo is given. ``clear_air``: the haze of clear air over 10-60 m of range
+        (``CLEAR_HAZE_PER_M``, ``CLEAR_HAZE_FLOOR``) rather than the default look's wider range, hazy
+        days included. ``visible_contrast``: also measure each person's visible extent (``SynthFrame.visible``): the box
         of its pixels that differ from what lay beneath by more than this (0-255, largest channel
         difference, before haze, grading and noise) and that nothing drawn later covers. Off by default
         (it costs time); the labels are unchanged either way."""
@@ -706,7 +712,10 @@ class SceneStream:
         self.jpeg_roundtrip = jpeg_roundtrip
         cam_ss, look_ss, terrain_ss, people_ss = np.random.SeedSequence([self.seed, 0x5EED]).spawn(4)
         self._path = _sample_camera_path(np.random.default_rng(cam_ss))
-        self.look = _sample_look(np.random.default_rng(look_ss))
+        look_rng = np.random.default_rng(look_ss)
+        self.look = _sample_look(look_rng)
+        if clear_air:  # drawn after the rest of the look, which stays as without it
+            self.look = replace(self.look, haze_per_m=_u(look_rng, *CLEAR_HAZE_PER_M), haze_floor=_u(look_rng, *CLEAR_HAZE_FLOOR))
         self._terrain = _Terrain(np.random.default_rng(terrain_ss), ground_photo, paved)
         self._rng = np.random.default_rng(people_ss)
         self._people: list[_Person] = []

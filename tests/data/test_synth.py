@@ -281,14 +281,28 @@ def test_paved_ground_has_furniture_and_keeps_labels_exact():
     assert {2, 4, 5, 6} <= furniture  # bins, tables and sunshades, benches, bikes
 
 
-def test_paved_fraction_of_procedural_videos(tmp_path):
+def test_clear_air_changes_only_the_haze():
+    from dataclasses import replace
+
+    from drone_agent.data.synth import CLEAR_HAZE_FLOOR, CLEAR_HAZE_PER_M
+
+    hazy, clear = SceneStream(7, (320, 192)), SceneStream(7, (320, 192), clear_air=True)
+    assert replace(clear.look, haze_per_m=hazy.look.haze_per_m, haze_floor=hazy.look.haze_floor) == hazy.look
+    assert CLEAR_HAZE_PER_M[0] <= clear.look.haze_per_m <= CLEAR_HAZE_PER_M[1]
+    assert CLEAR_HAZE_FLOOR[0] <= clear.look.haze_floor <= CLEAR_HAZE_FLOOR[1]
+    a, b = hazy.advance_to(1.0), clear.advance_to(1.0)
+    assert a.labels == b.labels and a.image.std() < b.image.std()  # less veil, more contrast
+
+
+def test_paved_and_clear_air_fractions_of_the_videos(tmp_path):
     photos = _photo_folder(tmp_path / "bg")
     m = generate(tmp_path / "m", videos=20, frames=1, seed=2, size=(96, 64), show_progress=False,
-                 backgrounds=photos, procedural=0.5, paved=0.5)
+                 backgrounds=photos, procedural=0.5, paved=0.5, clear_air=0.5)
     paved = [e["paved"] for e in m["videos"]]
     assert 0 < sum(paved) < sum(e["background"] is None for e in m["videos"])
     assert all(e["background"] is None for e in m["videos"] if e["paved"])
-    assert m["parameters"]["paved"] == 0.5
+    assert 0 < sum(e["clear_air"] for e in m["videos"]) < 20
+    assert (m["parameters"]["paved"], m["parameters"]["clear_air"]) == (0.5, 0.5)
 
 
 def test_held_out_places_carry_only_the_test_videos(tmp_path):
@@ -310,6 +324,7 @@ def test_held_out_places_carry_only_the_test_videos(tmp_path):
     (["--hold-out", "field,park", "--split", "train"], "expected photos for the train videos, got none"),
     (["--procedural", "1.5"], "argument --procedural: expected"),
     (["--paved", "-1"], "argument --paved: expected"),
+    (["--clear-air", "2"], "argument --clear-air: expected"),
 ])
 def test_synth_backgrounds_refuse_nonsense_in_one_line(tmp_path, capsys, extra, message):
     from drone_agent.cli import main as cli_main
