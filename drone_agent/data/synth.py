@@ -10,9 +10,7 @@ Determinism: the camera path ``camera_pose(t)`` is a pure function of (seed, t).
 simulated in fixed steps of ``SIM_DT_S`` from their own seeded generator, so their state at t
 depends only on the seed and t; per-frame image noise is seeded from (seed, t in ms).
 
-Ground: procedural (fields, tracks, crops, gravel), procedural paved ground with ``paved`` (plazas
-and campus paths: paving slabs, asphalt, lawns and roundabouts, painted stripes, and street
-furniture: tables, sunshades, benches, bins, parked bikes), or, with ``ground_photo``, a real aerial photo
+Ground: procedural (fields, tracks, crops, gravel) or, with ``ground_photo``, a real aerial photo
 of terrain without people: a random square of it, turned and flipped at random, mirrored 2 x 2 into
 a seamless periodic texture at a random 4-10 cm per photo pixel (the stated range of the project's
 background photos). People, their shadows and the static objects are drawn onto it as onto the
@@ -28,7 +26,7 @@ from __future__ import annotations
 
 import math
 from contextlib import contextmanager
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -36,7 +34,7 @@ import numpy as np
 from common.geo import CameraPose, camera_axes, ground_to_pixel, pixel_to_ground, world_to_pixel
 from drone_agent.data.okutama import PersonLabel, make_label
 
-GENERATOR_VERSION = "1.3"
+GENERATOR_VERSION = "1.2"
 SIM_DT_S = 0.05
 TEX_PX = 1024
 TEX_RES_M = 0.1  # metres per texture pixel at mip level 0
@@ -53,9 +51,6 @@ ALT_RANGE_M = (10.0, 60.0)
 PITCH_RANGE_DEG = (45.0, 90.0)
 HFOV_RANGE_DEG = (60.0, 85.0)
 MAX_PEOPLE = 12
-# clear air: extinction per metre of range (visibility of about 5-40 km) and a faint constant veil
-CLEAR_HAZE_PER_M = (0.0001, 0.0008)
-CLEAR_HAZE_FLOOR = (0.0, 0.04)
 LOST_VISIBLE_FRACTION = 0.5  # lost = 1 when less than this fraction of the box is inside the frame
 OCCLUDED_FRACTION = 0.25  # occluded = 1 when at least this fraction of the joints is under a canopy
 HIDDEN_FRACTION = 0.85  # ... and lost = 1 when (almost) all of it is
@@ -218,9 +213,6 @@ _GROUND_RGB = {
     "crop_a": (82, 104, 60),
     "crop_b": (116, 102, 82),
 }
-_PAVING_RGB = ((184, 180, 170), (200, 190, 170), (165, 160, 152), (92, 92, 95), (150, 100, 84), (175, 150, 120))
-_FURNITURE_RGB = ((235, 235, 230), (210, 210, 205), (200, 40, 40), (40, 80, 160), (230, 180, 40), (40, 120, 60),
-                  (120, 80, 50), (60, 60, 62))
 
 
 @dataclass(frozen=True)
@@ -230,10 +222,7 @@ class _Objects:
     trees: np.ndarray  # (N, 6): east, north, canopy radius, canopy centre height, trunk radius, kind (0 tree, 1 bush)
     tree_bgr: np.ndarray  # (N, 3)
     tree_lumps: np.ndarray  # (N, LUMPS, 4): offset u, v (x radius), radius (x radius), brightness
-    # (N, 6): east, north, radius, height, yaw, kind (0 rock, 1 dark debris, 2 post or bin, 3 tarp, 4 table
-    # or sunshade: a disc raised to its height, 5 bench: a raised bar, 6 parked bike: a line of its
-    # height's length at handlebar height, radius its thickness)
-    blobs: np.ndarray
+    blobs: np.ndarray  # (N, 6): east, north, radius, height, yaw, kind (0 rock, 1 dark debris, 2 post, 3 tarp)
     blob_bgr: np.ndarray  # (N, 3)
     blob_shape: np.ndarray  # (N, 8) relative radii of the outline
     cars: np.ndarray  # (N, 6): east, north, yaw, length, width, height
@@ -259,94 +248,10 @@ def _photo_texture(rng: np.random.Generator, photo: np.ndarray) -> tuple[np.ndar
     return np.ascontiguousarray(np.vstack([top, top[::-1]])), res_m
 
 
-def _paved_ground(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """(texture, ground kind) of a paved period: slabs or bricks with joints and per-slab tone, lawns
-    with kerbs, a roundabout lawn, an asphalt road with painted stripes. Kinds: 0 grass, 3 road, 5 paving.
-    OpenCV's generator: the caller seeds it."""
-    n = TEX_PX
-    yy, xx = np.mgrid[0:n, 0:n].astype(np.float32)
-    base = cv2.resize(_fbm(rng, n // 8, (2, 4, 8, 16)), (n, n), interpolation=cv2.INTER_LINEAR)
-    patches = cv2.resize(_fbm(rng, n // 8, (2, 4, 8)), (n, n), interpolation=cv2.INTER_LINEAR)
-    pave = _jitter(rng, _bgr(_PAVING_RGB[int(rng.integers(len(_PAVING_RGB)))]), 0.04, 0.12)
-    kx = max(1, int(round(PERIOD_M / _u(rng, 0.3, 3.0))))  # slabs per period, across and along
-    ky = kx if rng.uniform() < 0.6 else max(1, int(round(kx * _u(rng, 0.4, 0.7))))
-    tone = cv2.resize(rng.normal(1.0, _u(rng, 0.0, 0.06), (ky, kx)).astype(np.float32), (n, n), interpolation=cv2.INTER_NEAREST)
-    joint = ((xx % (n / kx)) < 1.0) | ((yy % (n / ky)) < 1.0)
-    img = np.empty((n, n, 3), np.float32)
-    img[:] = pave
-    img *= (tone * np.where(joint, _u(rng, 0.78, 0.95), 1.0).astype(np.float32))[..., None]
-    kind = np.full((n, n), 5, np.uint8)
-
-    lawn = patches > _u(rng, 0.1, 0.9)
-    for _ in range(int(rng.integers(0, 3))):  # roundabout lawns, wrapped onto the period
-        cx, cy, r = _u(rng, 0, n), _u(rng, 0, n), _u(rng, 30, 100)
-        dx, dy = (xx - cx + n / 2) % n - n / 2, (yy - cy + n / 2) % n - n / 2
-        d = np.hypot(dx, dy)
-        lawn |= d < r
-        lawn &= ~((d >= r) & (d < r + _u(rng, 30, 60)))  # the paved ring around it
-    if rng.uniform() < 0.75:  # a road, periodic along its length
-        width_px = _u(rng, 5.0, 9.0) / TEX_RES_M
-        y0, amp = _u(rng, 0, n), _u(rng, 0, n / 10)
-        centre = y0 + amp * np.sin(2 * np.pi * xx / n)
-        off = ((yy - centre) + n / 2) % n - n / 2
-        road = np.abs(off) < width_px / 2
-        stripes = road & (np.abs(off) < 0.07 / TEX_RES_M) & ((xx % 60) < 30)  # dashed centre line
-        zebra = road & (np.abs(((xx - _u(rng, 0, n)) + n / 2) % n - n / 2) < 1.5 / TEX_RES_M) & ((off % 10) < 5)
-        if rng.uniform() < 0.5:
-            road, stripes, zebra = road.T, stripes.T, zebra.T
-        lawn &= ~road
-        img[road] = _jitter(rng, _bgr(_GROUND_RGB["asphalt"]), 0.03, 0.12)
-        kind[road] = 3
-        img[stripes | zebra] = _jitter(rng, _bgr((225, 225, 220)), 0.02, 0.08)
-    grass = _jitter(rng, _bgr(_GROUND_RGB["grass"]), 0.08, 0.2)
-    grain = cv2.resize(_fbm(rng, n // 2, (32, 64, 128), gain=0.7), (n, n), interpolation=cv2.INTER_LINEAR)
-    lawn_u8 = lawn.astype(np.uint8)
-    img[lawn] = grass * (1 + 0.12 * grain[lawn])[:, None]
-    kind[lawn] = 0
-    kerb = cv2.dilate(lawn_u8, np.ones((3, 3), np.uint8)).astype(bool) & ~lawn & (kind == 5)
-    img[kerb] = np.minimum(pave * 1.12 + 10, 255)
-    fine = np.empty((n, n), np.float32)
-    cv2.randn(fine, 0.0, 1.0)
-    img *= (1 + 0.08 * base + 0.04 * fine)[..., None]
-    return np.clip(img, 0, 255).astype(np.uint8), kind
-
-
-def _add_furniture(rng: np.random.Generator, spots, blobs: list, blob_bgr: list) -> None:
-    """Street furniture of a paved period, as blob rows (kinds 2, 4, 5 and 6 of ``_Objects.blobs``):
-    cafe tables in clusters, sunshades, benches, bins, bikes in racks."""
-    def colour(choices=None) -> np.ndarray:
-        rgb = _FURNITURE_RGB[int(rng.choice(choices if choices is not None else len(_FURNITURE_RGB)))]
-        return _jitter(rng, _bgr(rgb), 0.05, 0.15)
-
-    for c in spots(int(rng.integers(0, 5)), (5,)):  # cafe terraces: tables, some under sunshades
-        tint = colour((0, 1, 7))
-        for _ in range(int(rng.integers(3, 14))):
-            p = (c + rng.normal(0, 3.0, 2)) % PERIOD_M
-            if rng.uniform() < 0.3:
-                blobs.append([p[0], p[1], _u(rng, 1.0, 1.6), _u(rng, 2.0, 2.5), _u(rng, 0, 2 * math.pi), 4])
-                blob_bgr.append(colour((0, 2, 3, 4, 5)))
-            else:
-                blobs.append([p[0], p[1], _u(rng, 0.35, 0.6), _u(rng, 0.7, 0.8), _u(rng, 0, 2 * math.pi), 4])
-                blob_bgr.append(tint)
-    for p in spots(int(rng.integers(0, 25)), (0, 5)):  # benches
-        blobs.append([p[0], p[1], _u(rng, 0.25, 0.35), _u(rng, 0.45, 0.8), _u(rng, 0, 2 * math.pi), 5])
-        blob_bgr.append(colour((0, 5, 6, 7)))
-    for p in spots(int(rng.integers(0, 20)), (5,)):  # bins and bollards
-        blobs.append([p[0], p[1], _u(rng, 0.12, 0.35), _u(rng, 0.8, 1.1), 0.0, 2])
-        blob_bgr.append(colour((1, 5, 7)))
-    for c in spots(int(rng.integers(0, 6)), (5,)):  # bike racks: parked bikes side by side
-        yaw = _u(rng, 0, 2 * math.pi)
-        step = np.array([math.cos(yaw), -math.sin(yaw)]) * _u(rng, 0.6, 0.9)
-        for k in range(int(rng.integers(1, 10))):
-            p = (c + step * k) % PERIOD_M
-            blobs.append([p[0], p[1], _u(rng, 0.04, 0.08), _u(rng, 1.6, 1.8), yaw + _u(rng, -0.15, 0.15), 6])
-            blob_bgr.append(colour())
-
-
 class _Terrain:
     """Periodic ground texture (procedural or from a photo, with mip levels), a fine detail texture, static objects."""
 
-    def __init__(self, rng: np.random.Generator, photo: np.ndarray | None = None, paved: bool = False):
+    def __init__(self, rng: np.random.Generator, photo: np.ndarray | None = None):
         if photo is not None:
             tex, self.res_m = _photo_texture(rng, photo)
             self.mips = _mips(tex)
@@ -354,14 +259,6 @@ class _Terrain:
             self.detail_mips = _detail_mips(rng)
             self.kind = np.zeros((TEX_PX, TEX_PX), np.uint8)  # unknown ground: objects may stand anywhere
             self.objects = self._place_objects(rng, self.kind, sparse=True)
-            return
-        if paved:
-            self.res_m = TEX_RES_M
-            cv2.setRNGSeed(int(rng.integers(1 << 30)))
-            tex, self.kind = _paved_ground(rng)
-            self.mips = _mips(tex)
-            self.detail_mips = _detail_mips(rng)
-            self.objects = self._place_objects(rng, self.kind, paved=True)
             return
         self.res_m = TEX_RES_M
         n = TEX_PX
@@ -414,10 +311,9 @@ class _Terrain:
         self.objects = self._place_objects(rng, kind)
 
     @staticmethod
-    def _place_objects(rng: np.random.Generator, kind: np.ndarray, sparse: bool = False, paved: bool = False) -> _Objects:
+    def _place_objects(rng: np.random.Generator, kind: np.ndarray, sparse: bool = False) -> _Objects:
         """Trees, bushes, blobs and cars of one period. ``sparse``: a photo ground has its own trees and
-        vehicles, so fewer are added (and cars may stand anywhere, as the ground kind is unknown).
-        ``paved``: street furniture on the paving, too."""
+        vehicles, so fewer are added (and cars may stand anywhere, as the ground kind is unknown)."""
         def spots(count: int, allowed: tuple[int, ...]) -> np.ndarray:
             pts = rng.uniform(0, PERIOD_M, (count * 3, 2))
             px = (pts / TEX_RES_M).astype(int) % TEX_PX
@@ -444,7 +340,7 @@ class _Terrain:
              rng.uniform(0.8, 1.15, (len(trees_a), LUMPS, 1))], axis=2)
 
         blobs, blob_bgr = [], []
-        for p in spots(int(rng.integers(0, 30) if paved else rng.integers(10, 120)), (0, 1, 2, 4)):
+        for p in spots(int(rng.integers(10, 120)), (0, 1, 2, 4)):
             k = int(rng.choice(4, p=[0.45, 0.3, 0.12, 0.13]))
             if k == 0:  # rock
                 r, h, c = _u(rng, 0.15, 0.9), 0.0, _jitter(rng, _bgr((125, 120, 112)), 0.05, 0.25)
@@ -458,10 +354,8 @@ class _Terrain:
                 c = (0.5 * c + 0.5 * c.mean()).astype(np.float32)
             blobs.append([p[0], p[1], r, h, _u(rng, 0, 2 * math.pi), k])
             blob_bgr.append(c)
-        if paved:
-            _add_furniture(rng, spots, blobs, blob_bgr)
         blobs_a = np.array(blobs, np.float64).reshape(-1, 6)
-        blob_shape = np.where((blobs_a[:, 5:6] >= 4), 1.0, rng.uniform(0.6, 1.0, (len(blobs_a), 8)))
+        blob_shape = rng.uniform(0.6, 1.0, (len(blobs_a), 8))
 
         cars, car_bgr = [], []
         palette = [(200, 200, 205), (30, 30, 34), (150, 30, 30), (40, 60, 120), (120, 122, 125), (220, 220, 215)]
@@ -693,14 +587,9 @@ class SceneStream:
         jpeg_roundtrip: bool = True,
         visible_contrast: float | None = None,
         ground_photo: np.ndarray | None = None,
-        paved: bool = False,
-        clear_air: bool = False,
     ):
         """``ground_photo``: a BGR aerial photo of terrain without people to use as the ground (None:
-        procedural ground). ``paved``: procedural paved ground (plazas, paths, street furniture) in place
-        of fields when no photo is given. ``clear_air``: the haze of clear air over 10-60 m of range
-        (``CLEAR_HAZE_PER_M``, ``CLEAR_HAZE_FLOOR``) rather than the default look's wider range, hazy
-        days included. ``visible_contrast``: also measure each person's visible extent (``SynthFrame.visible``): the box
+        procedural ground). ``visible_contrast``: also measure each person's visible extent (``SynthFrame.visible``): the box
         of its pixels that differ from what lay beneath by more than this (0-255, largest channel
         difference, before haze, grading and noise) and that nothing drawn later covers. Off by default
         (it costs time); the labels are unchanged either way."""
@@ -712,11 +601,8 @@ class SceneStream:
         self.jpeg_roundtrip = jpeg_roundtrip
         cam_ss, look_ss, terrain_ss, people_ss = np.random.SeedSequence([self.seed, 0x5EED]).spawn(4)
         self._path = _sample_camera_path(np.random.default_rng(cam_ss))
-        look_rng = np.random.default_rng(look_ss)
-        self.look = _sample_look(look_rng)
-        if clear_air:  # drawn after the rest of the look, which stays as without it
-            self.look = replace(self.look, haze_per_m=_u(look_rng, *CLEAR_HAZE_PER_M), haze_floor=_u(look_rng, *CLEAR_HAZE_FLOOR))
-        self._terrain = _Terrain(np.random.default_rng(terrain_ss), ground_photo, paved)
+        self.look = _sample_look(np.random.default_rng(look_ss))
+        self._terrain = _Terrain(np.random.default_rng(terrain_ss), ground_photo)
         self._rng = np.random.default_rng(people_ss)
         self._people: list[_Person] = []
         self._next_track = 0
@@ -1301,15 +1187,10 @@ class _Blobs:
         e, nn, r, h, yaw, kind = (blobs[:, i:i + 1] for i in range(6))
         ang = yaw + np.linspace(0, 2 * np.pi, self.RING, endpoint=False)[None, :]
         rr = r * shape
-        z = np.where(kind < 2, r * 0.5, np.where((kind == 4) | (kind == 5), h, 0.02))
-        stretch = np.where(kind == 3, 1.4, np.where(kind == 5, 2.6, 1.0))
+        z = np.where(kind < 2, r * 0.5, 0.02)
+        stretch = np.where(kind == 3, 1.4, 1.0)
         ring = np.stack([e + rr * np.cos(ang) * stretch, nn + rr * np.sin(ang), np.repeat(z, self.RING, axis=1)], axis=2).reshape(-1, 3)
-        # a post stands from the ground to its height; a bike lies along its yaw, its height long
-        bike = kind == 6
-        half = np.where(bike, h / 2, 0.0)
-        ends = [np.concatenate([e + s * half * np.cos(yaw[:, :1]), nn - s * half * np.sin(yaw[:, :1]), z_], 1)
-                for s, z_ in ((-1, np.where(bike, 0.6, 0.0)), (1, np.where(bike, 0.6, h)))]
-        post = np.concatenate(ends)
+        post = np.concatenate([np.concatenate([blobs[:, :2], np.zeros((n, 1))], 1), blobs[:, [0, 1, 3]]])
         uv, d, suv, sd = sc.project(np.concatenate([ring, post]), np.concatenate([ring, post]))
         m = n * self.RING
         self.ring_uv, self.ring_ok = uv[:m].reshape(n, self.RING, 2), (d[:m].reshape(n, self.RING) > 0).all(1)
@@ -1327,14 +1208,14 @@ class _Blobs:
 
     def shadow(self, sc: _Scene, i: int) -> None:
         kind = self.blobs[i, 5]
-        if kind in (2, 6):
+        if kind == 2:
             cv2.line(sc.shadow, _pt(self.spost_uv[0, i]), _pt(self.spost_uv[1, i]), 255, self.post_t[i], cv2.LINE_AA, SHIFT)
-        elif kind != 3 and self.sring_ok[i]:
+        elif kind < 2 and self.sring_ok[i]:
             cv2.fillPoly(sc.shadow, [_fix(self.sring_uv[i]).reshape(-1, 1, 2)], 255, cv2.LINE_AA, SHIFT)
 
     def draw(self, sc: _Scene, i: int) -> None:
         kind, bgr = self.blobs[i, 5], self.bgr[i]
-        if kind in (2, 6):
+        if kind == 2:
             if (self.post_d[:, i] > 0).all():
                 cv2.line(sc.img, _pt(self.post_uv[0, i]), _pt(self.post_uv[1, i]), _col(bgr), self.post_t[i], cv2.LINE_AA, SHIFT)
             return
@@ -1342,7 +1223,7 @@ class _Blobs:
             return
         ring = self.ring_uv[i]
         cv2.fillPoly(sc.img, [_fix(ring).reshape(-1, 1, 2)], _col(bgr), cv2.LINE_AA, SHIFT)
-        if kind == 0 or (kind == 4 and self.blobs[i, 3] > 1.5):  # lit top of a rock, lit half of a sunshade
+        if kind == 0:  # lit top of a rock
             c = ring.mean(0)
             cv2.fillPoly(sc.img, [_fix(c + (ring - c) * 0.55).reshape(-1, 1, 2)], _col(np.minimum(bgr * 1.15, 255)), cv2.LINE_AA, SHIFT)
 

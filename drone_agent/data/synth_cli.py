@@ -2,15 +2,11 @@
 
     drone-agent synth --out DIR --videos N --frames F --seed S [--size WxH] [--split auto|train|test]
                       [--fps 10] [--workers K] [--backgrounds DIR [--hold-out NAME,...] [--procedural F]]
-                      [--paved F] [--clear-air F]
 
 ``--backgrounds DIR``: real aerial photos of terrain without people (DIR/<place>/*.jpg) as the
 ground of each video, one photo per video drawn from the seed; ``--hold-out`` names places whose
 photos only test videos stand on (and test videos only on them), so a test set's ground is
 unseen in training; ``--procedural`` is the fraction of videos on procedural ground.
-``--paved F``: the fraction of the procedural-ground videos whose ground is paved (plazas, campus
-paths, roads and street furniture) rather than fields. ``--clear-air F``: the fraction of videos
-seen through the haze of clear air rather than the default look's (hazy days included).
 
 Bad arguments and an output folder that cannot be written are one line on stderr, exit 2,
 before anything is rendered.
@@ -57,8 +53,6 @@ class SynthJob:
     size: tuple[int, int]
     fps: float
     background: str | None = None  # ground photo (None: procedural ground)
-    paved: bool = False  # procedural ground only: paved rather than fields
-    clear_air: bool = False
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -131,7 +125,7 @@ def _render_video(job: SynthJob, progress) -> dict:
         photo = cv2.imread(job.background, cv2.IMREAD_COLOR)
         if photo is None:
             raise ConfigError(f"expected a readable background photo at {job.background}, got none")
-    stream = SceneStream(job.seed, job.size, jpeg_roundtrip=False, ground_photo=photo, paved=job.paved, clear_air=job.clear_air)
+    stream = SceneStream(job.seed, job.size, jpeg_roundtrip=False, ground_photo=photo)
     quality = stream.look.jpeg_quality
     frame_dir = job.out / "Frames" / job.name
     frame_dir.mkdir(parents=True, exist_ok=True)
@@ -155,8 +149,7 @@ def _render_video(job: SynthJob, progress) -> dict:
     poses_path.write_text("\n".join(poses) + ("\n" if poses else ""), encoding="utf-8")
     visible = [lb for lb in labels if not lb.lost]
     return {"name": job.name, "seed": job.seed, "frames": job.frames, "jpeg_quality": quality,
-            "boxes": len(visible), "tracks": len({lb.track_id for lb in labels}), "background": job.background,
-            "paved": job.paved, "clear_air": job.clear_air}
+            "boxes": len(visible), "tracks": len({lb.track_id for lb in labels}), "background": job.background}
 
 
 def _render_job(job: SynthJob) -> dict:
@@ -199,8 +192,7 @@ def assign_backgrounds(seed: int, splits: list[str], places: dict[str, list[str]
 
 def generate(out, videos: int, frames: int, seed: int, size=DEFAULT_SIZE, split: str = "auto",
              fps: float = DEFAULT_FPS, workers: int = 1, show_progress: bool = True,
-             backgrounds: Path | None = None, hold_out: tuple[str, ...] = (), procedural: float = 0.0,
-             paved: float = 0.0, clear_air: float = 0.0) -> dict:
+             backgrounds: Path | None = None, hold_out: tuple[str, ...] = (), procedural: float = 0.0) -> dict:
     """Write the data set; returns the manifest."""
     if videos < 0 or frames < 0:
         raise ConfigError(f"expected videos >= 0 and frames >= 0, got {videos} and {frames}")
@@ -210,10 +202,6 @@ def generate(out, videos: int, frames: int, seed: int, size=DEFAULT_SIZE, split:
         raise ConfigError(f"expected fps > 0, got {fps}")
     if not 0.0 <= procedural <= 1.0:
         raise ConfigError(f"expected a procedural fraction in [0, 1], got {procedural}")
-    if not 0.0 <= paved <= 1.0:
-        raise ConfigError(f"expected a paved fraction in [0, 1], got {paved}")
-    if not 0.0 <= clear_air <= 1.0:
-        raise ConfigError(f"expected a clear-air fraction in [0, 1], got {clear_air}")
     splits = [video_split(i, split) for i in range(videos)]
     if backgrounds is not None:
         grounds = assign_backgrounds(seed, splits, background_photos(backgrounds), tuple(hold_out), procedural)
@@ -229,10 +217,7 @@ def generate(out, videos: int, frames: int, seed: int, size=DEFAULT_SIZE, split:
             shutil.rmtree(out / sub)
     for label_set in LABEL_SETS:
         (out / "Labels" / label_set / f"{size[0]}x{size[1]}").mkdir(parents=True, exist_ok=True)
-    jobs = [SynthJob(out, video_name(i), video_seed(seed, i), frames, tuple(size), fps, grounds[i],
-                     grounds[i] is None and np.random.default_rng([int(seed), i, 0x9A]).uniform() < paved,
-                     bool(np.random.default_rng([int(seed), i, 0xC1]).uniform() < clear_air))
-            for i in range(videos)]
+    jobs = [SynthJob(out, video_name(i), video_seed(seed, i), frames, tuple(size), fps, grounds[i]) for i in range(videos)]
     bar = tqdm(total=videos * frames, unit="frame", desc="synth", disable=not show_progress)
     entries: list[dict] = []
     if workers <= 1:
@@ -250,7 +235,7 @@ def generate(out, videos: int, frames: int, seed: int, size=DEFAULT_SIZE, split:
         "seed": int(seed),
         "parameters": {"videos": videos, "frames": frames, "size": list(size), "fps": fps, "split": split,
                        "backgrounds": None if backgrounds is None else str(backgrounds), "hold_out": list(hold_out),
-                       "procedural": procedural, "paved": paved, "clear_air": clear_air},
+                       "procedural": procedural},
         "videos": entries,
         "split": {job.name: splits[i] for i, job in enumerate(jobs)},
     }
@@ -263,7 +248,7 @@ EXAMPLES = (
     "drone-agent synth --out data/synth --videos 20 --frames 100 --seed 1",
     "drone-agent synth --out data/synth_test --videos 5 --frames 200 --seed 2 --split test --workers 2",
     "drone-agent synth --out data/photo --videos 100 --frames 20 --fps 1 --seed 3 --workers 2 "
-    "--backgrounds ../shared/data/backgrounds --hold-out odm_lewis --procedural 0.4 --paved 0.6 --clear-air 0.7",
+    "--backgrounds ../shared/data/backgrounds --hold-out odm_lewis --procedural 0.15",
 )
 
 
@@ -303,12 +288,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="places (subfolders of --backgrounds) only test videos stand on")
     parser.add_argument("--procedural", type=unit_interval, default=0.0, metavar="F",
                         help="fraction of videos on procedural ground when --backgrounds is given")
-    parser.add_argument("--paved", type=unit_interval, default=0.0, metavar="F",
-                        help="fraction of the procedural-ground videos on paved ground (plazas, paths, "
-                             "street furniture) rather than fields")
-    parser.add_argument("--clear-air", type=unit_interval, default=0.0, metavar="F",
-                        help="fraction of videos seen through clear air (faint haze) rather than the default "
-                             "look's range of haze")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -316,8 +295,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         ensure_writable_dir(args.out)
         manifest = generate(args.out, args.videos, args.frames, args.seed, size, args.split, args.fps, args.workers,
-                            backgrounds=args.backgrounds, hold_out=args.hold_out, procedural=args.procedural,
-                            paved=args.paved, clear_air=args.clear_air)
+                            backgrounds=args.backgrounds, hold_out=args.hold_out, procedural=args.procedural)
     except ConfigError as exc:
         return fail(PROG, exc)
     except OSError as exc:  # e.g. the disk filled up while writing

@@ -262,49 +262,6 @@ def test_a_ground_photo_becomes_the_ground_and_keeps_labels_exact():
     assert np.median(green) > 45 and np.median(cv2.cvtColor(plain.image, cv2.COLOR_BGR2HSV)[..., 0]) != np.median(green)
 
 
-def test_paved_ground_has_furniture_and_keeps_labels_exact():
-    from drone_agent.data.synth import _Terrain
-
-    a = SceneStream(4, (320, 192), paved=True).advance_to(1.0)
-    b = SceneStream(4, (320, 192), paved=True).advance_to(1.0)
-    plain = SceneStream(4, (320, 192)).advance_to(1.0)
-    assert np.array_equal(a.image, b.image) and a.labels == b.labels  # deterministic
-    assert not np.array_equal(a.image, plain.image)
-    assert a.pose == plain.pose and [lb.track_id for lb in a.labels] == [lb.track_id for lb in plain.labels]
-    assert [lb.xyxy for lb in a.labels] == [lb.xyxy for lb in plain.labels]  # same people, same boxes
-    kinds, furniture = set(), set()
-    for seed in range(6):
-        t = _Terrain(np.random.default_rng(seed), paved=True)
-        kinds |= set(np.unique(t.kind).tolist())
-        furniture |= set(t.objects.blobs[:, 5].astype(int).tolist())
-    assert 5 in kinds and 0 in kinds  # paving and lawns
-    assert {2, 4, 5, 6} <= furniture  # bins, tables and sunshades, benches, bikes
-
-
-def test_clear_air_changes_only_the_haze():
-    from dataclasses import replace
-
-    from drone_agent.data.synth import CLEAR_HAZE_FLOOR, CLEAR_HAZE_PER_M
-
-    hazy, clear = SceneStream(7, (320, 192)), SceneStream(7, (320, 192), clear_air=True)
-    assert replace(clear.look, haze_per_m=hazy.look.haze_per_m, haze_floor=hazy.look.haze_floor) == hazy.look
-    assert CLEAR_HAZE_PER_M[0] <= clear.look.haze_per_m <= CLEAR_HAZE_PER_M[1]
-    assert CLEAR_HAZE_FLOOR[0] <= clear.look.haze_floor <= CLEAR_HAZE_FLOOR[1]
-    a, b = hazy.advance_to(1.0), clear.advance_to(1.0)
-    assert a.labels == b.labels and a.image.std() < b.image.std()  # less veil, more contrast
-
-
-def test_paved_and_clear_air_fractions_of_the_videos(tmp_path):
-    photos = _photo_folder(tmp_path / "bg")
-    m = generate(tmp_path / "m", videos=20, frames=1, seed=2, size=(96, 64), show_progress=False,
-                 backgrounds=photos, procedural=0.5, paved=0.5, clear_air=0.5)
-    paved = [e["paved"] for e in m["videos"]]
-    assert 0 < sum(paved) < sum(e["background"] is None for e in m["videos"])
-    assert all(e["background"] is None for e in m["videos"] if e["paved"])
-    assert 0 < sum(e["clear_air"] for e in m["videos"]) < 20
-    assert (m["parameters"]["paved"], m["parameters"]["clear_air"]) == (0.5, 0.5)
-
-
 def test_held_out_places_carry_only_the_test_videos(tmp_path):
     photos = _photo_folder(tmp_path / "bg")
     manifest = generate(tmp_path / "s", videos=10, frames=1, seed=2, size=(96, 64), show_progress=False,
@@ -323,8 +280,6 @@ def test_held_out_places_carry_only_the_test_videos(tmp_path):
     (["--hold-out", "nowhere"], "expected --hold-out places among ['field', 'park'], got nowhere"),
     (["--hold-out", "field,park", "--split", "train"], "expected photos for the train videos, got none"),
     (["--procedural", "1.5"], "argument --procedural: expected"),
-    (["--paved", "-1"], "argument --paved: expected"),
-    (["--clear-air", "2"], "argument --clear-air: expected"),
 ])
 def test_synth_backgrounds_refuse_nonsense_in_one_line(tmp_path, capsys, extra, message):
     from drone_agent.cli import main as cli_main
