@@ -177,11 +177,9 @@ class Store:
         return {row[0]: AlertAck(row[0], row[1], row[2]) for row in self.db.execute("SELECT alert_id, stamp_ms, by FROM alert_acks")}
 
     def alert(self, alert_id: str) -> Alert | None:
+        """The stored alert ``alert_id``, or None."""
         row = self.db.execute("SELECT raw FROM alerts WHERE id = ?", (alert_id,)).fetchone()
         return None if row is None else decode_alert(row[0])
-
-    def has_alert(self, alert_id: str) -> bool:
-        return self.db.execute("SELECT 1 FROM alerts WHERE id = ?", (alert_id,)).fetchone() is not None
 
     def count(self, table: str) -> int:
         if table not in ("reports", "statuses", "alerts"):
