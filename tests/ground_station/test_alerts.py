@@ -81,8 +81,8 @@ def test_lying_flicker_is_one_alert() -> None:
 
 
 def test_fused_person_lying_in_one_drone_is_one_alert() -> None:
-    """Two drones disagree (one sees lying, one sitting) so the fused vote swings; the casualty
-    holds on the steady drone's view and is raised once, with its duration."""
+    """Two drones disagree (one sees lying, one sitting) and the fused vote says sitting; the
+    casualty holds on the one drone's steady view and is raised once, with its duration."""
     from ground_station.fleet import FusionHook
     from ground_station.fusion import Fusion
 
@@ -93,12 +93,14 @@ def test_fused_person_lying_in_one_drone_is_one_alert() -> None:
     for i, t in enumerate(range(0, 30)):
         now = T0_MS + t * 1000
         fleet.apply_report(report("a", seq=i, stamp_ms=now, people=[person(1, primary=LYING)]), now)
-        fleet.apply_report(report("b", seq=i, stamp_ms=now, people=[person(5, primary=3, lat_deg=35.00001)]), now)
+        # b is the more certain: the vote's tie goes to its Sitting every time
+        fleet.apply_report(report("b", seq=i, stamp_ms=now, people=[person(5, primary=3, lat_deg=35.00001, pos_err_m=1.0)]), now)
         snap = fleet.snapshot(now)
         snap = snap.with_people(hook(snap.people, now))
         raised += [(t, a.extra["person"], a.extra["lying_s"]) for a in rule.trigger(snap, now)]
     assert len(raised) == 1 and raised[0][1] == "fused-1" and raised[0][2] >= 5
     assert raised[0][0] == 5
+    assert [p.primary for p in snap.people] == [3]  # what the map shows: the vote, Sitting
 
 
 def test_a_renamed_person_at_the_same_spot_is_the_same_alert() -> None:
