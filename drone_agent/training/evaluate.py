@@ -450,22 +450,27 @@ def headline(gt: GroundTruth, pred: Predictions) -> dict[str, float | None]:
     return _Headline(gt, pred).values()
 
 
+def _picks(n_groups: int, n: int, seed: int):
+    """``n`` draws of ``n_groups`` group indices with replacement: the resamples every bootstrap
+    of one seed shares, so that figures resampled by different functions stay paired."""
+    if n < 2:
+        raise ConfigError(f"expected at least 2 bootstrap resamples, got {n}")
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        yield rng.integers(0, n_groups, n_groups)
+
+
 def _resampled(gt: GroundTruth, preds: Sequence[Predictions], n: int, seed: int,
                detection: Mapping[str, float] = DETECTION_HEADLINE, actions: bool = True) -> dict[str, list[list[float]]]:
     """Per headline key, per resample of the videos with replacement, the value of each of
     ``preds`` on the same resampled videos (resamples where some value is undefined are left out).
     Images of one video are consecutive; a resample is the images of the drawn videos, in draw
     order. (Images that are each their own "video" are resampled one by one.)"""
-    if n < 2:
-        raise ConfigError(f"expected at least 2 bootstrap resamples, got {n}")
-    rng = np.random.default_rng(seed)
     _, first, count = np.unique(gt.image_video, return_index=True, return_counts=True)
-    n_videos = len(first)
     runs = [_Headline(gt, p, detection, actions) for p in preds]
     keys = (*detection, *(ACTION_HEADLINE if actions else ()))
     draws: dict[str, list[list[float]]] = {k: [] for k in keys}
-    for _ in range(n):
-        pick = rng.integers(0, n_videos, n_videos)
+    for pick in _picks(len(first), n, seed):
         images = np.concatenate([np.arange(first[v], first[v] + count[v]) for v in pick])
         values = [r.values(images) for r in runs]
         for k in keys:
@@ -491,11 +496,16 @@ def bootstrap_intervals(gt: GroundTruth, pred: Predictions, n: int, seed: int = 
 
 
 def bootstrap_difference(gt: GroundTruth, pred_a: Predictions, pred_b: Predictions, n: int, seed: int = 0,
-                         level: float = 0.95) -> dict:
+                         level: float = 0.95, detection: Mapping[str, float] = DETECTION_HEADLINE,
+                         actions: bool = True, centre: bool = False) -> dict:
     """Paired: both models on the same resampled videos. Per headline key, the interval of
     a - b and the share of resamples in which a is ahead ("a_ahead"). Much narrower than either
-    model's own interval, because the videos that are hard for one are hard for the other."""
-    draws = _resampled(gt, [pred_a, pred_b], n, seed)
+    model's own interval, because the videos that are hard for one are hard for the other.
+    ``detection`` and ``actions`` as for bootstrap_intervals; ``centre`` adds det_ap_centre
+    (images resampled one by one: for a COCO folder, whose images are each their own video)."""
+    draws = _resampled(gt, [pred_a, pred_b], n, seed, detection, actions)
+    if centre:
+        draws["det_ap_centre"] = _centre_ap_draws(gt, [pred_a, pred_b], n, seed)
     out: dict = {"resamples": n, "level": level}
     for k, v in draws.items():
         d = np.array([a - b for a, b in v])
@@ -854,23 +864,24 @@ def _centre_ap(g_img: np.ndarray, g_box: np.ndarray, p_img: np.ndarray, p_box: n
     return APResult(float(p101.mean()) if n_gt else None, p101, n_gt, int(hit.sum()), int((~hit).sum()))
 
 
-def _centre_ap_draws(gt: GroundTruth, pred: Predictions, n: int, seed: int) -> list[float]:
-    """det_ap_centre over ``n`` resamples of the images with replacement (each drawn image a new one)."""
+def _centre_ap_draws(gt: GroundTruth, preds: Sequence[Predictions], n: int, seed: int) -> list[list[float]]:
+    """det_ap_centre of each of ``preds`` over ``n`` resamples of the images with replacement (each
+    drawn image a new one; the same resamples for every model); resamples where a value is
+    undefined are left out."""
     keep = ~gt.crowd
     g_img, g_box = gt.image[keep], gt.xyxy[keep]
     g_of = [np.flatnonzero(g_img == i) for i in range(gt.n_images)]
-    p_of = [np.flatnonzero(pred.image == i) for i in range(gt.n_images)]
-    rng = np.random.default_rng(seed)
+    p_of = [[np.flatnonzero(p.image == i) for i in range(gt.n_images)] for p in preds]
+    g_new_of = lambda pick, of: np.concatenate([np.full(len(of[i]), k) for k, i in enumerate(pick)])  # noqa: E731
     values = []
-    for _ in range(n):
-        pick = rng.integers(0, gt.n_images, gt.n_images)
+    for pick in _picks(gt.n_images, n, seed):
         gi = np.concatenate([g_of[i] for i in pick])
-        pi = np.concatenate([p_of[i] for i in pick])
-        g_new = np.concatenate([np.full(len(g_of[i]), k) for k, i in enumerate(pick)])
-        p_new = np.concatenate([np.full(len(p_of[i]), k) for k, i in enumerate(pick)])
-        ap = _centre_ap(g_new, g_box[gi], p_new, pred.xyxy[pi], pred.conf[pi]).ap
-        if ap is not None:
-            values.append(ap)
+        aps = []
+        for pred, of in zip(preds, p_of):
+            pi = np.concatenate([of[i] for i in pick])
+            aps.append(_centre_ap(g_new_of(pick, g_of), g_box[gi], g_new_of(pick, of), pred.xyxy[pi], pred.conf[pi]).ap)
+        if all(ap is not None for ap in aps):
+            values.append(aps)
     return values
 
 
@@ -927,5 +938,5 @@ def folder_bootstrap(collected: Collected, n: int, seed: int = 0, level: float =
     """95 % intervals of det_ap30, det_ap50 and det_ap_centre over ``n`` resamples of the images."""
     gt, pred = at_network_scale(collected)
     out = bootstrap_intervals(gt, pred, n, seed, level, detection=COCO_DETECTION, actions=False)
-    out["det_ap_centre"] = _interval(_centre_ap_draws(gt, pred, n, seed), level)
+    out["det_ap_centre"] = _interval([d[0] for d in _centre_ap_draws(gt, [pred], n, seed)], level)
     return out
