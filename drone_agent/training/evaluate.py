@@ -872,14 +872,18 @@ def _centre_ap_draws(gt: GroundTruth, preds: Sequence[Predictions], n: int, seed
     g_img, g_box = gt.image[keep], gt.xyxy[keep]
     g_of = [np.flatnonzero(g_img == i) for i in range(gt.n_images)]
     p_of = [[np.flatnonzero(p.image == i) for i in range(gt.n_images)] for p in preds]
-    g_new_of = lambda pick, of: np.concatenate([np.full(len(of[i]), k) for k, i in enumerate(pick)])  # noqa: E731
+
+    def drawn(pick, of) -> tuple[np.ndarray, np.ndarray]:  # rows of the drawn images, and their new image numbers
+        return (np.concatenate([of[i] for i in pick]),
+                np.concatenate([np.full(len(of[i]), k) for k, i in enumerate(pick)]))
+
     values = []
     for pick in _picks(gt.n_images, n, seed):
-        gi = np.concatenate([g_of[i] for i in pick])
+        gi, g_new = drawn(pick, g_of)
         aps = []
         for pred, of in zip(preds, p_of):
-            pi = np.concatenate([of[i] for i in pick])
-            aps.append(_centre_ap(g_new_of(pick, g_of), g_box[gi], g_new_of(pick, of), pred.xyxy[pi], pred.conf[pi]).ap)
+            pi, p_new = drawn(pick, of)
+            aps.append(_centre_ap(g_new, g_box[gi], p_new, pred.xyxy[pi], pred.conf[pi]).ap)
         if all(ap is not None for ap in aps):
             values.append(aps)
     return values
