@@ -61,7 +61,8 @@ def main() -> int:
         keys = (*COCO_DETECTION, "det_ap_centre")
         diff = bootstrap_difference(gt, scaled["a"][1], scaled["b"][1], a.resamples, detection=COCO_DETECTION,
                                     actions=False, centre=True)
-        figures = {name: {k: score_detections(*scaled[name])[k] for k in keys} for name in models}
+        scores = {name: score_detections(*scaled[name]) for name in models}
+        figures = {name: {k: scores[name][k] for k in keys} for name in models}
         unit = f"{gt.n_images} images"
     else:
         ds = DataSet.open(a.data, split=a.split)
