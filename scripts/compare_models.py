@@ -22,6 +22,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from common.errors import FleetError  # noqa: E402
 from drone_agent import inference  # noqa: E402
 from drone_agent.data.coco import CocoFolder  # noqa: E402
 from drone_agent.data.okutama import DataSet  # noqa: E402
@@ -39,6 +40,14 @@ from drone_agent.training.evaluate import (  # noqa: E402
 
 
 def main() -> int:
+    try:
+        return compare()
+    except FleetError as exc:  # a missing model, a malformed data set: one line
+        print(f"compare_models: {exc}", file=sys.stderr)
+        return 2
+
+
+def compare() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", required=True, type=Path)
     p.add_argument("--a", required=True, type=Path, help="model A (checkpoint or on-board model file)")
@@ -63,7 +72,7 @@ def main() -> int:
                                     actions=False, centre=True)
         scores = {name: score_detections(*scaled[name]) for name in models}
         figures = {name: {k: scores[name][k] for k in keys} for name in models}
-        unit = f"{gt.n_images} images"
+        count = {"images": gt.n_images}
     else:
         ds = DataSet.open(a.data, split=a.split)
         runs = {name: collect(ds, m, max_frames=a.max_frames, progress=False) for name, m in models.items()}
@@ -71,11 +80,12 @@ def main() -> int:
         keys = HEADLINE
         diff = bootstrap_difference(gt, runs["a"].pred, runs["b"].pred, a.resamples)
         figures = {name: headline(gt, runs[name].pred) for name in models}
-        unit = f"{len(ds.videos)} videos"
-    out = {"data": str(a.data), "resampled": unit, "a": str(a.a), "b": str(a.b), **diff}
+        count = {"videos": len(ds.videos)}
+    out = {"data": str(a.data), **count, "a": str(a.a), "b": str(a.b), **diff}
     for name in models:
         out[name + "_figures"] = figures[name]
-    print(f"{a.data}: {unit}, {a.resamples} paired resamples; A = {a.a}, B = {a.b}")
+    (unit, n), = count.items()
+    print(f"{a.data}: {n} {unit}, {a.resamples} paired resamples; A = {a.a}, B = {a.b}")
     for k in keys:
         fa, fb, d = out["a_figures"][k], out["b_figures"][k], diff[k]
         if d is None:

@@ -450,14 +450,13 @@ def headline(gt: GroundTruth, pred: Predictions) -> dict[str, float | None]:
     return _Headline(gt, pred).values()
 
 
-def _picks(n_groups: int, n: int, seed: int):
+def _picks(n_groups: int, n: int, seed: int) -> list[np.ndarray]:
     """``n`` draws of ``n_groups`` group indices with replacement: the resamples every bootstrap
     of one seed shares, so that figures resampled by different functions stay paired."""
     if n < 2:
         raise ConfigError(f"expected at least 2 bootstrap resamples, got {n}")
     rng = np.random.default_rng(seed)
-    for _ in range(n):
-        yield rng.integers(0, n_groups, n_groups)
+    return [rng.integers(0, n_groups, n_groups) for _ in range(n)]
 
 
 def _resampled(gt: GroundTruth, preds: Sequence[Predictions], n: int, seed: int,
@@ -467,10 +466,11 @@ def _resampled(gt: GroundTruth, preds: Sequence[Predictions], n: int, seed: int,
     Images of one video are consecutive; a resample is the images of the drawn videos, in draw
     order. (Images that are each their own "video" are resampled one by one.)"""
     _, first, count = np.unique(gt.image_video, return_index=True, return_counts=True)
+    picks = _picks(len(first), n, seed)
     runs = [_Headline(gt, p, detection, actions) for p in preds]
     keys = (*detection, *(ACTION_HEADLINE if actions else ()))
     draws: dict[str, list[list[float]]] = {k: [] for k in keys}
-    for pick in _picks(len(first), n, seed):
+    for pick in picks:
         images = np.concatenate([np.arange(first[v], first[v] + count[v]) for v in pick])
         values = [r.values(images) for r in runs]
         for k in keys:

@@ -44,7 +44,7 @@ def test_a_better_model_is_ahead_in_every_resample(monkeypatch, data_root, tmp_p
     good = OracleConfig(seed=1)
     poor = OracleConfig(miss_rate=0.4, action_accuracy=0.3, seed=2)
     res = run(monkeypatch, data_root, tmp_path, {"a.pt": good, "b.pt": poor})
-    assert res["resampled"] == "4 videos" and res["resamples"] == 50
+    assert res["videos"] == 4 and res["resamples"] == 50
     assert res["a_figures"]["det_ap50"] == pytest.approx(1.0)
     assert res["b_figures"]["det_ap50"] < 0.8
     for k in ("det_ap50", "primary_map"):
@@ -75,10 +75,18 @@ def test_on_a_coco_folder_the_images_are_resampled_and_the_centre_hit_ap_compare
                                       "--resamples", "40", "--tiles", "2x2", "--json", str(out)])
     assert compare_models.main() == 0
     res = json.loads(out.read_text())
-    assert res["resampled"] == "3 images" and "primary_map" not in res
+    assert res["images"] == 3 and "primary_map" not in res
     assert [o["tiling"].cols for o in options] == [2, 2]
     for k in ("det_ap30", "det_ap50", "det_ap_centre"):
         assert res["a_figures"][k] == pytest.approx(1.0) and res["b_figures"][k] < 1.0
         lo, hi = res[k]["a_minus_b"]
         assert 0 < lo <= hi and res[k]["a_ahead"] == 1.0
     assert "det_ap_centre" in capsys.readouterr().out
+
+
+def test_a_missing_model_is_one_line_exit_2(monkeypatch, data_root, tmp_path, capsys):
+    monkeypatch.setattr(sys, "argv", ["compare_models.py", "--data", str(data_root), "--a", str(tmp_path / "none.pt"),
+                                      "--b", str(tmp_path / "none.pt")])
+    assert compare_models.main() == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("compare_models: ") and "\n" not in err and "none.pt" in err
