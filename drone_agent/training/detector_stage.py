@@ -41,7 +41,7 @@ from drone_agent.perception.postprocess import PostConfig
 from drone_agent.training.augment import AugmentConfig, random_crop_boxes
 from drone_agent.training.base import curve_png_path, lr_at, plot_curve, training_samples
 from drone_agent.training.losses import poinet_loss
-from drone_agent.training.targets import encode_targets
+from drone_agent.training.targets import encode_targets_weighted
 
 log = logging.getLogger(__name__)
 
@@ -62,8 +62,8 @@ class Task:
 
 
 def poinet_encode(boxes_px: np.ndarray, map_hw: tuple[int, int], stride: int) -> dict[str, np.ndarray]:
-    seg, reg = encode_targets(boxes_px, map_hw, stride)
-    return {"seg": seg[None], "reg": reg}
+    seg, reg, weight = encode_targets_weighted(boxes_px, map_hw, stride)
+    return {"seg": seg[None], "reg": reg, "weight": weight[None]}
 
 
 def network_settings(args) -> dict:
@@ -85,7 +85,7 @@ def make_task(args) -> Task:
         cfg = POINetConfig(**network_settings(args))
         config = {**cfg.to_dict(), "input_wh": list(DEFAULT_INPUT_WH), "post": PostConfig().to_dict()}
         rw, sl = args.reg_weight, args.seg_loss
-        return Task("poinet", config, poinet_encode, lambda out, t: poinet_loss(out, t["seg"], t["reg"], rw, sl))
+        return Task("poinet", config, poinet_encode, lambda out, t: poinet_loss(out, t["seg"], t["reg"], rw, sl, t["weight"]))
     from drone_agent.perception.dense import DenseBaselineConfig
     from drone_agent.training.baseline import dense_encode, dense_loss
 

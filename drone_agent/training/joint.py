@@ -395,14 +395,15 @@ def _opt(args, name: str, default):
 def poinet_det_loss(stride: int, seg_loss: str = "bce") -> DetLossFn:
     """The detector's losses (training/losses.py) on targets by training/targets.py."""
     from drone_agent.training.losses import poinet_loss
-    from drone_agent.training.targets import encode_targets
+    from drone_agent.training.targets import encode_targets_weighted
 
     def det_loss(out: dict, boxes_per_image: list[np.ndarray]) -> Tensor:
         h, w = out["seg_logits"].shape[-2:]
-        maps = [encode_targets(b, (h, w), stride) for b in boxes_per_image]
+        maps = [encode_targets_weighted(b, (h, w), stride) for b in boxes_per_image]
         seg = torch.from_numpy(np.stack([m[0] for m in maps]))[:, None]
         reg = torch.from_numpy(np.stack([m[1] for m in maps]))
-        return poinet_loss(out, seg, reg, seg_loss=seg_loss)["loss"]
+        weight = torch.from_numpy(np.stack([m[2] for m in maps]))[:, None]
+        return poinet_loss(out, seg, reg, seg_loss=seg_loss, weight=weight)["loss"]
 
     return det_loss
 

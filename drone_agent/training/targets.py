@@ -21,15 +21,24 @@ import numpy as np
 
 def encode_targets(boxes_px: np.ndarray, map_hw: tuple[int, int], stride: int) -> tuple[np.ndarray, np.ndarray]:
     """(seg (h, w) float32 in {0, 1}, reg (2, h, w) float32) for boxes (N, 4) in input pixels."""
+    seg, reg, _ = encode_targets_weighted(boxes_px, map_hw, stride)
+    return seg, reg
+
+
+def encode_targets_weighted(boxes_px: np.ndarray, map_hw: tuple[int, int], stride: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(seg, reg, weight): as ``encode_targets``, plus weight (h, w) float32: 1 / (cells the person
+    owns) on each person's cells, 0 elsewhere, so every person's cells sum to 1 whatever its size
+    (the person-balanced S loss, losses.balanced_bce_loss)."""
     h, w = map_hw
     seg = np.zeros((h, w), np.float32)
     reg = np.zeros((2, h, w), np.float32)
+    owner = np.full((h, w), -1, np.int64)
     boxes = np.asarray(boxes_px, np.float64).reshape(-1, 4) / float(stride)
     boxes = boxes[(boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])]
     if len(boxes) == 0:
-        return seg, reg
+        return seg, reg, seg.copy()
     area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
-    for x0, y0, x1, y1 in boxes[np.argsort(-area, kind="stable")]:
+    for i, (x0, y0, x1, y1) in enumerate(boxes[np.argsort(-area, kind="stable")]):
         # cells whose centre c = i + 0.5 satisfies x0 <= c < x1  <=>  ceil(x0 - 0.5) <= i < ceil(x1 - 0.5)
         ix0, ix1 = max(int(np.ceil(x0 - 0.5)), 0), min(int(np.ceil(x1 - 0.5)), w)
         iy0, iy1 = max(int(np.ceil(y0 - 0.5)), 0), min(int(np.ceil(y1 - 0.5)), h)
@@ -44,6 +53,9 @@ def encode_targets(boxes_px: np.ndarray, map_hw: tuple[int, int], stride: int) -
         theta = np.arctan((y1 - y0) / (x1 - x0))
         cos_t, sin_t = np.cos(theta), np.sin(theta)
         seg[iy0:iy1, ix0:ix1] = 1.0
+        owner[iy0:iy1, ix0:ix1] = i
         reg[0, iy0:iy1, ix0:ix1] = ((x1 - px) * cos_t + (y1 - py) * sin_t) / alpha
         reg[1, iy0:iy1, ix0:ix1] = ((px - x0) * cos_t + (py - y0) * sin_t) / alpha
-    return seg, reg
+    cells = np.bincount(owner[owner >= 0], minlength=len(boxes)).astype(np.float32)
+    weight = np.where(owner >= 0, 1.0 / np.maximum(cells[np.maximum(owner, 0)], 1.0), 0.0).astype(np.float32)
+    return seg, reg, weight

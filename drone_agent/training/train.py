@@ -86,7 +86,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--save-every-min", type=positive_float, default=5.0)
     p.add_argument("--log-every", type=positive_int, default=25, help="steps between curve points / log lines")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--seg-loss", choices=("focal", "bce"), default="bce", help="detector and joint: loss of S (plus dice)")
+    p.add_argument("--seg-loss", choices=("focal", "bce", "balanced"), default="bce",
+                   help="detector and joint: loss of S (plus dice); balanced: BCE in which every person weighs the same, whatever its size")
     p.add_argument("--post", default=None, metavar="JSON",
                    help="post-processing settings written into --out, over those it would have (postprocess.PostConfig: "
                         "parts box, refiner, runtime), as JSON or @FILE.json, e.g. '{\"box\": {\"decoder\": \"moments\"}}'")

@@ -64,3 +64,39 @@ def test_tiny_box_owns_its_centre_cell(box):
 def test_degenerate_or_outside_boxes_are_ignored(box):
     seg, reg = encode_targets(np.array([box]), (12, 12), 1)
     assert not seg.any()
+
+
+def test_person_weights_sum_to_one_per_person_whatever_its_size():
+    from drone_agent.training.targets import encode_targets_weighted
+
+    boxes = np.array([[0, 0, 40, 80], [60, 0, 100, 40], [50, 50, 53, 53], [20, 20, 28, 28]])  # the last inside the first
+    seg, reg, weight = encode_targets_weighted(boxes, (32, 32), 4)
+    plain_seg, plain_reg = encode_targets(boxes, (32, 32), 4)
+    assert np.array_equal(seg, plain_seg) and np.array_equal(reg, plain_reg)
+    assert weight.sum() == pytest.approx(4.0) and not weight[seg == 0].any()
+    assert weight[15, 2] == pytest.approx(1 / (200 - 4))  # the large one: 10 x 20 cells less the 2 x 2 it lost
+    assert weight[5, 5] == pytest.approx(1 / 4) and weight[12, 12] == pytest.approx(1.0)  # the overlap's owner; a 3 px box
+    _, _, empty = encode_targets_weighted(np.zeros((0, 4)), (6, 8), 4)
+    assert empty.shape == (6, 8) and not empty.any()
+
+
+def test_balanced_loss_weighs_a_missed_small_person_as_a_missed_large_one():
+    import torch
+
+    from drone_agent.training.losses import bce_loss, poinet_loss
+    from drone_agent.training.targets import encode_targets_weighted
+
+    boxes = np.array([[0, 0, 64, 64], [100, 100, 104, 104]])  # 256 cells and 1 cell at stride 4
+    seg, reg, weight = (torch.from_numpy(a)[None] for a in encode_targets_weighted(boxes, (32, 32), 4))
+    seg, weight = seg[:, None], weight[:, None]
+    hit = torch.where(seg > 0, 6.0, -6.0)  # every cell right
+    miss_small, miss_large = hit.clone(), hit.clone()
+    miss_small[0, 0, 25, 25] = -6.0
+    miss_large[0, 0, :16, :16] = -6.0
+    out = lambda logits: {"seg_logits": logits, "reg": reg.clone()}  # noqa: E731
+    balanced = [float(poinet_loss(out(x), seg, reg, seg_loss="balanced", weight=weight)["seg"]) for x in (miss_small, miss_large)]
+    plain = [float(bce_loss(x, seg)) for x in (miss_small, miss_large)]
+    assert balanced[0] == pytest.approx(balanced[1], rel=0.01)  # each person missed whole: the same loss
+    assert plain[1] > 100 * plain[0]  # plain BCE hardly sees the small one
+    with pytest.raises(ValueError, match="person weights"):
+        poinet_loss(out(hit), seg, reg, seg_loss="balanced")

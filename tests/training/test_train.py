@@ -106,6 +106,13 @@ def test_training_flushes_subnormal_floats(tiny_data, tmp_path):
         torch.set_flush_denormal(False)  # the default, for the other tests
 
 
+def test_person_balanced_s_loss_trains_and_is_recorded(tiny_data, tmp_path):
+    out = tmp_path / "w.pt"
+    assert _train(tiny_data, out, "--max-steps", "2", "--seg-loss", "balanced") == 0
+    ckpt, _ = read_checkpoint(out)
+    assert ckpt["meta"]["seg_loss"] == "balanced" and np.isfinite([c["loss"] for c in ckpt["train"]["curve"]]).all()
+
+
 def test_train_checkpoint_resume_and_curve(tiny_data, tmp_path):
     out = tmp_path / "w.pt"
     assert _train(tiny_data, out, "--max-steps", "2", "--lr", "1e-3") == 0
