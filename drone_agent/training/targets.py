@@ -38,7 +38,7 @@ def encode_targets_weighted(boxes_px: np.ndarray, map_hw: tuple[int, int], strid
     if len(boxes) == 0:
         return seg, reg, seg.copy()
     area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
-    for i, (x0, y0, x1, y1) in enumerate(boxes[np.argsort(-area, kind="stable")]):
+    for k, (x0, y0, x1, y1) in enumerate(boxes[np.argsort(-area, kind="stable")]):
         # cells whose centre c = i + 0.5 satisfies x0 <= c < x1  <=>  ceil(x0 - 0.5) <= i < ceil(x1 - 0.5)
         ix0, ix1 = max(int(np.ceil(x0 - 0.5)), 0), min(int(np.ceil(x1 - 0.5)), w)
         iy0, iy1 = max(int(np.ceil(y0 - 0.5)), 0), min(int(np.ceil(y1 - 0.5)), h)
@@ -53,7 +53,7 @@ def encode_targets_weighted(boxes_px: np.ndarray, map_hw: tuple[int, int], strid
         theta = np.arctan((y1 - y0) / (x1 - x0))
         cos_t, sin_t = np.cos(theta), np.sin(theta)
         seg[iy0:iy1, ix0:ix1] = 1.0
-        owner[iy0:iy1, ix0:ix1] = i
+        owner[iy0:iy1, ix0:ix1] = k
         reg[0, iy0:iy1, ix0:ix1] = ((x1 - px) * cos_t + (y1 - py) * sin_t) / alpha
         reg[1, iy0:iy1, ix0:ix1] = ((px - x0) * cos_t + (py - y0) * sin_t) / alpha
     cells = np.bincount(owner[owner >= 0], minlength=len(boxes)).astype(np.float32)
