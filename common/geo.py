@@ -40,13 +40,20 @@ class CameraPose:
         return (self.width / 2.0) / math.tan(math.radians(self.hfov_deg) / 2.0)
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis, broadcast: np.cross without its set-up, which cost more than the
+    products on the few vectors of one frame."""
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+
+
 def camera_axes(pose: CameraPose) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Unit vectors (forward, right, up) of the camera in ENU."""
     h = math.radians(pose.heading_deg)
     p = math.radians(pose.pitch_deg)
     fwd = np.array([math.sin(h) * math.cos(p), math.cos(h) * math.cos(p), -math.sin(p)])
     right = np.array([math.cos(h), -math.sin(h), 0.0])
-    up = np.cross(right, fwd)
+    up = _cross(right, fwd)
     if pose.roll_deg:
         c, s = math.cos(math.radians(pose.roll_deg)), math.sin(math.radians(pose.roll_deg))
         right, up = right * c - up * s, up * c + right * s
@@ -419,7 +426,7 @@ def ground_uncertainty_m(pose: CameraPose, uv: np.ndarray, alt_sigma_m: float, a
             for axis, sigma_deg in (((math.cos(h), -math.sin(h), 0.0), att_sigma_deg),
                                     ((math.sin(h), math.cos(h), 0.0), att_sigma_deg), ((0.0, 0.0, 1.0), heading_sigma_deg)):
                 if sigma_deg > 0:
-                    dr = np.cross(np.asarray(axis), r)
+                    dr = _cross(np.asarray(axis), r)
                     dp = t * (dr[:, :2] - r[:, :2] * dr[:, 2:3] / rz) * math.radians(sigma_deg)
                     v += np.sum(dp * dp, axis=1)
             if alt_sigma_m > 0:

@@ -12,9 +12,10 @@ from common.errors import ConfigError
 class GlobalShift:
     """Global translation (dx, dy) of an image sequence between consecutive frames, in the
     pixels of the images given, by phase correlation (cv2.phaseCorrelate, Hann window) on a
-    copy downscaled by an integer factor to at most ``max_width`` pixels: a static ground
+    grey copy downscaled by an integer factor to at most ``max_width`` pixels: a static ground
     point at p moves to p + (dx, dy). Zeros for the first frame and whenever the image size
-    changes. About 1 ms at 240 x 136."""
+    changes. About 0.5 ms a 960 x 544 frame (made grey before it is shrunk: the other way round
+    took 1.2 ms)."""
 
     def __init__(self, max_width: int = 240):
         if max_width < 16:
@@ -27,14 +28,14 @@ class GlobalShift:
         self._prev = None
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
-        """image: (H, W) or (H, W, 3) BGR/RGB, uint8 or float; returns (2,) float64."""
+        """image: (H, W) or (H, W, 3) BGR (RGB does as well), uint8 or float; returns (2,) float64."""
         img = np.asarray(image)
+        if img.ndim == 3:
+            img = cv2.cvtColor(img if img.dtype in (np.uint8, np.float32) else img.astype(np.float32), cv2.COLOR_BGR2GRAY)
         h, w = img.shape[:2]
         factor = -(-w // self.max_width)
         size = (max(w // factor, 8), max(h // factor, 8))
         small = cv2.resize(img, size, interpolation=cv2.INTER_AREA).astype(np.float32)
-        if small.ndim == 3:
-            small = small.mean(axis=2)
         prev, self._prev = self._prev, small
         if prev is None or prev.shape != small.shape:
             self._window = cv2.createHanningWindow(size, cv2.CV_32F)
