@@ -11,7 +11,7 @@ still holds is not raised twice (a seeded condition gets a grace period to be se
 it counts as ended).
 
 Rules: ``LyingRule`` (a person lying for N s: possible casualty), ``ZoneRule`` (a located person
-inside a polygon zone), ``UavLostRule`` (the UAV's liveliness token was deleted),
+seen inside a polygon zone for 1 s), ``UavLostRule`` (the UAV's liveliness token was deleted),
 ``UavStaleRule`` (a UAV not lost but with no report for N s), ``RouterOutageRule`` (the ground
 station's own router link is down: one alert for the outage, not one per drone; while it lasts,
 and for ``LINK_GRACE_MS`` after it, no UAV is called lost or stale, since the liveliness and
@@ -259,24 +259,34 @@ def load_zones(path: str | Path) -> tuple[Zone, ...]:
 
 
 class ZoneRule(Rule):
-    """A located person inside one of ``zones``; ends once outside (or unlocated) for ``end_after_ms``."""
+    """A located person seen inside one of ``zones`` for ``confirm_s`` (capture time, every snapshot
+    in between): a detection that flickers into a zone for a frame or two (a bin or a shadow taken
+    for a person) raises nothing. Ends once outside (or unlocated) for ``end_after_ms``."""
 
     type, prefix = ZONE, "zon"
     end_after_ms = 3000
     merge_m = 3.0
 
-    def __init__(self, zones: Sequence[Zone]):
+    def __init__(self, zones: Sequence[Zone], confirm_s: float = 1.0):
         super().__init__()
+        if not confirm_s >= 0:
+            raise ConfigError(f"expected confirm_s >= 0, got {confirm_s}")
         self.zones = tuple(zones)
+        self.confirm_ms = round(confirm_s * 1000)
+        self._inside_since: dict[str, int] = {}  # condition key -> capture stamp it was first seen inside (this run)
 
     def conditions(self, state: FleetSnapshot, now_ms: int) -> dict[str, dict]:
-        out = {}
+        out, inside = {}, {}
         for p in state.people:
             if p.lat_deg is None or p.lon_deg is None:
                 continue
             for z in self.zones:
                 if z.contains(p.lat_deg, p.lon_deg):
-                    out[f"zone:{z.name}:{p.key}"] = _person_fields(p, f"person {p.key} inside zone {z.name}", zone=z.name)
+                    key = f"zone:{z.name}:{p.key}"
+                    since = inside[key] = self._inside_since.get(key, p.last_seen_ms)
+                    if key in self._active or p.last_seen_ms - since >= self.confirm_ms:
+                        out[key] = _person_fields(p, f"person {p.key} inside zone {z.name}", zone=z.name)
+        self._inside_since = inside
         return out
 
 

@@ -178,11 +178,33 @@ def test_concave_zone() -> None:
 
 
 def test_zone_rule() -> None:
-    fleet = FleetState()
-    fleet.apply_report(report(seq=0, people=[person(1, lat_deg=35.005, lon_deg=139.005), person(2, lat_deg=36.0),
-                                            person(3, lat_deg=None)]), T0_MS)
-    alerts = ZoneRule([SQUARE]).trigger(fleet.snapshot(T0_MS), T0_MS)
-    assert [(a.type, a.track, a.extra["zone"]) for a in alerts] == [(ZONE, 1, "field")]
+    """Raised once a located person has been seen inside for confirm_s; outside or unlocated: never."""
+    fleet, rule = FleetState(), ZoneRule([SQUARE], confirm_s=1.0)
+    raised = []
+    for i, t_ms in enumerate((0, 500, 999, 1000, 1500)):
+        now = T0_MS + t_ms
+        fleet.apply_report(report(seq=i, stamp_ms=now, people=[
+            person(1, lat_deg=35.005, lon_deg=139.005), person(2, lat_deg=36.0), person(3, lat_deg=None)]), now)
+        raised += [(t_ms, a.type, a.track, a.extra["zone"]) for a in rule.trigger(fleet.snapshot(now), now)]
+    assert raised == [(1000, ZONE, 1, "field")]
+
+
+def test_zone_flicker_raises_nothing() -> None:
+    """A detection inside for two frames (a bin taken for a person), and one that steps out in
+    between, do not add up to the confirmation time."""
+    fleet, rule = FleetState(), ZoneRule([SQUARE], confirm_s=1.0)
+    inside, outside = dict(lat_deg=35.005, lon_deg=139.005), dict(lat_deg=35.02, lon_deg=139.005)
+    raised = []
+    for i in range(30):  # 10 reports a second
+        now = T0_MS + i * 100
+        flicker = person(1, **(inside if i in (3, 4) else outside))
+        stepping = person(2, **(outside if i in (5, 12, 26) else inside))
+        fleet.apply_report(report(seq=i, stamp_ms=now, people=[flicker, stepping]), now)
+        raised += [(i, a.track) for a in rule.trigger(fleet.snapshot(now), now)]
+    # out at 5 and 12 restarts the clock: inside since 13, for 1 s at 23; out at 26 (raised by then) is no new onset
+    assert raised == [(23, 2)]
+    with pytest.raises(ConfigError, match="confirm_s"):
+        ZoneRule([SQUARE], confirm_s=-1)
 
 
 def test_seed_prevents_duplicate_after_restart() -> None:
