@@ -27,10 +27,12 @@ def test_bench_refuses_a_missing_compare_graph(tmp_path, capsys):
     assert "compare graph" in capsys.readouterr().err
 
 
-def test_sessions_do_not_spin_while_idle(tmp_path):
-    """Idle intra-op threads that spin take the cores from the next session (the pipeline's graphs and the
-    bench's compare graphs share the CPU), so every session is built with spinning off."""
+def test_sessions_spin_only_while_they_run(tmp_path):
+    """Intra-op threads spin between the ops of a run (waking a sleeping thread for each small op costs
+    more than the op) and stop when it ends: idle threads that spin take the cores from the next
+    session (the pipeline's graphs and the bench's compare graphs share the CPU)."""
     from drone_agent.onboard import sessions
 
-    sess = sessions.session(yolo_graph(tmp_path / "tiny.onnx").read_bytes(), threads=2)
-    assert sess.get_session_options().get_session_config_entry("session.intra_op.allow_spinning") == "0"
+    opts = sessions.session(yolo_graph(tmp_path / "tiny.onnx").read_bytes(), threads=2).get_session_options()
+    assert opts.get_session_config_entry("session.intra_op.allow_spinning") == "1"
+    assert opts.get_session_config_entry("session.force_spinning_stop") == "1"
