@@ -112,7 +112,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "COCO folder)")
     parser.add_argument("--pictures", type=Path, default=None, metavar="DIR",
                         help="also draw every evaluated frame with its truth and detections, and a contact sheet, "
-                             "into DIR")
+                             "into DIR (a person is found at IoU 0.3; in a COCO folder, by a detection's centre in its box)")
     parser.add_argument("--pictures-min-score", type=unit_interval, default=0.3, metavar="S",
                         help="with --pictures: detections scoring below S are not drawn")
     inference.add_arguments(parser)
@@ -302,7 +302,9 @@ def main(args: argparse.Namespace) -> int:
         try:
             from drone_agent.training.pictures import write_pictures
 
-            shown = write_pictures(args.pictures, pictures, collected.gt, collected.pred, args.pictures_min_score, PICTURES_IOU)
+            # a COCO folder's boxes are loose (they take in the shadow): found is its centre-hit rule there
+            shown = write_pictures(args.pictures, pictures, collected.gt, collected.pred, args.pictures_min_score,
+                                   None if coco_folder else PICTURES_IOU)
         except OSError as exc:
             return fail(PROG, f"expected to write the pictures into {args.pictures}, got {exc.strerror or exc}", EXIT_USAGE)
         except FleetError as exc:

@@ -7,7 +7,9 @@ In each frame (written as JPEG under the source's relative name):
 - detections scoring at least ``min_score``, with their score: green where they match a truth at
   IoU >= ``iou`` ("found"), red where they match none ("false positive"); a detection is matched
   greedily by decreasing score to the unmatched truth of highest IoU, each truth at most once
-  (COCO's rule); detections inside an ignore region that match no truth are grey;
+  (COCO's rule); detections inside an ignore region that match no truth are grey. With ``iou``
+  None a detection finds a truth when its centre lies in the truth's box, the nearest such truth
+  by centre (the rule of evaluate's centre-hit AP, for sets of loose boxes such as a COCO folder's);
 - truths that no drawn detection matches: orange, without a caption (it would hide small people;
   the legend names the colour);
 - a legend in the top-left corner.
@@ -55,8 +57,21 @@ class FrameMatch:
     truth_best_below: np.ndarray  # (G,) best score < min_score of a detection at IoU >= iou, NaN if none
 
 
+def _pair_scores(det_xyxy: np.ndarray, gt_xyxy: np.ndarray, iou: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """(D, G) preference of each detection for each truth and whether the pair may match: the IoU, at
+    least ``iou``; or (``iou`` None) minus the squared centre distance, where the detection's centre
+    lies in the truth's box."""
+    if iou is not None:
+        ious = iou_matrix(det_xyxy, gt_xyxy)
+        return ious, ious >= iou
+    dc = (det_xyxy[:, None, :2] + det_xyxy[:, None, 2:]) / 2  # (D, 1, 2)
+    g = gt_xyxy[None]
+    inside = np.all((g[..., :2] <= dc) & (dc <= g[..., 2:]), axis=2)
+    return -np.sum((dc - (g[..., :2] + g[..., 2:]) / 2) ** 2, axis=2), inside
+
+
 def match_frame(gt_xyxy: np.ndarray, gt_crowd: np.ndarray, det_xyxy: np.ndarray, det_conf: np.ndarray,
-                min_score: float, iou: float) -> FrameMatch:
+                min_score: float, iou: float | None) -> FrameMatch:
     """Greedy matching of one frame's drawn detections to its truths (see the module docstring)."""
     gt_xyxy = np.asarray(gt_xyxy, np.float64).reshape(-1, 4)
     crowd = np.asarray(gt_crowd, bool).reshape(-1)
@@ -65,27 +80,27 @@ def match_frame(gt_xyxy: np.ndarray, gt_crowd: np.ndarray, det_xyxy: np.ndarray,
     people = np.flatnonzero(~crowd)
     order = np.argsort(-conf, kind="stable")
     drawn = order[conf[order] >= min_score]
-    ious = iou_matrix(det_xyxy, gt_xyxy[people])  # (all detections, people)
+    prefer, may = _pair_scores(det_xyxy, gt_xyxy[people], iou)  # (all detections, people)
     det_truth = np.full(len(drawn), -1, np.int64)
     truth_det = np.full(len(gt_xyxy), -1, np.int64)
     for k, d in enumerate(drawn):
-        row = np.where(truth_det[people] < 0, ious[d], -1.0)
-        if len(row) and row.max() >= iou:
-            g = people[int(np.argmax(row))]
+        free = may[d] & (truth_det[people] < 0)
+        if free.any():
+            g = people[int(np.argmax(np.where(free, prefer[d], -np.inf)))]
             det_truth[k], truth_det[g] = g, k
     inside = ioa_matrix(gt_xyxy[crowd], det_xyxy[drawn]).max(axis=0) >= 0.5 if crowd.any() and len(drawn) \
         else np.zeros(len(drawn), bool)
     best_below = np.full(len(gt_xyxy), np.nan)
     below = conf < min_score
     for j, g in enumerate(people):
-        hit = below & (ious[:, j] >= iou)
+        hit = below & may[:, j]
         if hit.any():
             best_below[g] = conf[hit].max()
     return FrameMatch(drawn, det_truth, inside & (det_truth < 0), truth_det, best_below)
 
 
 def draw_frame(frame: np.ndarray, gt_xyxy: np.ndarray, gt_crowd: np.ndarray, det_xyxy: np.ndarray,
-               det_conf: np.ndarray, m: FrameMatch, min_score: float, iou: float) -> np.ndarray:
+               det_conf: np.ndarray, m: FrameMatch, min_score: float, iou: float | None) -> np.ndarray:
     """A copy of the frame with truths, detections, misses and the legend drawn."""
     img = frame.copy()
     lw = line_width(img.shape)
@@ -103,9 +118,10 @@ def draw_frame(frame: np.ndarray, gt_xyxy: np.ndarray, gt_crowd: np.ndarray, det
     return img
 
 
-def _legend(img: np.ndarray, lw: int, min_score: float, iou: float) -> None:
+def _legend(img: np.ndarray, lw: int, min_score: float, iou: float | None) -> None:
     """A compact key in the top-left corner, on black."""
-    rows = [("truth", TRUTH_BGR), (f"found (IoU >= {iou:g})", FOUND_BGR), ("false positive", FALSE_BGR),
+    found = "found (centre in its box)" if iou is None else f"found (IoU >= {iou:g})"
+    rows = [("truth", TRUTH_BGR), (found, FOUND_BGR), ("false positive", FALSE_BGR),
             ("missed truth", MISSED_BGR), (f"detections >= {min_score:.2f} drawn", None)]
     scale, thick = max(0.35, lw / 4), max(1, lw // 2)
     text_h = cv2.getTextSize("Ag", FONT, scale, thick)[0][1]
@@ -141,7 +157,7 @@ def _by_image(image: np.ndarray, n: int) -> list[np.ndarray]:
     return np.split(order, np.searchsorted(image[order], np.arange(1, n)))
 
 
-def write_pictures(out_dir, items: Sequence[tuple[str, Path]], gt, pred, min_score: float = 0.3, iou: float = 0.3,
+def write_pictures(out_dir, items: Sequence[tuple[str, Path]], gt, pred, min_score: float = 0.3, iou: float | None = 0.3,
                    read: Callable | None = None) -> PicturesWritten:
     """Every image i of ``items`` ((output name, source path), in GroundTruth / Predictions image
     order) drawn into ``out_dir``/<name>.jpg, then the contact sheet. ``gt``, ``pred``: the

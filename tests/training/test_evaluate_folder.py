@@ -172,6 +172,19 @@ def test_pictures_leave_out_detections_below_the_score(tmp_path):
     assert m.truth_det.tolist() == [0, -1] and np.isnan(m.truth_best_below[0]) and m.truth_best_below[1] == pytest.approx(0.2)
 
 
+def test_pictures_of_loose_boxes_find_a_person_by_the_centre():
+    """A tight detection in a loose box (shadow included) is a miss at IoU 0.3 and found by its centre;
+    of two truths holding its centre, it finds the nearer one."""
+    gt_xyxy = np.array([[0, 0, 30, 60], [20, 10, 50, 70], [100, 100, 130, 160]], np.float64)
+    det_xyxy = np.array([[22, 30, 30, 42], [60, 60, 70, 70]], np.float64)  # centre (26, 36): inside truths 0 and 1
+    by_iou = pictures.match_frame(gt_xyxy, np.zeros(3, bool), det_xyxy, np.array([0.9, 0.8]), min_score=0.3, iou=0.3)
+    by_centre = pictures.match_frame(gt_xyxy, np.zeros(3, bool), det_xyxy, np.array([0.9, 0.8]), min_score=0.3, iou=None)
+    assert by_iou.truth_det.tolist() == [-1, -1, -1] and by_iou.det_truth.tolist() == [-1, -1]
+    assert by_centre.truth_det.tolist() == [-1, 0, -1] and by_centre.det_truth.tolist() == [1, -1]  # truth 1's centre (35, 40) is nearer
+    low = pictures.match_frame(gt_xyxy, np.zeros(3, bool), det_xyxy, np.array([0.2, 0.8]), min_score=0.3, iou=None)
+    assert low.truth_det.tolist() == [-1, -1, -1] and low.truth_best_below[1] == pytest.approx(0.2)
+
+
 def _refused_folders(tmp_path: Path, good: Path) -> list[tuple[str, list[str], str]]:
     no_json = tmp_path / "no_json"
     no_json.mkdir()
