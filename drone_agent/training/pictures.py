@@ -54,7 +54,7 @@ class FrameMatch:
     det_truth: np.ndarray  # (D,) matched truth index or -1
     det_ignored: np.ndarray  # (D,) unmatched but inside an ignore region
     truth_det: np.ndarray  # (G,) matched drawn detection (index into ``det``) or -1
-    truth_best_below: np.ndarray  # (G,) best score < min_score of a detection at IoU >= iou, NaN if none
+    truth_best_below: np.ndarray  # (G,) best score < min_score of a detection that would match it, NaN if none
 
 
 def _pair_scores(det_xyxy: np.ndarray, gt_xyxy: np.ndarray, iou: float | None) -> tuple[np.ndarray, np.ndarray]:
