@@ -1,6 +1,8 @@
 """Boxes and labels on a frame, drawn the way Ultralytics' predict draws them.
 
-Line width and font scale grow with the frame's size; each track id has its own colour of a
+Line width and font scale grow with the frame's size, and a label shrinks on a box much shorter
+than it (down to ``MIN_LABEL_SCALE``: in an aerial frame of small people, full-size labels hide
+the people and their neighbours); each track id has its own colour of a
 fixed palette (untracked people share one neutral grey); the label sits on a filled background
 above the box, or inside it where the box touches the top edge. A label names the primary
 action, the secondary one unless it is "none", and the confidence ("#3 walking | carrying 0.82");
@@ -27,6 +29,8 @@ PALETTE_BGR: tuple[tuple[int, int, int], ...] = tuple(
 )
 UNTRACKED_BGR = (160, 160, 160)
 FONT = cv2.FONT_HERSHEY_SIMPLEX
+MIN_LABEL_SCALE = 0.35  # the smallest label font scale (text about 8 px tall)
+LABEL_PX_PER_SCALE = 30.0  # a label's scale is at most the box height / this (text about 2/3 of the box)
 
 
 def track_color(track: int | None) -> tuple[int, int, int]:
@@ -68,7 +72,8 @@ def draw_box(img: np.ndarray, xyxy, label: str, color: tuple[int, int, int], lw:
     cv2.rectangle(img, (x0, y0), (x1, y1), color, lw, cv2.LINE_AA)
     if not label:
         return
-    scale, thick = lw / 3, max(lw - 1, 1)
+    scale = min(lw / 3, max(MIN_LABEL_SCALE, (y1 - y0) / LABEL_PX_PER_SCALE))
+    thick = max(1, min(lw - 1, round(2.5 * scale)))
     (tw, th), _ = cv2.getTextSize(label, FONT, scale, thick)
     th += 3  # padding
     outside = y0 >= th  # room above the box

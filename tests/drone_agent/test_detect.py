@@ -214,6 +214,17 @@ def test_colours_one_per_track_and_grey_for_untracked():
     assert not img[150, 70].any()  # inside stays untouched
 
 
+def test_labels_shrink_on_small_boxes():
+    """A label on a box much shorter than it is smaller (so small people are not hidden), down to a floor."""
+    blank = np.zeros((765, 1360, 3), np.uint8)  # lines 3 px: full labels are about 30 px tall
+
+    def label_height(h: int) -> int:
+        img = annotate.draw_people(blank, [{"xyxy": [600, 300, 612, 300 + h], "conf": 0.9, "track": 1}])
+        return 300 - int(_label_rows(img, 606).min())  # the label's filled background sits above the box
+
+    assert 10 <= label_height(8) <= label_height(15) < label_height(60) == label_height(200)
+
+
 def _label_rows(img: np.ndarray, x: int) -> np.ndarray:
     """Rows where column x is painted."""
     return np.flatnonzero(img[:, x].any(axis=1))
