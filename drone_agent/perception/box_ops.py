@@ -1,5 +1,5 @@
-"""The one box toolbox: IoU, intersection over the smaller box (IoS), intersection over a box's area (IoA)
-and greedy NMS, vectorised numpy (boxes xyxy in any pixel frame). Everything that compares boxes uses it."""
+"""The one box toolbox: IoU, intersection over the smaller box (IoS), intersection over a box's area (IoA),
+the centre-hit rule and greedy NMS, vectorised numpy (boxes xyxy in any pixel frame). Everything that compares boxes uses it."""
 
 from __future__ import annotations
 
@@ -40,6 +40,16 @@ def ioa_matrix(a_xyxy: np.ndarray, b_xyxy: np.ndarray) -> np.ndarray:
     """Intersection over the area of b (N, M): 1 where box b lies inside box a; 0 where b has no area."""
     inter, _, area_b = _overlaps(a_xyxy, b_xyxy)
     return np.where(area_b[None, :] > 0, inter / np.where(area_b[None, :] > 0, area_b[None, :], 1.0), 0.0)
+
+
+def centre_hits(a_xyxy: np.ndarray, b_xyxy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(inside (N, M): the centre of a[i] lies in box b[j], borders included; d2 (N, M): the squared
+    distance between their centres): the centre-hit rule of finding a person whatever the boxes' sizes."""
+    a = np.asarray(a_xyxy, np.float64).reshape(-1, 4)
+    b = np.asarray(b_xyxy, np.float64).reshape(-1, 4)
+    ac = ((a[:, :2] + a[:, 2:]) / 2)[:, None]  # (N, 1, 2)
+    inside = np.all((b[None, :, :2] <= ac) & (ac <= b[None, :, 2:]), axis=2)
+    return inside, np.sum((ac - ((b[:, :2] + b[:, 2:]) / 2)[None]) ** 2, axis=2)
 
 
 def nms(xyxy: np.ndarray, scores: np.ndarray, iou_thr: float = 0.5, score_thr: float = 0.0,

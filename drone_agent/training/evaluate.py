@@ -47,7 +47,7 @@ from scipy.optimize import linear_sum_assignment
 
 from common.actions import PRIMARY, SECONDARY, SECONDARY_WITH_NONE
 from common.errors import ConfigError
-from drone_agent.perception.box_ops import iou_matrix
+from drone_agent.perception.box_ops import centre_hits, iou_matrix
 
 IOU_THRESHOLD = 0.5
 # COCO's recall thresholds 0, 0.01, ..., 1 (cocoeval's own array).
@@ -843,13 +843,10 @@ def _centre_ap(g_img: np.ndarray, g_box: np.ndarray, p_img: np.ndarray, p_box: n
         idx = by_image.get(int(p_img[k]))
         if idx is None:
             continue
-        cx, cy = (p_box[k, 0] + p_box[k, 2]) / 2, (p_box[k, 1] + p_box[k, 3]) / 2
-        b = g_box[idx]
-        ok = (~claimed[idx]) & (b[:, 0] <= cx) & (cx <= b[:, 2]) & (b[:, 1] <= cy) & (cy <= b[:, 3])
+        inside, d2 = centre_hits(p_box[k], g_box[idx])
+        ok = inside[0] & ~claimed[idx]
         if ok.any():
-            cand = idx[ok]
-            d2 = ((g_box[cand, 0] + g_box[cand, 2]) / 2 - cx) ** 2 + ((g_box[cand, 1] + g_box[cand, 3]) / 2 - cy) ** 2
-            claimed[cand[int(np.argmin(d2))]] = True
+            claimed[idx[ok][int(np.argmin(d2[0, ok]))]] = True
             hit[r] = True
     n_gt = int(len(g_box))
     tp = np.cumsum(hit)

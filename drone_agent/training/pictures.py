@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 
 from drone_agent.annotate import FONT, draw_box, line_width
-from drone_agent.perception.box_ops import ioa_matrix, iou_matrix
+from drone_agent.perception.box_ops import centre_hits, ioa_matrix, iou_matrix
 from drone_agent.training.tiles import box_tile, write_grid
 
 TRUTH_BGR = (255, 255, 255)
@@ -64,10 +64,8 @@ def _pair_scores(det_xyxy: np.ndarray, gt_xyxy: np.ndarray, iou: float | None) -
     if iou is not None:
         ious = iou_matrix(det_xyxy, gt_xyxy)
         return ious, ious >= iou
-    dc = (det_xyxy[:, None, :2] + det_xyxy[:, None, 2:]) / 2  # (D, 1, 2)
-    g = gt_xyxy[None]
-    inside = np.all((g[..., :2] <= dc) & (dc <= g[..., 2:]), axis=2)
-    return -np.sum((dc - (g[..., :2] + g[..., 2:]) / 2) ** 2, axis=2), inside
+    inside, d2 = centre_hits(det_xyxy, gt_xyxy)
+    return -d2, inside
 
 
 def match_frame(gt_xyxy: np.ndarray, gt_crowd: np.ndarray, det_xyxy: np.ndarray, det_conf: np.ndarray,

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from drone_agent.onboard.pipeline import prepare_input
+from drone_agent.perception.frames import network_size, resize_to
 
 
 def _frame(w: int, h: int, seed: int = 0) -> np.ndarray:
@@ -24,10 +25,10 @@ def test_input_is_rgb_unit_range_with_zero_padding(wh, input_wh, shape):
     frame = _frame(*wh)
     x, (sx, sy) = prepare_input(frame, input_wh)
     assert x.shape == (1, 3) + shape and x.dtype == np.float32 and x.flags.c_contiguous
-    rw, rh = round(wh[0] * sx), round(wh[1] * sy)
-    assert rw <= shape[1] and rh <= shape[0] and (rw == shape[1] or rh == shape[0] or abs(rw / rh - wh[0] / wh[1]) < 0.01)
+    (rw, rh), scale = network_size(wh, input_wh)  # the fit, keeping the aspect (tests/perception/test_pipeline.py)
+    assert (sx, sy) == (rw / wh[0], rh / wh[1]) and shape == (-(-rh // 32) * 32, -(-rw // 32) * 32)
     assert not x[0, :, rh:, :].any() and not x[0, :, :, rw:].any()  # padding is zero
-    resized = frame if (rw, rh) == wh else cv2.resize(frame, (rw, rh), interpolation=cv2.INTER_AREA if sx < 0.5 else cv2.INTER_LINEAR)
+    resized = resize_to(frame, (rw, rh), scale)
     np.testing.assert_allclose(x[0, :, :rh, :rw], resized[:, :, ::-1].transpose(2, 0, 1) / 255.0, atol=1e-7)
     # the same as OpenCV's blob of the padded picture, which it replaces
     padded = cv2.copyMakeBorder(resized, 0, shape[0] - rh, 0, shape[1] - rw, cv2.BORDER_CONSTANT, value=0)

@@ -60,3 +60,14 @@ def test_set_nms_keeps_the_boxes_of_one_group_together():
     # boxes 0 and 1 came from one proposal: 1 survives 0; box 2 (another proposal) still goes, dropped by 0
     assert nms(boxes, scores, 0.5, groups=np.array([0, 0, 1, 2])).tolist() == [0, 1, 3]
     assert nms(boxes, scores, 0.5, groups=np.arange(4)).tolist() == [0, 3]  # one box per group: plain NMS
+
+
+def test_centre_hits_says_whose_box_holds_each_centre_and_how_far_the_centres_are():
+    from drone_agent.perception.box_ops import centre_hits
+
+    a = np.array([[22, 30, 30, 42], [60, 60, 70, 70]], float)  # centres (26, 36) and (65, 65)
+    b = np.array([[0, 0, 30, 60], [20, 10, 50, 70], [100, 100, 130, 160]], float)  # centres (15, 30), (35, 40), (115, 130)
+    inside, d2 = centre_hits(a, b)
+    assert inside.tolist() == [[True, True, False], [False, False, False]]
+    np.testing.assert_allclose(d2[0], [11 ** 2 + 6 ** 2, 9 ** 2 + 4 ** 2, 89 ** 2 + 94 ** 2])
+    assert centre_hits(np.zeros((0, 4)), b)[0].shape == (0, 3)
