@@ -24,6 +24,7 @@ PROG = "drone-agent"
 # training code; evaluate and train live on the training side.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("drone_agent.data.synth_cli", "write a synthetic aerial data set in the Okutama-Action layout"),
+    "label-video": ("drone_agent.data.moving", "label the people who walk through a fixed camera's video (real frames for training)"),
     "convert": ("drone_agent.data.convert", "convert a data set's labels (e.g. to COCO ground truth)"),
     "evaluate": ("drone_agent.training.evaluate_cli", "evaluate a model on a data set (the paper's tables)"),
     "train": ("drone_agent.training.train", "train a model, stage by stage: detector, box refiner, ActivityNet, joint"),

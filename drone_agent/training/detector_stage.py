@@ -299,6 +299,11 @@ def train_detector(args) -> int:
     net_out = averaged.model if averaged is not None else model  # what is validated and saved
 
     paths, boxes, data_meta = training_samples(args.data)
+    for extra in args.extra_data:
+        more_paths, more_boxes, more_meta = training_samples(extra)
+        paths += more_paths * args.extra_repeat
+        boxes += more_boxes * args.extra_repeat
+        data_meta.setdefault("extra", []).append({**more_meta, "repeat": args.extra_repeat})
     aug = AugmentConfig(crop_wh=(args.size, args.size), scale_range=parse_scale_range(args.scale_range))
     stride = int(task.config["stride"])
     dataset = CropDataset(paths, boxes, task, aug, stride, args.seed)
@@ -306,8 +311,10 @@ def train_detector(args) -> int:
     total_steps = int(math.ceil(args.epochs * steps_per_epoch))
     if args.max_steps is not None:
         total_steps = min(total_steps, args.max_steps)
-    log.info("%s: %d frames (%d videos, %d people), %d steps/epoch, %d steps planned",
-             task.kind, len(paths), data_meta["videos"], data_meta["people"], steps_per_epoch, total_steps)
+    log.info("%s: %d frames (%d videos, %d people%s), %d steps/epoch, %d steps planned",
+             task.kind, len(paths), data_meta["videos"], data_meta["people"],
+             "".join(f"; {e['frames']} x {e['repeat']} of {e['path']}" for e in data_meta.get("extra", ())),
+             steps_per_epoch, total_steps)
 
     budget_s = None if args.time_budget_min is None else 60.0 * args.time_budget_min
     prev_wall = float(train_state["wall_s"])

@@ -113,6 +113,18 @@ def test_person_balanced_s_loss_trains_and_is_recorded(tiny_data, tmp_path):
     assert ckpt["meta"]["seg_loss"] == "balanced" and np.isfinite([c["loss"] for c in ckpt["train"]["curve"]]).all()
 
 
+def test_extra_data_joins_the_training_frames(tiny_data, tmp_path):
+    out = tmp_path / "w.pt"
+    assert _train(tiny_data, out, "--max-steps", "1", "--extra-data", str(tiny_data), "--extra-repeat", "3") == 0
+    meta = read_checkpoint(out)[0]["meta"]["data"]
+    assert meta["frames"] == 4 and [(e["frames"], e["repeat"]) for e in meta["extra"]] == [(4, 3)]
+
+
+def test_extra_data_belongs_to_the_detector_stage(tiny_data, tmp_path, capsys):
+    _refused(capsys, 2, "--extra-data", tiny_data, tmp_path / "a.pt", "--stage", "activity",
+             "--init", str(tmp_path / "none.pt"), "--extra-data", str(tiny_data))
+
+
 def test_train_checkpoint_resume_and_curve(tiny_data, tmp_path):
     out = tmp_path / "w.pt"
     assert _train(tiny_data, out, "--max-steps", "2", "--lr", "1e-3") == 0
