@@ -32,6 +32,7 @@ from drone_agent.perception.pipeline import (
     Perception,
     build_detector,
     checkpoint_dict,
+    detector_part,
     file_sha256,
     load_state,
     read_checkpoint,
@@ -277,11 +278,15 @@ def train_detector(args) -> int:
             flags = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in init_net.items())
             raise WeightsError(f"expected --init {path} to have the network this run builds ({want_net}), got "
                                f"{init_net} (give {flags})")
-        # a shipped poinet.pt carries its box refiner too: this stage trains the network only, so the
-        # refiner's weights are left out (train one again on the new network with --stage box-refiner)
-        state = {k: v for k, v in ckpt["state_dict"].items() if not k.startswith("box_refiner.")}
+        init_kind, init_state = detector_part(ckpt, str(path))
+        if init_kind != task.kind:
+            raise WeightsError(f"expected --init {path} to hold a {task.kind} detector, got {init_kind}")
+        # this stage trains the detector network only: a box refiner (a shipped poinet.pt) or an
+        # ActivityNet (a joint checkpoint) in --init is left out; train them again on the new network
+        state = {k: v for k, v in init_state.items() if not k.startswith("box_refiner.")}
         if len(state) < len(ckpt["state_dict"]):
-            log.info("--init %s: its box refiner is not trained by this stage and is left out", path)
+            log.info("--init %s: its %s is not trained by this stage and is left out", path,
+                     "ActivityNet" if ckpt["model"] == "joint" else "box refiner")
         load_state(model, state, str(path))
         init_meta = {"path": str(path), "sha256": file_sha256(path), **{k: ckpt.get("meta", {}).get(k) for k in ("steps", "wall_s")}}
     if args.backbone_weights and not args.resume:

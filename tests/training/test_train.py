@@ -297,6 +297,30 @@ def test_detector_stage_can_start_from_a_checkpoint_with_a_refiner(tiny_data, tm
             assert torch.equal(v, ft["state_dict"][k]), k
 
 
+def test_detector_stage_can_start_from_a_joint_checkpoint(tiny_data, tmp_path, capsys):
+    """The shipped default is a joint checkpoint: --init takes its detector and leaves ActivityNet out."""
+    from drone_agent.perception.activity import ActivityConfig, ActivityNet
+    from drone_agent.perception.pipeline import checkpoint_dict
+
+    det = tmp_path / "det.pt"
+    assert _train(tiny_data, det, "--max-steps", "2") == 0
+    start = read_checkpoint(det)[0]
+    act = ActivityNet(ActivityConfig(feat_channels=POINetConfig.from_dict(start["config"]).feat_channels, hidden=8, enc_channels=4))
+    state = {**{f"poinet.{k}": v for k, v in start["state_dict"].items()}, **{f"activity.{k}": v for k, v in act.state_dict().items()}}
+    joint = tmp_path / "joint.pt"
+    torch.save(checkpoint_dict("joint", {**start["config"], "activity": act.config.to_dict()}, state, {}), joint)
+    out = tmp_path / "ft.pt"
+    assert _train(tiny_data, out, "--max-steps", "1", "--init", str(joint), "--lr", "0") == 0
+    ft = read_checkpoint(out)[0]
+    assert ft["model"] == "poinet" and not any(k.startswith(("activity.", "poinet.")) for k in ft["state_dict"])
+    for k, v in start["state_dict"].items():  # lr 0: the detector of --init, unchanged
+        if v.is_floating_point() and "running" not in k:
+            assert torch.equal(v, ft["state_dict"][k]), k
+    dense = tmp_path / "dense.pt"
+    torch.save(checkpoint_dict("joint", {**start["config"], "detector": "dense-baseline"}, state, {}), dense)
+    _refused(capsys, 3, "to hold a poinet detector, got dense-baseline", tiny_data, tmp_path / "x.pt", "--init", str(dense))
+
+
 def test_box_refiner_stage_with_a_score_head_and_another_decoder(tiny_data, tmp_path):
     det = tmp_path / "det.pt"
     assert _train(tiny_data, det, "--max-steps", "2") == 0
