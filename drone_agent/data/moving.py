@@ -173,7 +173,7 @@ def add_arguments(parser) -> None:
     from common.cli import positive_int, set_examples
 
     set_examples(parser, ["drone-agent label-video --video vtest.avi --out data/real-vtest",
-                          "drone-agent train --data data/photo-train --extra-data data/real-vtest --extra-repeat 4 ..."])
+                          "drone-agent train --data data/photo-train --extra-data data/real-vtest --extra-repeat 2 ..."])
     parser.add_argument("--video", required=True, help="a video of a camera that does not move")
     parser.add_argument("--out", required=True, help="directory of the data set to write")
     parser.add_argument("--every", type=positive_int, default=2, help="keep every N-th frame")

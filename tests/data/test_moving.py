@@ -12,6 +12,7 @@ from common.errors import DataSetError
 from drone_agent.cli import main
 from drone_agent.data.moving import MovingSettings, background_plate, label_video, moving_boxes
 from drone_agent.data.okutama import DataSet
+from drone_agent.perception.box_ops import iou_matrix
 
 W, H = 320, 240
 
@@ -46,13 +47,6 @@ def _write_video(path, frames) -> None:
     vw.release()
 
 
-def _iou(a, b) -> float:
-    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = ix * iy
-    return inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter)
-
-
 def test_plate_is_the_empty_scene_and_each_walker_gets_its_own_box():
     frames = _frames()
     plate = background_plate(frames)
@@ -62,8 +56,7 @@ def test_plate_is_the_empty_scene_and_each_walker_gets_its_own_box():
     boxes = moving_boxes(frames[t], lab, MovingSettings(min_area=100))
     truth = _walkers(t)
     assert len(boxes) == 3  # the side-by-side pair is cut in two
-    for tb in truth:
-        assert max(_iou(tb, b) for b in boxes) > 0.7
+    assert (iou_matrix(np.asarray(truth, np.float64), boxes).max(axis=1) > 0.7).all()
 
 
 def test_an_empty_frame_has_no_boxes():
