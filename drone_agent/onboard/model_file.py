@@ -7,7 +7,9 @@ between them, versioned.
                            "graphs": {role: member name}, "source": {...}, "export": {...}}
     detector.onnx         "image" (1, 3, H, W) RGB [0, 1], H, W multiples of 32 (any) ->
                           "features" F_t, "seg_prob" (sigmoid of S), "reg" R
-    detector.int8.onnx    the same network, onnxruntime static int8 (QDQ), optional
+    detector.int8.onnx    the same network, onnxruntime static int8 (QDQ), optional; its "image" is
+                          uint8 RGB 0-255 where the network's normalisation allows (the graph's input
+                          type says which: training/onboard_export.uint8_input)
     refiner.onnx          "features", "seg_prob", "image", "boxes" (N, 4 input px) -> "refined" (N * K, 4), "iou"
     activity.onnx         one ActivityNet step for N tracks: "features" (T, C, h, w), "boxes" (N, 4 tile px),
                           "tile" (N,) int64, "prev" (N, 4), "h", "c" (N, hidden), "step" (N,) int64 ->

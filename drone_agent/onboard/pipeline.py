@@ -38,18 +38,24 @@ log = logging.getLogger(__name__)
 CHOOSE_FORWARDS = 2  # timed forwards of each network at start-up (after one warm-up each)
 
 
-def prepare_input(frame_bgr: np.ndarray, input_wh: tuple[int, int]) -> tuple[np.ndarray, tuple[float, float]]:
-    """Network input (1, 3, H, W) float32 RGB in [0, 1], H, W multiples of 32, and scale_xy (as
-    Perception.prepare)."""
+def prepare_input(frame_bgr: np.ndarray, input_wh: tuple[int, int], dtype=np.float32) -> tuple[np.ndarray, tuple[float, float]]:
+    """Network input (1, 3, H, W) RGB, H, W multiples of 32, and scale_xy (as Perception.prepare):
+    float32 in [0, 1], or with ``dtype`` uint8 the bytes 0-255 (an int8 graph that takes them)."""
     check_frame(frame_bgr)
     h, w = frame_bgr.shape[:2]
     (rw, rh), scale = network_size((w, h), input_wh)
     img = resize_to(frame_bgr, (rw, rh), scale)
-    x = np.zeros((1, 3, pad_to(rh), pad_to(rw)), np.float32)  # zero padding right and bottom
+    x = np.zeros((1, 3, pad_to(rh), pad_to(rw)), dtype)  # zero padding right and bottom
     for c, plane in enumerate(cv2.split(img)[::-1]):  # B, G, R planes -> RGB (2.5x faster than cv2.dnn.blobFromImage)
         x[0, c, :rh, :rw] = plane
-    x *= np.float32(1.0 / 255.0)
+    if x.dtype != np.uint8:
+        x *= np.float32(1.0 / 255.0)
     return x, (rw / w, rh / h)
+
+
+def input_dtype(sess):
+    """The element type of a detector session's "image": uint8 (an int8 graph that takes the bytes) or float32."""
+    return np.uint8 if sess.get_inputs()[0].type == "tensor(uint8)" else np.float32
 
 
 def cpu_name() -> str:
@@ -105,13 +111,13 @@ def choose_network(model: ModelFile, threads: int, provider: str, input_wh: tupl
     float_sess = sessions.session(model.graphs["detector"], threads, provider)
     int8_sess = sessions.session(model.graphs["detector_int8"], threads, provider)
     w, h = input_wh
-    feeds = {"image": np.zeros((1, 3, pad_to(h), pad_to(w)), np.float32)}
-    _forward_ms(float_sess, feeds)  # warm-up: the first forward allocates
-    _forward_ms(int8_sess, feeds)
+    float_feeds, int8_feeds = ({"image": np.zeros((1, 3, pad_to(h), pad_to(w)), input_dtype(s))} for s in (float_sess, int8_sess))
+    _forward_ms(float_sess, float_feeds)  # warm-up: the first forward allocates
+    _forward_ms(int8_sess, int8_feeds)
     t_float, t_int8 = [], []
     for _ in range(CHOOSE_FORWARDS):  # interleaved: a busy machine slows both alike
-        t_float.append(_forward_ms(float_sess, feeds))
-        t_int8.append(_forward_ms(int8_sess, feeds))
+        t_float.append(_forward_ms(float_sess, float_feeds))
+        t_int8.append(_forward_ms(int8_sess, int8_feeds))
     f, q = float(np.median(t_float)), float(np.median(t_int8))
     pick = "int8" if q < f else "float"
     log.info("detector network: %s (int8 %.0f ms, float %.0f ms at %dx%d on %s, %d threads)", pick, q, f, w, h, cpu_name(), threads)
@@ -174,7 +180,7 @@ class OnnxPerception:
 
     def _detect_whole(self, frame_bgr: np.ndarray) -> RawDetections:
         t = time.perf_counter()
-        x, scale_xy = prepare_input(frame_bgr, self.input_wh)
+        x, scale_xy = prepare_input(frame_bgr, self.input_wh, input_dtype(self.detector))
         t = self._time("prepare", t)
         feats, seg, reg = self.detector.run(None, {"image": x})
         t = self._time("detector", t)
@@ -183,7 +189,8 @@ class OnnxPerception:
         if self.refiner is not None:
             boxes_map, scores = split_proposals(boxes_map, scores, self.post.refiner.split)
             if len(boxes_map):
-                out = self.refiner.run(None, {"features": feats, "seg_prob": seg, "image": x,
+                image = x if x.dtype == np.float32 else x * np.float32(1.0 / 255.0)
+                out = self.refiner.run(None, {"features": feats, "seg_prob": seg, "image": image,
                                               "boxes": (boxes_map * self.stride).astype(np.float32)})
                 refined = (out[0] / self.stride).astype(np.float32)
                 iou = out[1].astype(np.float32) if self.refiner_score else None

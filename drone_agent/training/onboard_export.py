@@ -162,6 +162,57 @@ def quantize_detector(graph: bytes, calibration: list[np.ndarray]) -> bytes:
         return dst.read_bytes()
 
 
+def uint8_input(qgraph: bytes) -> bytes | None:
+    """The int8 detector graph taking the RGB bytes themselves, (1, 3, H, W) uint8 0-255, where its input
+    normalisation is an 8-bit quantisation: (x - m) / s of x = p / 255 equals (p - 255 m) / (255 s), so
+    where 255 m is a whole number in 0-255 (the same for every channel) the graph's Sub, Div and input
+    QuantizeLinear give way to one DequantizeLinear of the bytes with zero point 255 m and scale
+    1 / (255 s), and onnxruntime runs the first convolution on them directly: exact (no rounding of
+    the input at all, where calibration rounded it to its measured range) and no float copy of the
+    frame. EfficientNet-Lite0's (255 x - 127) / 128 is such a one; ImageNet's mean and std are not
+    (None: the graph stays as it is)."""
+    import onnx
+    from onnx import TensorProto, numpy_helper
+
+    m = onnx.load_from_string(qgraph)
+    g = m.graph
+    values = {i.name: numpy_helper.to_array(i) for i in g.initializer}
+
+    def users(name: str) -> list:
+        return [n for n in g.node if name in n.input]
+
+    if len(g.input) != 1 or g.input[0].name != "image":
+        return None
+    sub = users("image")
+    if len(sub) != 1 or sub[0].op_type != "Sub" or sub[0].input[1] not in values:
+        return None
+    div = users(sub[0].output[0])
+    if len(div) != 1 or div[0].op_type != "Div" or div[0].input[1] not in values:
+        return None
+    quant = users(div[0].output[0])
+    if len(quant) != 1 or quant[0].op_type != "QuantizeLinear":
+        return None
+    deq = users(quant[0].output[0])
+    if not deq or any(n.op_type != "DequantizeLinear" for n in deq):
+        return None
+    zero = 255.0 * values[sub[0].input[1]].astype(np.float64).ravel()
+    scale = 1.0 / (255.0 * values[div[0].input[1]].astype(np.float64).ravel())
+    if np.ptp(zero) > 1e-6 or np.ptp(scale) > 1e-9 or abs(zero[0] - round(zero[0])) > 1e-3 or not 0 <= round(zero[0]) <= 255:
+        return None
+    g.initializer.extend([numpy_helper.from_array(np.array(scale[0], np.float32), "image_u8_scale"),
+                          numpy_helper.from_array(np.array(round(zero[0]), np.uint8), "image_u8_zero_point")])
+    for n in deq:
+        n.input[0], n.input[1], n.input[2] = "image", "image_u8_scale", "image_u8_zero_point"
+    dropped = list(sub[0].input[1:]) + list(div[0].input[1:]) + list(quant[0].input[1:])
+    for n in (sub[0], div[0], quant[0]):
+        g.node.remove(n)
+    for init in [i for i in g.initializer if i.name in dropped and not users(i.name)]:
+        g.initializer.remove(init)
+    g.input[0].type.tensor_type.elem_type = TensorProto.UINT8
+    onnx.checker.check_model(m)
+    return m.SerializeToString()
+
+
 def export_model(weights: str | Path | None, out: Path, int8: bool = True, calibration_frames: int = CALIBRATION_FRAMES,
                  input_wh: tuple[int, int] | None = None) -> dict:
     """Write the model file of a checkpoint (None: the shipped one); returns its settings. ``input_wh``: the
@@ -230,9 +281,11 @@ def export_model(weights: str | Path | None, out: Path, int8: bool = True, calib
     calibration = None
     if int8:
         t1 = time.time()
-        graphs["detector_int8"] = quantize_detector(graphs["detector"], synthetic_inputs((w, h), calibration_frames))
+        qgraph = quantize_detector(graphs["detector"], synthetic_inputs((w, h), calibration_frames))
+        graphs["detector_int8"] = uint8_input(qgraph) or qgraph
         calibration = {"frames": calibration_frames, "seed": CALIBRATION_SEED, "source": "synthetic scenes (drone_agent/data/synth.py)",
                        "method": "onnxruntime quantize_static, QDQ, per-channel int8 weights (reduce_range), uint8 activations, min-max",
+                       "input": "uint8" if graphs["detector_int8"] is not qgraph else "float32",
                        "wall_s": round(time.time() - t1, 1)}
     import onnxruntime as ort
 
