@@ -208,7 +208,11 @@ class OnnxPerception:
 
     def __call__(self, frame_bgr: np.ndarray) -> Detections:
         self.stages_ms = {}
-        raw = self.detect_raw(frame_bgr)
+        return self.track(frame_bgr, self.detect_raw(frame_bgr))
+
+    def track(self, frame_bgr: np.ndarray, raw: RawDetections) -> Detections:
+        """The people of a frame from its detector stage's ``raw`` (``detect_raw``, or other boxes on
+        its features): for a joint model the tracker, ActivityNet and the confidence NMS."""
         if self.runtime is None:
             return Detections(raw.to_frame(), np.clip(raw.scores, 0, 1).astype(np.float32))
         t = time.perf_counter()
