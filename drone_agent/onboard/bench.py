@@ -11,6 +11,7 @@ each compare graph once on the same frame's input (its own fixed input size, els
 so machine load weighs on all alike. After ``--warmup`` untimed rounds, medians over ``--rounds``.
 
 JSON: {"pipeline_ms_median", "compare": {file name: median ms}, "ratio": {file name: pipeline /
+compare}, "ratio_per_round_median": {file name: median over the rounds of each round's pipeline /
 compare}, "cpu", "threads", "stages": {stage: median ms}, "network": "int8" | "float",
 "model", "input_wh", "frame_wh", "rounds", "people_mean", "report_bytes_mean", "onnxruntime", "provider"}.
 """
@@ -134,6 +135,9 @@ def run_bench(args) -> dict:
         "pipeline_ms_median": round(med, 2),
         "compare": compare,
         "ratio": {n: round(med / v, 3) for n, v in compare.items()},
+        # the ratio within each round (pipeline, then that graph, on one frame), its median: a drift of
+        # the machine's speed over the run weighs on both sides of each ratio alike
+        "ratio_per_round_median": {n: round(float(np.median(np.asarray(pipe_ms) / np.asarray(v))), 3) for n, v in comp_ms.items()},
         "cpu": cpu_name(),
         "threads": args.threads,
         "stages": {s: round(float(np.median(v)), 2) for s, v in stages.items()},
@@ -168,7 +172,8 @@ def main(args) -> int:
         return fail(PROG, exc, EXIT_RUNTIME)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(res, indent=1))
-    ratios = ", ".join(f"{n} {ms:.1f} ms (x{res['ratio'][n]:.2f})" for n, ms in res["compare"].items())
+    ratios = ", ".join(f"{n} {ms:.1f} ms (x{res['ratio'][n]:.2f}, by round x{res['ratio_per_round_median'][n]:.2f})"
+                       for n, ms in res["compare"].items())
     print(f"pipeline {res['pipeline_ms_median']:.1f} ms median ({res['network']} network, {res['input_wh'][0]}x{res['input_wh'][1]}, "
           f"{res['threads']} threads, {res['cpu']})" + (f"; {ratios}" if ratios else "") + f"; wrote {args.json}")
     return 0

@@ -15,7 +15,7 @@ def test_bench_writes_pipeline_compare_cpu_and_stages(tmp_path, capsys):
                      "--compare", str(graph)]) == 0
     res = json.loads(out.read_text())
     assert res["pipeline_ms_median"] > 0 and set(res["compare"]) == {"tiny.onnx"} and res["compare"]["tiny.onnx"] > 0
-    assert res["ratio"]["tiny.onnx"] > 0 and res["cpu"] and res["compare_input_wh"] == {"tiny.onnx": [96, 64]}
+    assert res["ratio"]["tiny.onnx"] > 0 and res["ratio_per_round_median"]["tiny.onnx"] > 0 and res["cpu"] and res["compare_input_wh"] == {"tiny.onnx": [96, 64]}
     assert {"prepare", "detector", "boxes", "activity", "report"} <= set(res["stages"])  # the shipped model has no refiner
     assert sum(res["stages"].values()) <= res["pipeline_ms_median"] * 3  # stages are parts of the pipeline
     assert res["people_mean"] > 0 and res["report_bytes_mean"] > 0
