@@ -33,6 +33,8 @@ def test_input_is_rgb_unit_range_with_zero_padding(wh, input_wh, shape):
     # the same as OpenCV's blob of the padded picture, which it replaces
     padded = cv2.copyMakeBorder(resized, 0, shape[0] - rh, 0, shape[1] - rw, cv2.BORDER_CONSTANT, value=0)
     np.testing.assert_allclose(x, cv2.dnn.blobFromImage(padded, 1.0 / 255.0, swapRB=True), atol=1e-7)
+    b, scale_b = prepare_input(frame, input_wh, np.uint8)  # for an int8 graph that takes the bytes
+    assert b.dtype == np.uint8 and scale_b == (sx, sy) and np.array_equal(b, cv2.dnn.blobFromImage(padded, swapRB=True).astype(np.uint8))
 
 
 def test_bad_frames_are_refused_with_a_clear_error():
