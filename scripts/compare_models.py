@@ -64,13 +64,13 @@ def compare() -> int:
     models = {name: load(weights, threads=a.threads, int8=not a.float, **options) for name, weights in (("a", a.a), ("b", a.b))}
     if CocoFolder.is_one(a.data):
         folder = CocoFolder.open(a.data)
-        scaled = {name: at_network_scale(collect_folder(folder, m, max_frames=a.max_frames, progress=False))
-                  for name, m in models.items()}
-        gt = scaled["a"][0]
+        runs = {name: collect_folder(folder, m, max_frames=a.max_frames, progress=False) for name, m in models.items()}
+        gt = runs["a"].gt
         keys = (*COCO_DETECTION, "det_ap_centre")
-        diff = bootstrap_difference(gt, scaled["a"][1], scaled["b"][1], a.resamples, detection=COCO_DETECTION,
+        # paired in frame pixels: the two models may see the frames at different scales
+        diff = bootstrap_difference(gt, runs["a"].pred, runs["b"].pred, a.resamples, detection=COCO_DETECTION,
                                     actions=False, centre=True)
-        scores = {name: score_detections(*scaled[name]) for name in models}
+        scores = {name: score_detections(*at_network_scale(runs[name])) for name in models}
         figures = {name: {k: scores[name][k] for k in keys} for name in models}
         count = {"images": gt.n_images}
     else:

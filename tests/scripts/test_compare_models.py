@@ -84,6 +84,20 @@ def test_on_a_coco_folder_the_images_are_resampled_and_the_centre_hit_ap_compare
     assert "det_ap_centre" in capsys.readouterr().out
 
 
+def test_on_a_coco_folder_models_at_different_input_sizes_are_paired_in_frame_pixels(monkeypatch, tmp_path):
+    boxes = make_folder(tmp_path)  # the same boxes, one model seeing the frames at 0.5, the other at 0.8
+    monkeypatch.setattr(compare_models, "load", lambda weights, threads=2, int8=True, **kw: FolderOracle.from_files(
+        boxes, false_positive=True, scale=0.5 if Path(weights).name == "a.pt" else 0.8))
+    out = tmp_path / "cmp.json"
+    monkeypatch.setattr(sys, "argv", ["compare_models.py", "--data", str(tmp_path), "--a", "a.pt", "--b", "b.pt",
+                                      "--resamples", "40", "--json", str(out)])
+    assert compare_models.main() == 0
+    res = json.loads(out.read_text())
+    for k in ("det_ap30", "det_ap50", "det_ap_centre"):
+        assert res["a_figures"][k] == res["b_figures"][k] < 1.0
+        assert res[k]["a_minus_b"] == [0.0, 0.0] and res[k]["a_ahead"] == 0.0
+
+
 def test_a_missing_model_is_one_line_exit_2(monkeypatch, data_root, tmp_path, capsys):
     monkeypatch.setattr(sys, "argv", ["compare_models.py", "--data", str(data_root), "--a", str(tmp_path / "none.pt"),
                                       "--b", str(tmp_path / "none.pt")])
