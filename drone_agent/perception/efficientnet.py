@@ -11,12 +11,6 @@ module does not import it. The head conv (``_conv_head``, ``_bn1``) and the clas
 are not part of this extractor and their keys are dropped on load, as are the blocks past
 ``max_stride``; every other key must match exactly.
 
-``fast_stem`` puts a light stride-4 stem (:func:`make_fast_stem`: a 4 x 4 stride-4 convolution, a 3 x 3
-depthwise and a 1 x 1 projection to the 24 channels of ``_blocks.1``'s output) in place of the stem
-and ``_blocks.0``-``1``, which run at strides 2 and 4 on the largest maps and take about a third of
-the network's time; it is learnt to reproduce their output (scripts/distill_stem.py), the later
-blocks are EfficientNet-Lite0's. It has no ImageNet weights of its own.
-
 ``forward`` returns the features at strides 4, 8, 16 and 32 (up to ``max_stride``). Input
 normalisation: the weights were trained on RGB mapped to about [-1, 1] ((255 x - 127) / 128):
 :data:`INPUT_MEAN` and :data:`INPUT_STD`, which the detector trunk applies to its RGB [0, 1] input.
@@ -43,7 +37,6 @@ from pathlib import Path
 
 from torch import Tensor, nn
 
-from common.errors import WeightsError
 from drone_agent.perception.backbone import STRIDES, init_weights, load_by_name, read_state_dict
 
 NAME = "efficientnet-lite0"
@@ -66,10 +59,6 @@ DROPPED_PREFIXES: tuple[str, ...] = ("_conv_head.", "_bn1.", "_fc.")
 INPUT_MEAN = (127.0 / 255.0,) * 3
 INPUT_STD = (128.0 / 255.0,) * 3
 BN_EPS = 1e-3  # TensorFlow's batch-norm epsilon, which the weights' running variances go with
-FAST_STEM_REPLACES = 2  # the stem and the first blocks (_blocks.0, _blocks.1) that fast_stem stands in for
-FAST_STEM_CHANNELS = 48  # its hidden width
-# keys of the layers the fast stem stands in for
-FAST_STEM_DROPPED: tuple[str, ...] = ("_conv_stem.", "_bn0.") + tuple(f"_blocks.{i}." for i in range(FAST_STEM_REPLACES))
 
 
 def _bn(c: int) -> nn.BatchNorm2d:
@@ -101,28 +90,14 @@ class MBConv(nn.Sequential):
         return x + y if self.residual else y
 
 
-def make_fast_stem(c_out: int = 24, hidden: int = FAST_STEM_CHANNELS) -> nn.Sequential:
-    """Input (RGB, normalised) -> stride 4, ``c_out`` channels, as ``_blocks.1``'s output (its last
-    layer a BN without activation, as a block's projection): 4 x 4 stride-4 conv + BN + ReLU6,
-    3 x 3 depthwise + BN + ReLU6, 1 x 1 + BN."""
-    return nn.Sequential(OrderedDict([
-        ("conv", nn.Conv2d(3, hidden, 4, 4, 0, bias=False)), ("bn", _bn(hidden)), ("act", nn.ReLU6(inplace=True)),
-        ("dw", nn.Conv2d(hidden, hidden, 3, 1, 1, groups=hidden, bias=False)), ("dw_bn", _bn(hidden)),
-        ("dw_act", nn.ReLU6(inplace=True)),
-        ("project", nn.Conv2d(hidden, c_out, 1, bias=False)), ("project_bn", _bn(c_out)),
-    ]))
-
-
 class EfficientNetLite0Backbone(nn.Sequential):
     """Stem (``_conv_stem``, ``_bn0``, ReLU6) and ``_blocks.0`` .. ``_blocks.15`` of EfficientNet-Lite0
-    (up to the last block at ``max_stride``); returns {stride: feature map}. With ``fast_stem`` the
-    stem and ``_blocks.0``-``1`` are a ``_fast_stem`` (their places in ``_blocks`` left as identities,
-    so the later blocks keep their names)."""
+    (up to the last block at ``max_stride``); returns {stride: feature map}."""
 
     INPUT_MEAN = INPUT_MEAN
     INPUT_STD = INPUT_STD
 
-    def __init__(self, max_stride: int = 32, fast_stem: bool = False):
+    def __init__(self, max_stride: int = 32):
         if max_stride not in STRIDES:
             raise ValueError(f"expected max_stride in {STRIDES}, got {max_stride}")
         blocks: list[nn.Module] = []
@@ -132,25 +107,19 @@ class EfficientNetLite0Backbone(nn.Sequential):
                 blocks.append(MBConv(c_in, c, k, s if i == 0 else 1, e))
                 c_in = c
         last = STAGE_ENDS[max_stride]
-        if fast_stem:
-            stem = [("_fast_stem", make_fast_stem(blocks[FAST_STEM_REPLACES - 1].out_channels))]
-            blocks[:FAST_STEM_REPLACES] = [nn.Identity() for _ in range(FAST_STEM_REPLACES)]
-        else:
-            stem = [("_conv_stem", nn.Conv2d(3, STEM_CHANNELS, 3, 2, 1, bias=False)), ("_bn0", _bn(STEM_CHANNELS)),
-                    ("_act0", nn.ReLU6(inplace=True))]
-        super().__init__(OrderedDict([*stem, ("_blocks", nn.Sequential(*blocks[: last + 1]))]))
+        super().__init__(OrderedDict([
+            ("_conv_stem", nn.Conv2d(3, STEM_CHANNELS, 3, 2, 1, bias=False)),
+            ("_bn0", _bn(STEM_CHANNELS)),
+            ("_act0", nn.ReLU6(inplace=True)),
+            ("_blocks", nn.Sequential(*blocks[: last + 1])),
+        ]))
         self.max_stride = max_stride
-        self.fast_stem = fast_stem
         self.stage_ends = {s: i for s, i in STAGE_ENDS.items() if s <= max_stride}
         self.channels: dict[int, int] = {s: self._blocks[i].out_channels for s, i in self.stage_ends.items()}
         init_weights(self)
 
-    def stem(self, x: Tensor) -> Tensor:
-        """What the first kept block takes: the stem's output, or the fast stem's (for _blocks.2)."""
-        return self._fast_stem(x) if self.fast_stem else self._act0(self._bn0(self._conv_stem(x)))
-
     def forward(self, x: Tensor) -> dict[int, Tensor]:
-        x = self.stem(x)
+        x = self._act0(self._bn0(self._conv_stem(x)))
         ends = {i: s for s, i in self.stage_ends.items()}
         out: dict[int, Tensor] = {}
         for i, block in enumerate(self._blocks):
@@ -174,7 +143,4 @@ def load_imagenet_state_dict(backbone: EfficientNetLite0Backbone, state: dict[st
     state = read_state_dict(state)
     n_blocks = len(backbone._blocks)
     cut = tuple(f"_blocks.{i}." for i in range(n_blocks, STAGE_ENDS[32] + 1))
-    if backbone.fast_stem:
-        raise WeightsError(f"expected {NAME} without the fast stem for its ImageNet weights (the fast stem has none: "
-                           "learn it from a trained detector with scripts/distill_stem.py)")
     load_by_name(backbone, state, DROPPED_PREFIXES + cut, f"{NAME} keys (lukemelas layout, e.g. _blocks.1._expand_conv.weight)")

@@ -63,7 +63,6 @@ class POINetConfig:
     refiner_hypotheses: int = 1  # boxes the refiner predicts from each box (2: a pair of touching people)
     backbone: str = MOBILENETV2  # one of BACKBONES; a checkpoint without the key is a MobileNetV2 one
     max_stride: int = 32  # the backbone's last stage: 16 leaves out its stride-32 blocks
-    fast_stem: bool = False  # EfficientNet-Lite0 with a light stride-4 stem for its first layers (efficientnet.py)
 
     @property
     def strides(self) -> tuple[int, ...]:  # the backbone stages F_t is made of
@@ -92,8 +91,6 @@ class POINetConfig:
             raise ValueError(f"expected backbone in {BACKBONES}, got {self.backbone!r}")
         if self.max_stride not in STRIDES or self.max_stride < self.stride:
             raise ValueError(f"expected max_stride in {STRIDES} and >= stride {self.stride}, got {self.max_stride}")
-        if self.fast_stem and self.backbone != efficientnet.NAME:
-            raise ValueError(f"expected fast_stem only with {efficientnet.NAME}, got backbone {self.backbone!r}")
         if self.backbone == efficientnet.NAME and self.width != 1.0:
             raise ValueError(f"expected width 1.0 for {efficientnet.NAME} (its width is fixed), got {self.width}")
 
@@ -102,7 +99,7 @@ def make_backbone(config: POINetConfig) -> nn.Module:
     """The feature extractor ``config`` names; it has ``channels`` ({stride: channels}),
     ``INPUT_MEAN`` / ``INPUT_STD`` (its RGB normalisation) and ``load_imagenet(state)``."""
     if config.backbone == efficientnet.NAME:
-        return EfficientNetLite0Backbone(config.max_stride, config.fast_stem)
+        return EfficientNetLite0Backbone(config.max_stride)
     return MobileNetV2Backbone(config.width, config.max_stride)
 
 

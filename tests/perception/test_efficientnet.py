@@ -1,7 +1,6 @@
 """EfficientNet-Lite0 backbone: the lukemelas layout, strides and channels, ImageNet weights by name
 (and that they are genuine), and POINet built, exported and traced with it."""
 
-import copy
 import importlib.util
 import math
 import subprocess
@@ -330,49 +329,6 @@ def test_int8_network_fuses_the_relu6_convolutions(tmp_path):
     with torch.inference_mode():
         want = net(inputs[0])["features"]
         got = q(inputs[0])[0]
-    assert got.shape == want.shape and float((got - want).abs().mean()) < 0.1 * float(want.abs().mean()) + 1e-3
-
-
-# --------------------------------------------------------------------------- the fast stem
-
-
-def test_fast_stem_keeps_the_later_blocks_names_strides_and_channels():
-    from drone_agent.perception.efficientnet import FAST_STEM_DROPPED
-
-    full, fast = EfficientNetLite0Backbone(16), EfficientNetLite0Backbone(16, fast_stem=True)
-    assert fast.channels == full.channels == {4: 24, 8: 40, 16: 112}
-    own, ref = set(fast.state_dict()), set(full.state_dict())
-    assert ref - own == {k for k in ref if k.startswith(FAST_STEM_DROPPED)}  # the stem and _blocks.0-1 only
-    assert {k.split(".")[0] for k in own - ref} == {"_fast_stem"}
-    x = torch.rand(1, 3, 64, 96)
-    with torch.inference_mode():
-        assert tuple(fast.stem(x).shape) == (1, 24, 16, 24)  # what _blocks.2 takes: stride 4, 24 channels
-        got, want = fast(x), full(x)
-    assert {s: tuple(v.shape) for s, v in got.items()} == {s: tuple(v.shape) for s, v in want.items()}
-
-
-def test_fast_stem_has_no_imagenet_weights_and_needs_efficientnet():
-    with pytest.raises(WeightsError, match="distill_stem"):
-        load_imagenet_state_dict(EfficientNetLite0Backbone(16, fast_stem=True), EfficientNetLite0Backbone(16).state_dict())
-    with pytest.raises(ValueError, match="fast_stem"):
-        POINetConfig(fast_stem=True)  # MobileNetV2
-    cfg = POINetConfig(max_stride=16, fast_stem=True, **EFF)
-    assert POINetConfig.from_dict(cfg.to_dict()) == cfg and POINetConfig.from_dict({**cfg.to_dict(), "fast_stem": False}) != cfg
-
-
-def test_fast_stem_folds_and_quantises_like_the_rest(tmp_path):
-    from drone_agent.perception.pipeline import fuse_conv_bn
-    from drone_agent.perception.quantize import quantise
-
-    torch.manual_seed(0)
-    net = POINet(POINetConfig(lateral_channels=4, head_channels=8, max_stride=16, fast_stem=True, **EFF)).eval()
-    x = torch.rand(1, 3, 64, 64)
-    folded = fuse_conv_bn(copy.deepcopy(net))
-    q = quantise(copy.deepcopy(net), [torch.rand(1, 3, 64, 64) for _ in range(3)])
-    with torch.inference_mode():
-        want, fused, got = net(x)["features"], folded(x)["features"], q(x)[0]
-    assert not any(isinstance(m, nn.BatchNorm2d) for m in folded.backbone._fast_stem)  # every conv + BN folded
-    assert torch.allclose(fused, want, atol=1e-4)
     assert got.shape == want.shape and float((got - want).abs().mean()) < 0.1 * float(want.abs().mean()) + 1e-3
 
 
