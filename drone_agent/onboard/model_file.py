@@ -6,7 +6,8 @@ between them, versioned.
                            (ActivityConfig, joint only), "refiner": {"hypotheses", "score"} or null,
                            "graphs": {role: member name}, "source": {...}, "export": {...}}
     detector.onnx         "image" (1, 3, H, W) RGB [0, 1], H, W multiples of 32 (any) ->
-                          "features" F_t, "seg_prob" (sigmoid of S), "reg" R
+                          "features" F_t, "seg_prob" (sigmoid of S), "reg" R (left out, with the
+                          regression head, where post.box's decoder reads S only: "moments")
     detector.int8.onnx    the same network, onnxruntime static int8 (QDQ), optional; its "image" is
                           uint8 RGB 0-255 where the network's normalisation allows (the graph's input
                           type says which: training/onboard_export.uint8_input)

@@ -21,10 +21,11 @@ import time
 import cv2
 import numpy as np
 
+from common.errors import WeightsError
 from drone_agent.onboard import sessions
 from drone_agent.onboard.model_file import ModelFile
 from drone_agent.perception.box_ops import nms
-from drone_agent.perception.boxes import generate_boxes, map_boxes_to_frame
+from drone_agent.perception.boxes import DECODERS_READING_R, generate_boxes, map_boxes_to_frame
 from drone_agent.perception.egomotion import GlobalShift
 from drone_agent.perception.frames import check_frame, network_size, pad_to, resize_to
 from drone_agent.perception.postprocess import PostConfig, RuntimeConfig
@@ -144,6 +145,9 @@ class OnnxPerception:
         self.provider = provider
         self.detector, self.network = choose_network(model, threads, provider, self.input_wh, int8)
         self.int8 = True if self.network == "int8" else None  # what `evaluate` reports
+        if self.post.box.decoder in DECODERS_READING_R and "reg" not in {o.name for o in self.detector.get_outputs()}:
+            raise WeightsError(f"expected a detector graph with the R output that the {self.post.box.decoder!r} box decoder reads "
+                               f"in {model.path}, got none (export the checkpoint again with that decoder)")
         # the per-box graphs are tiny: one thread (a thread pool costs more than it gives on them)
         self.refiner = sessions.session(model.graphs["refiner"], 1, provider) if "refiner" in model.graphs else None
         ref = s.get("refiner") or {}
@@ -182,9 +186,9 @@ class OnnxPerception:
         t = time.perf_counter()
         x, scale_xy = prepare_input(frame_bgr, self.input_wh, input_dtype(self.detector))
         t = self._time("prepare", t)
-        feats, seg, reg = self.detector.run(None, {"image": x})
+        feats, seg, *reg = self.detector.run(None, {"image": x})  # R only where the box generator reads it
         t = self._time("detector", t)
-        boxes_map, scores = generate_boxes(seg[0, 0], reg[0], self.post.box)
+        boxes_map, scores = generate_boxes(seg[0, 0], reg[0][0] if reg else None, self.post.box)
         t = self._time("boxes", t)
         if self.refiner is not None:
             boxes_map, scores = split_proposals(boxes_map, scores, self.post.refiner.split)

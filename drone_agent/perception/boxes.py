@@ -91,6 +91,7 @@ class BoxConfig:
 
 
 DECODERS = ("corners", "moments", "both")
+DECODERS_READING_R = ("corners", "both")  # "moments" reads S alone
 REFINES = ("diagonal", "none")
 # settings of modes this version no longer has, and the value that meant "off": a checkpoint that
 # holds another value was made for a mode that is gone, and is refused
@@ -235,12 +236,13 @@ def _split_at_peaks(seg: np.ndarray, labels: np.ndarray, n: int, cfg: BoxConfig)
     return labels, n
 
 
-def generate_boxes(seg_prob: np.ndarray, reg: np.ndarray, cfg: BoxConfig = BoxConfig()) -> tuple[np.ndarray, np.ndarray]:
-    """Boxes (N, 4) float32 in map cells (x0, y0, x1, y1) and scores (N,) float32."""
+def generate_boxes(seg_prob: np.ndarray, reg: np.ndarray | None, cfg: BoxConfig = BoxConfig()) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes (N, 4) float32 in map cells (x0, y0, x1, y1) and scores (N,) float32. ``reg`` may be
+    None for the "moments" decoder, which does not read it."""
     seg = np.ascontiguousarray(seg_prob, np.float32)
-    reg = np.asarray(reg, np.float32)
-    if seg.ndim != 2 or reg.shape != (2,) + seg.shape:
-        raise ValueError(f"expected seg (h, w) and reg (2, h, w), got {seg.shape} and {reg.shape}")
+    reg = None if reg is None else np.asarray(reg, np.float32)
+    if seg.ndim != 2 or (reg is None and cfg.decoder in DECODERS_READING_R) or (reg is not None and reg.shape != (2,) + seg.shape):
+        raise ValueError(f"expected seg (h, w) and reg (2, h, w), got {seg.shape} and {None if reg is None else reg.shape}")
     empty = (np.zeros((0, 4), np.float32), np.zeros((0,), np.float32))
     if seg.size == 0:
         return empty

@@ -24,6 +24,7 @@ from torch import Tensor, nn
 from common.errors import WeightsError
 from drone_agent.onboard.model_file import write_model
 from drone_agent.perception.activity import ActivityConfig, ActivityNet
+from drone_agent.perception.boxes import DECODERS_READING_R
 from drone_agent.perception.frames import file_sha256
 from drone_agent.perception.pipeline import (
     DEFAULT_INPUT_WH,
@@ -68,15 +69,19 @@ CALIBRATION_SEED = 2024
 
 
 class DetectorGraph(nn.Module):
-    """POINet -> (F_t, sigmoid of S, R): what the box generator and the refiner read."""
+    """POINet -> (F_t, sigmoid of S[, R]): what the box generator and the refiner read. Without
+    ``with_reg`` the graph leaves R out, and with it the regression head (the moments decoder reads
+    S only; onnxruntime runs every node of a graph whichever outputs are asked for)."""
 
-    def __init__(self, model: nn.Module):
+    def __init__(self, model: nn.Module, with_reg: bool = True):
         super().__init__()
         self.model = model
+        self.with_reg = with_reg
 
-    def forward(self, image: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def forward(self, image: Tensor) -> tuple[Tensor, ...]:
         out = self.model(image)
-        return out["features"], torch.sigmoid(out["seg_logits"]), out["reg"]
+        maps = (out["features"], torch.sigmoid(out["seg_logits"]))
+        return (*maps, out["reg"]) if self.with_reg else maps
 
 
 class ActivityGraph(nn.Module):
@@ -233,16 +238,16 @@ def export_model(weights: str | Path | None, out: Path, int8: bool = True, calib
     diffs: dict[str, float] = {}
     graphs: dict[str, bytes] = {}
 
-    det = DetectorGraph(model).eval()
+    with_reg = post.box.decoder in DECODERS_READING_R
+    det = DetectorGraph(model, with_reg).eval()
     x = torch.rand(1, 3, h, w, generator=gen)
-    graphs["detector"] = _to_onnx(det, (x,), ["image"], ["features", "seg_prob", "reg"],
-                                  {"image": {2: "H", 3: "W"}, "features": {2: "h", 3: "w"}, "seg_prob": {2: "h", 3: "w"},
-                                   "reg": {2: "h", 3: "w"}})
+    outputs = ["features", "seg_prob"] + (["reg"] if with_reg else [])
+    graphs["detector"] = _to_onnx(det, (x,), ["image"], outputs, {"image": {2: "H", 3: "W"}, **{k: {2: "h", 3: "w"} for k in outputs}})
     other = torch.rand(1, 3, 320, 480, generator=gen)  # another size: the axes are dynamic
     diffs["detector"] = max(_check("detector", graphs["detector"], det, {"image": x}),
                             _check("detector", graphs["detector"], det, {"image": other}))
     with torch.inference_mode():
-        feats, seg, _ = det(x)
+        feats, seg = det(x)[:2]
 
     refiner = None
     if model.box_refiner is not None:

@@ -221,3 +221,14 @@ def test_moment_decoder_drops_components_below_the_minimum_size_split_or_not():
         cfg = BoxConfig(decoder="moments", min_component_cells=3, moment_split_dip=dip)
         boxes, _ = generate_boxes(seg, np.zeros((2, H, W), np.float32), cfg)
         assert len(boxes) == 1 and boxes[0, 0] > 15
+
+
+def test_the_moment_decoder_needs_no_r_and_the_corner_decoders_do():
+    seg = np.zeros((H, W), np.float32)
+    seg[10:20, 10:14] = 0.9
+    with_r, _ = generate_boxes(seg, np.zeros((2, H, W), np.float32), BoxConfig(decoder="moments"))
+    without, _ = generate_boxes(seg, None, BoxConfig(decoder="moments"))
+    np.testing.assert_array_equal(with_r, without)
+    for decoder in ("corners", "both"):
+        with pytest.raises(ValueError, match="reg"):
+            generate_boxes(seg, None, BoxConfig(decoder=decoder))
