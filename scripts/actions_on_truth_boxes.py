@@ -56,11 +56,11 @@ class OnTruthBoxes:
 
 def run(args) -> dict:
     dataset = DataSet.open(args.data, split=args.split)
+    per = load(args.weights, threads=args.threads)
+    if not isinstance(per, OnnxPerception) or per.runtime is None:
+        raise ConfigError(f"expected a joint on-board model file (.onnx.zip with ActivityNet), got {args.weights}")
     rows = {}
-    for name in ("detector boxes", "true boxes"):
-        per = load(args.weights, threads=args.threads)
-        if not isinstance(per, OnnxPerception) or per.runtime is None:
-            raise ConfigError(f"expected a joint on-board model file (.onnx.zip with ActivityNet), got {args.weights}")
+    for name in ("detector boxes", "true boxes"):  # collect resets the tracks before each video
         model = per if name == "detector boxes" else OnTruthBoxes(per, dataset.videos)
         collected = collect(dataset, model, max_frames=args.max_frames, progress=not args.no_progress)
         result = results_of(collected, model.model_id, dataset.root, args.split)

@@ -145,6 +145,7 @@ class OnnxPerception:
         self.provider = provider
         self.detector, self.network = choose_network(model, threads, provider, self.input_wh, int8)
         self.int8 = True if self.network == "int8" else None  # what `evaluate` reports
+        self.input_dtype = input_dtype(self.detector)  # uint8: an int8 graph that takes the frame's bytes
         if self.post.box.decoder in DECODERS_READING_R and "reg" not in {o.name for o in self.detector.get_outputs()}:
             raise WeightsError(f"expected a detector graph with the R output that the {self.post.box.decoder!r} box decoder reads "
                                f"in {model.path}, got none (export the checkpoint again with that decoder)")
@@ -184,7 +185,7 @@ class OnnxPerception:
 
     def _detect_whole(self, frame_bgr: np.ndarray) -> RawDetections:
         t = time.perf_counter()
-        x, scale_xy = prepare_input(frame_bgr, self.input_wh, input_dtype(self.detector))
+        x, scale_xy = prepare_input(frame_bgr, self.input_wh, self.input_dtype)
         t = self._time("prepare", t)
         feats, seg, *reg = self.detector.run(None, {"image": x})  # R only where the box generator reads it
         t = self._time("detector", t)
